@@ -1,0 +1,89 @@
+"""The one settings class: every `ALVA_*` environment variable, its default and why.
+
+The README's configuration table mirrors this file; keep the two together.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Literal
+
+from pydantic import AliasChoices, Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+Provider = Literal["openai", "hf", "mock"]
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="ALVA_", env_file=None, extra="ignore")
+
+    # --- Redis and the queue -------------------------------------------------------------
+    redis_url: str | None = Field(
+        None, description="Redis URL. Unset: `alva up` starts an embedded Redis for one machine."
+    )
+    key_prefix: str = Field("alva", description="Prefix of every Redis key this service writes.")
+    data_ttl_s: int = Field(
+        7 * 24 * 3600,
+        description="How long an assessment (frames, summaries, result) is kept in Redis, in seconds.",
+    )
+    job_timeout_s: int = Field(600, description="RQ job timeout for one Stage-1 or Stage-2 job.")
+    worker_class: Literal["simple", "fork"] = Field(
+        "simple",
+        description="`simple` runs jobs in the worker process, so a provider (an HTTP pool, a local "
+        "model) is loaded once per process; `fork` forks a work horse per job (RQ's default).",
+    )
+
+    # --- The VLM ---------------------------------------------------------------------------
+    vlm_provider: Provider | None = Field(
+        None, description="`openai`, `hf` or `mock` (a dry run). Unset: workers refuse to start."
+    )
+    vlm_base_url: str = Field(
+        "https://api.openai.com/v1", description="Base URL of an OpenAI-compatible Chat Completions API."
+    )
+    vlm_model: str | None = Field(
+        None, description="Model id: the API's model name, or a hub id or folder for `hf`."
+    )
+    vlm_api_key: SecretStr | None = Field(
+        None,
+        validation_alias=AliasChoices("ALVA_VLM_API_KEY", "OPENAI_API_KEY"),
+        description="API key for the `openai` provider; falls back to OPENAI_API_KEY.",
+    )
+    vlm_timeout_s: float = Field(60.0, description="Timeout of one VLM HTTP call, in seconds.")
+    vlm_max_attempts: int = Field(
+        5, ge=1, description="Attempts per VLM call on timeouts, 429 and 5xx, with exponential back-off."
+    )
+    vlm_backoff_s: float = Field(1.0, description="First back-off wait; doubles each retry (with jitter).")
+    vlm_backoff_max_s: float = Field(30.0, description="Longest single back-off wait, Retry-After included.")
+    vlm_max_tokens_stage1: int = Field(512, description="Token budget of one segment summary.")
+    vlm_max_tokens_stage2: int = Field(16, description="Token budget of the Stage-2 answer.")
+    vlm_temperature: float = Field(0.0, description="Sampling temperature (0: greedy).")
+    hf_device: str = Field("cpu", description="torch device of the `hf` provider (`cpu`, `cuda`, ...).")
+
+    # --- The composite image (Ω) -----------------------------------------------------------
+    composite_max_side: int = Field(
+        1536, ge=64, description="Longest side of a segment's composite image, in pixels."
+    )
+    composite_format: Literal["jpeg", "png"] = Field("jpeg", description="Encoding of the composite.")
+    frame_format: Literal["jpeg", "png"] = Field(
+        "jpeg", description="Encoding of frames stored in Redis (JPEG quality 95, or lossless PNG)."
+    )
+
+    # --- The API ---------------------------------------------------------------------------
+    api_key: SecretStr | None = Field(
+        None, description="When set, every route but /healthz needs `Authorization: Bearer <key>`."
+    )
+    max_upload_bytes: int = Field(256 * 1024 * 1024, description="Largest request body (413 above).")
+    max_frames: int = Field(2001, ge=2, description="Most frames in one trajectory (422 above).")
+    max_frame_pixels: int = Field(
+        4096 * 4096, description="Most pixels in one frame; a larger image is refused as a decompression bomb."
+    )
+    max_instruction_chars: int = Field(2000, description="Longest instruction, in characters.")
+    default_segment_length: int = Field(10, ge=2, description="Frames per segment F when a request gives none.")
+    max_segment_length: int = Field(64, ge=2, description="Largest `segment_length` a request may ask for.")
+    max_wait_s: float = Field(120.0, description="Longest `?wait=` a GET may hold the request.")
+
+
+@lru_cache
+def get_settings() -> Settings:
+    """The process's settings, read once from the environment."""
+    return Settings()
