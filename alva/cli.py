@@ -1,0 +1,184 @@
+"""The `alva` command: up, serve, worker, assess (and train, eval from their own parts)."""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(help="ALVA: a two-stage VLM assessment service for embodied trajectories.", no_args_is_help=True)
+
+Provider = typer.Option(None, "--provider", help="VLM provider (openai, hf, mock); overrides ALVA_VLM_PROVIDER.")
+
+
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+def _settings_with(provider: str | None):
+    if provider:
+        os.environ["ALVA_VLM_PROVIDER"] = provider
+    from alva.settings import get_settings
+
+    get_settings.cache_clear()
+    try:
+        return get_settings()
+    except Exception as exc:  # pydantic's message names the variable
+        typer.echo(f"alva: bad configuration: {exc}", err=True)
+        raise typer.Exit(2)
+
+
+def _require_provider(settings) -> None:
+    if settings.vlm_provider is None:
+        typer.echo(
+            "alva: no VLM configured. Set ALVA_VLM_PROVIDER=openai (with ALVA_VLM_MODEL, ALVA_VLM_BASE_URL and a key), "
+            "hf (with ALVA_VLM_MODEL), or mock for a dry run, or pass --provider.",
+            err=True,
+        )
+        raise typer.Exit(2)
+
+
+@app.command()
+def up(
+    host: str = typer.Option("127.0.0.1", help="Address the API binds to."),
+    port: int = typer.Option(8000, help="Port of the API."),
+    workers: int = typer.Option(2, "--workers", "-w", min=1, help="Number of worker processes."),
+    provider: Optional[str] = Provider,
+    data_dir: Path = typer.Option(Path(".alva"), help="Where the embedded Redis keeps its append-only file."),
+) -> None:
+    """API, workers and (when ALVA_REDIS_URL is unset) an embedded Redis, on one machine. Ctrl-C stops all."""
+    from alva.processes import Supervisor
+    from alva.redis_server import EmbeddedRedis
+
+    settings = _settings_with(provider)
+    _require_provider(settings)
+    if settings.api_key is None and not _is_loopback(host):
+        typer.echo(f"alva: ALVA_API_KEY is not set, so the API binds to 127.0.0.1 only (not {host}); set a key to expose it.", err=True)
+        host = "127.0.0.1"
+    env = dict(os.environ)
+    redis = None
+    if not settings.redis_url:
+        redis = EmbeddedRedis(data_dir / "redis").start()
+        env["ALVA_REDIS_URL"] = redis.url
+        typer.echo(f"alva: embedded Redis at {redis.url} (append-only file in {data_dir / 'redis'})")
+    supervisor = Supervisor()
+    try:
+        me = [sys.executable, "-m", "alva"]
+        supervisor.start("api", me + ["serve", "--host", host, "--port", str(port)], env)
+        supervisor.start("workers", me + ["worker", "-n", str(workers)], env)
+        typer.echo(f"alva: API at http://{host}:{port} (docs at /docs), {workers} worker(s), VLM provider {settings.vlm_provider}. Ctrl-C stops.")
+        code = supervisor.wait()
+    finally:
+        supervisor.stop()
+        if redis:
+            redis.stop()
+    raise typer.Exit(code)
+
+
+@app.command()
+def serve(
+    host: str = typer.Option("127.0.0.1", help="Address to bind."),
+    port: int = typer.Option(8000, help="Port to bind."),
+    log_level: str = typer.Option("info", help="uvicorn log level."),
+) -> None:
+    """Run the HTTP API under uvicorn (needs ALVA_REDIS_URL)."""
+    import uvicorn
+
+    settings = _settings_with(None)
+    if not settings.redis_url:
+        typer.echo("alva: ALVA_REDIS_URL is not set; point it at Redis, or use `alva up` for an embedded one.", err=True)
+        raise typer.Exit(2)
+    uvicorn.run("service.app:create_app", factory=True, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=10)
+
+
+@app.command()
+def worker(
+    processes: int = typer.Option(1, "--processes", "-n", min=1, help="Number of worker processes."),
+    provider: Optional[str] = Provider,
+    burst: bool = typer.Option(False, help="Exit when the queues are empty (one process only)."),
+) -> None:
+    """Run assessment workers (RQ, JSON serializer, Stage 2 before Stage 1)."""
+    settings = _settings_with(provider)
+    _require_provider(settings)
+    if not settings.redis_url:
+        typer.echo("alva: ALVA_REDIS_URL is not set; workers need the Redis the API writes to.", err=True)
+        raise typer.Exit(2)
+    if processes == 1:
+        from worker.run import run_worker
+        from worker.vlm import VLMError
+
+        try:
+            run_worker(settings, burst=burst)
+        except VLMError as exc:
+            typer.echo(f"alva: {exc}", err=True)
+            raise typer.Exit(2)
+        return
+    from alva.processes import Supervisor
+
+    supervisor = Supervisor()
+    for i in range(processes):
+        supervisor.start(f"worker {i}", [sys.executable, "-m", "alva", "worker", "-n", "1"], dict(os.environ))
+    raise typer.Exit(supervisor.wait())
+
+
+@app.command()
+def assess(
+    path: Path = typer.Argument(..., exists=True, help="A .npz, a video, or a folder of frames."),
+    url: str = typer.Option("http://127.0.0.1:8000", envvar="ALVA_URL", help="The service's base URL."),
+    actions: Optional[str] = typer.Option(None, help='JSON array of action names, or @file.json (videos, folders).'),
+    instruction: Optional[str] = typer.Option(None, help="The instruction (else from the .npz or instruction.txt)."),
+    segment_length: Optional[int] = typer.Option(None, help="Frames per segment (default: the service's, 10)."),
+    no_actions: bool = typer.Option(False, "--no-actions", help="Leave the action list out of the prompts."),
+    no_timesteps: bool = typer.Option(False, "--no-timesteps", help="Leave the timestep labels out of the composites."),
+    timeout: float = typer.Option(600, help="Seconds to wait for the result."),
+    api_key: Optional[str] = typer.Option(None, envvar="ALVA_API_KEY", help="Bearer token, when the service needs one."),
+    as_json: bool = typer.Option(False, "--json", help="Print the raw result JSON."),
+) -> None:
+    """Upload a trajectory, wait with a progress bar, print the summaries and the score.
+
+    Exit code: 0 done, 1 refused (bad input), 3 invalid evaluator output, 4 failed, 5 timed out, 6 unreachable.
+    """
+    import httpx
+
+    from alva import client as c
+
+    if actions and actions.startswith("@"):
+        actions = Path(actions[1:]).read_text()
+    options: dict = {}
+    if segment_length is not None:
+        options["segment_length"] = segment_length
+    if no_actions:
+        options["use_actions"] = False
+    if no_timesteps:
+        options["use_timesteps"] = False
+    headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+    try:
+        with httpx.Client(base_url=url, headers=headers, timeout=60) as http:
+            accepted = c.submit(http, path, actions, instruction, options)
+            typer.echo(f"accepted {accepted['id']}: {accepted['num_frames']} frames, {accepted['num_segments']} segments", err=True)
+            result = c.wait_for(http, accepted, timeout, progress=sys.stderr.isatty())
+    except c.ClientError as exc:
+        typer.echo(f"alva: {exc}", err=True)
+        raise typer.Exit(exc.code)
+    typer.echo(json.dumps(result, indent=2) if as_json else c.render(result))
+    raise typer.Exit(c.exit_code(result))
+
+
+def _mount_optional_parts() -> None:
+    """`alva train` comes from trainer/ (its heavy imports stay inside its commands)."""
+    try:
+        from trainer.cli import app as train_app
+    except ImportError:
+        return
+    app.add_typer(train_app, name="train")
+
+
+_mount_optional_parts()

@@ -1,0 +1,111 @@
+"""The two request forms of POST /assess (multipart and JSON) turned into one checked Trajectory."""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+from typing import Any
+
+from starlette.datastructures import FormData, UploadFile
+
+from alva.settings import Settings
+from service.errors import InvalidTrajectory
+from service.trajectory import (
+    PixelBudget,
+    Trajectory,
+    check_consistent,
+    check_frame_count,
+    decode_image,
+    decode_video,
+    load_npz,
+    parse_actions,
+    parse_instruction,
+    parse_options,
+)
+
+FRAME_SOURCES = ("frames", "video", "trajectory")
+FORM_FIELDS = {"instruction", "actions", "options", *FRAME_SOURCES}
+JSON_FIELDS = {"instruction", "actions", "frames", "options"}
+ONE_SOURCE = (
+    "send exactly one of: frames (one file part per frame, PNG or JPEG, in order), "
+    "video (one video file) or trajectory (one .npz)"
+)
+
+
+def _file_bytes(part: Any, field: str) -> bytes:
+    if not isinstance(part, UploadFile):
+        raise InvalidTrajectory(f"{field}: expected a file part (curl -F {field}=@file), got a text field")
+    part.file.seek(0)
+    return part.file.read()
+
+
+def _text_field(form: FormData, name: str) -> str | None:
+    values = form.getlist(name)
+    if len(values) > 1:
+        raise InvalidTrajectory(f"{name}: given {len(values)} times; send it once")
+    if values and not isinstance(values[0], str):
+        raise InvalidTrajectory(f"{name}: expected a text field, got a file part")
+    return values[0] if values else None
+
+
+def from_form(form: FormData, settings: Settings) -> Trajectory:
+    unknown = sorted(set(form.keys()) - FORM_FIELDS)
+    if unknown:
+        raise InvalidTrajectory(f"unknown form field(s) {unknown}; the fields are {sorted(FORM_FIELDS)}")
+    given = [name for name in FRAME_SOURCES if form.getlist(name)]
+    if len(given) != 1:
+        raise InvalidTrajectory(f"{'none' if not given else ' and '.join(given)} given; {ONE_SOURCE}")
+    source = given[0]
+    parts = form.getlist(source)
+    if source != "frames" and len(parts) > 1:
+        raise InvalidTrajectory(f"{source}: {len(parts)} files given; send one")
+    budget = PixelBudget(settings)
+    instruction = _text_field(form, "instruction")
+    actions: Any = _text_field(form, "actions")
+    if source == "frames":
+        check_frame_count(len(parts), settings, "frames")
+        frames = [decode_image(_file_bytes(p, "frames"), f"frames[{i}]", budget) for i, p in enumerate(parts)]
+    elif source == "video":
+        frames = decode_video(_file_bytes(parts[0], "video"), settings, budget)
+    else:
+        frames, npz_actions, npz_instruction = load_npz(_file_bytes(parts[0], "trajectory"), settings)
+        # Form fields, when given, take precedence over what the archive holds.
+        actions = npz_actions if actions is None else actions
+        instruction = npz_instruction if instruction is None else instruction
+    return _checked(instruction, actions, frames, _text_field(form, "options"), settings, source)
+
+
+def from_json(body: bytes, settings: Settings) -> Trajectory:
+    try:
+        data = json.loads(body)
+    except (ValueError, RecursionError) as exc:
+        raise InvalidTrajectory(f"body: not valid JSON ({exc.__class__.__name__}); send a JSON object") from None
+    if not isinstance(data, dict):
+        raise InvalidTrajectory('body: expected a JSON object {"instruction", "actions", "frames", "options"}')
+    unknown = sorted(set(data) - JSON_FIELDS)
+    if unknown:
+        raise InvalidTrajectory(f"unknown field(s) {unknown}; the fields are {sorted(JSON_FIELDS)}")
+    frames_b64 = data.get("frames")
+    if not isinstance(frames_b64, list) or not frames_b64:
+        raise InvalidTrajectory("frames: expected a non-empty array of base64-encoded PNG or JPEG images")
+    check_frame_count(len(frames_b64), settings, "frames")
+    budget = PixelBudget(settings)
+    frames = []
+    for i, item in enumerate(frames_b64):
+        if not isinstance(item, str):
+            raise InvalidTrajectory(f"frames[{i}]: expected a base64 string")
+        try:
+            raw = base64.b64decode(item.split(",", 1)[-1] if item.startswith("data:") else item, validate=True)
+        except (binascii.Error, ValueError):
+            raise InvalidTrajectory(f"frames[{i}]: not valid base64; encode the image file's bytes with base64") from None
+        frames.append(decode_image(raw, f"frames[{i}]", budget))
+    return _checked(data.get("instruction"), data.get("actions"), frames, data.get("options"), settings, "frames")
+
+
+def _checked(instruction: Any, actions: Any, frames: list, options: Any, settings: Settings, source: str) -> Trajectory:
+    text = parse_instruction(instruction, settings)
+    names = parse_actions(actions)
+    opts = parse_options(options, settings)
+    check_consistent(frames, names, source)
+    return Trajectory(instruction=text, actions=names, frames=frames, options=opts)

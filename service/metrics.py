@@ -1,0 +1,50 @@
+"""Prometheus metrics of the API process, plus queue and worker state read from Redis at scrape.
+
+Workers are separate processes (often on other machines), so what they know is read from the
+shared Redis when /metrics is scraped: queue depths, live workers, assessments by final status.
+"""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Histogram
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+from redis import Redis
+from redis.exceptions import RedisError
+from rq import Queue, Worker
+from rq.registry import StartedJobRegistry
+from rq.serializers import JSONSerializer
+
+from alva.store import Keys
+
+REGISTRY = CollectorRegistry()
+HTTP_REQUESTS = Counter(
+    "alva_http_requests", "HTTP requests by route template, method and status.", ["method", "route", "status"], registry=REGISTRY
+)
+HTTP_LATENCY = Histogram(
+    "alva_http_request_duration_seconds", "HTTP request duration by route template.", ["method", "route"], registry=REGISTRY
+)
+ASSESSMENTS_ACCEPTED = Counter("alva_assessments_accepted", "Assessments accepted with 202.", registry=REGISTRY)
+
+
+class QueueCollector:
+    """Reads queue depths, running jobs, live workers and final counts from Redis."""
+
+    def __init__(self, redis: Redis, keys: Keys):
+        self.redis, self.keys = redis, keys
+
+    def collect(self):
+        depth = GaugeMetricFamily("alva_queue_depth", "Jobs waiting in each stage's queue.", labels=["stage"])
+        running = GaugeMetricFamily("alva_jobs_running", "Jobs being worked on, by stage.", labels=["stage"])
+        workers = GaugeMetricFamily("alva_workers", "Live RQ workers serving this service's queues.")
+        final = CounterMetricFamily("alva_assessments_final", "Assessments by final status.", labels=["status"])
+        try:
+            for stage, name in (("stage1", self.keys.stage1_queue), ("stage2", self.keys.stage2_queue)):
+                queue = Queue(name, connection=self.redis, serializer=JSONSerializer)
+                depth.add_metric([stage], queue.count)
+                running.add_metric([stage], StartedJobRegistry(queue=queue).count)
+            workers.add_metric([], Worker.count(queue=Queue(self.keys.stage1_queue, connection=self.redis)))
+            for status, count in self.redis.hgetall(self.keys.final_stats).items():
+                final.add_metric([status.decode()], int(count))
+        except RedisError:
+            return  # /metrics stays up when Redis is down; /readyz reports it
+        yield from (depth, running, workers, final)

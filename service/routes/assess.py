@@ -1,0 +1,187 @@
+"""POST /assess, GET /assess/{id} (with ?wait=) and the segments' composite images."""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+
+from fastapi import APIRouter, Path, Query, Request, Response
+from starlette.concurrency import run_in_threadpool
+from starlette.formparsers import MultiPartException
+
+from alva.store import FINAL_STATUSES, assemble
+from service.deps import AsyncRedisDep, KeysDep, RedisDep, SettingsDep
+from service.errors import InvalidTrajectory, NotFound, PayloadTooLarge, UnsupportedMediaType
+from service.intake import from_form, from_json
+from service.metrics import ASSESSMENTS_ACCEPTED
+from service.schemas import Accepted, AssessmentOut, ErrorOut
+from service.submit import create_assessment
+
+router = APIRouter(tags=["assessments"])
+ID_PATTERN = re.compile(r"^[0-9a-f]{32}$")
+
+_ERRORS = {
+    code: {"model": ErrorOut, "description": text}
+    for code, text in {
+        401: "Missing or wrong API key (when ALVA_API_KEY is set).",
+        413: "Over a size limit: body, number of frames, pixels per frame.",
+        415: "Unsupported media type of the body or of a frame.",
+        422: "Malformed or inconsistent trajectory; `detail` names the field and the fix.",
+        503: "The queue (Redis) cannot be reached; nothing was stored.",
+    }.items()
+}
+
+_FRAME_SCHEMA = {"type": "string", "format": "binary"}
+POST_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "properties": {
+                        "instruction": {"type": "string", "example": "pick up the red ball, then open the door"},
+                        "actions": {"type": "string", "description": "JSON array of action names", "example": '["MoveAhead","Pickup"]'},
+                        "frames": {"type": "array", "items": _FRAME_SCHEMA, "description": "One PNG/JPEG per frame, in order (T+1 for T actions)."},
+                        "video": {**_FRAME_SCHEMA, "description": "One video; every decoded frame is one I_t."},
+                        "trajectory": {**_FRAME_SCHEMA, "description": ".npz with frames uint8 [T+1,H,W,3], actions [T] str, optional instruction."},
+                        "options": {"type": "string", "description": "JSON object", "example": '{"segment_length": 10, "use_actions": true, "use_timesteps": true, "metadata": {"run": "demo"}}'},
+                    },
+                }
+            },
+            "application/json": {
+                "schema": {
+                    "type": "object",
+                    "required": ["instruction", "actions", "frames"],
+                    "properties": {
+                        "instruction": {"type": "string"},
+                        "actions": {"type": "array", "items": {"type": "string"}},
+                        "frames": {"type": "array", "items": {"type": "string", "format": "byte"}, "description": "base64 PNG or JPEG"},
+                        "options": {
+                            "type": "object",
+                            "properties": {
+                                "segment_length": {"type": "integer", "minimum": 2},
+                                "use_actions": {"type": "boolean"},
+                                "use_timesteps": {"type": "boolean"},
+                                "metadata": {},
+                            },
+                            "additionalProperties": False,
+                        },
+                    },
+                    "additionalProperties": False,
+                },
+                "example": {
+                    "instruction": "go to the red ball",
+                    "actions": ["MoveAhead"],
+                    "frames": ["<base64 PNG of I_0>", "<base64 PNG of I_1>"],
+                    "options": {"segment_length": 10},
+                },
+            },
+        },
+    }
+}
+
+
+@router.post(
+    "/assess",
+    status_code=202,
+    response_model=Accepted,
+    responses=_ERRORS,
+    openapi_extra=POST_BODY,
+    summary="Create an assessment of one trajectory (answers at once, before any VLM call)",
+)
+async def post_assess(request: Request, response: Response, settings: SettingsDep, redis: RedisDep) -> dict:
+    content_type = request.headers.get("content-type", "").lower()
+    if content_type.startswith("multipart/form-data"):
+        try:
+            form = await request.form(max_files=settings.max_frames + 1, max_fields=16, max_part_size=settings.max_upload_bytes)
+        except MultiPartException as exc:
+            if "Too many files" in str(exc):
+                raise PayloadTooLarge(f"frames: more than {settings.max_frames} files; split the trajectory") from None
+            raise InvalidTrajectory(f"body: malformed multipart form ({exc.message})") from None
+        try:
+            trajectory = await run_in_threadpool(from_form, form, settings)
+        finally:
+            await form.close()
+    elif content_type.startswith("application/json"):
+        trajectory = await run_in_threadpool(from_json, await request.body(), settings)
+    else:
+        raise UnsupportedMediaType(
+            f"Content-Type {content_type or '(none)'} is not supported; send multipart/form-data or application/json"
+        )
+    accepted = await run_in_threadpool(create_assessment, redis, settings, trajectory)
+    ASSESSMENTS_ACCEPTED.inc()
+    response.headers["Location"] = f"/assess/{accepted['id']}"
+    return accepted
+
+
+async def _load(async_redis, keys, aid: str) -> dict | None:
+    record = await async_redis.hgetall(keys.assessment(aid))
+    if not record:
+        return None
+    num_segments = len(json.loads(record[b"meta"])["segments"])
+    async with async_redis.pipeline(transaction=False) as pipe:
+        for k in range(num_segments):
+            pipe.hgetall(keys.segment(aid, k))
+        segments = await pipe.execute()
+    return assemble(record, segments)
+
+
+def _not_found(aid: str) -> NotFound:
+    return NotFound(f"no assessment with id {aid!r}: it never existed or has expired (ALVA_DATA_TTL_S)")
+
+
+@router.get("/assess/{assessment_id}", response_model=AssessmentOut, responses={404: {"model": ErrorOut}, 401: {"model": ErrorOut}})
+async def get_assessment(
+    assessment_id: str,
+    async_redis: AsyncRedisDep,
+    keys: KeysDep,
+    settings: SettingsDep,
+    wait: float = Query(0, ge=0, description="Hold the request up to this many seconds until the assessment is final."),
+) -> dict:
+    """The assessment; with `?wait=S`, answered as soon as it is final or after S seconds."""
+    if not ID_PATTERN.match(assessment_id):
+        raise _not_found(assessment_id)
+    result = await _load(async_redis, keys, assessment_id)
+    if result is None:
+        raise _not_found(assessment_id)
+    deadline = time.monotonic() + min(wait, settings.max_wait_s)
+    if result["status"] in FINAL_STATUSES or wait <= 0:
+        return result
+    async with async_redis.pubsub() as pubsub:
+        await pubsub.subscribe(keys.done_channel(assessment_id))
+        # Re-read after subscribing, so a finish between the first read and now is not missed.
+        while (result := await _load(async_redis, keys, assessment_id)) and result["status"] not in FINAL_STATUSES:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            await pubsub.get_message(ignore_subscribe_messages=True, timeout=min(left, 1.0))
+    if result is None:
+        raise _not_found(assessment_id)
+    return result
+
+
+@router.get(
+    "/assess/{assessment_id}/segments/{index}/image",
+    responses={200: {"content": {"image/jpeg": {}, "image/png": {}}}, 404: {"model": ErrorOut}},
+    response_class=Response,
+)
+async def get_segment_image(
+    assessment_id: str, async_redis: AsyncRedisDep, keys: KeysDep, index: int = Path(ge=0)
+) -> Response:
+    """The composite image of segment `index`, exactly as it was sent to the VLM."""
+    if not ID_PATTERN.match(assessment_id):
+        raise _not_found(assessment_id)
+    meta = await async_redis.hget(keys.assessment(assessment_id), "meta")
+    if meta is None:
+        raise _not_found(assessment_id)
+    num_segments = len(json.loads(meta)["segments"])
+    if index >= num_segments:
+        raise NotFound(f"segment {index}: this assessment has {num_segments} segments (0 to {num_segments - 1})")
+    image = await async_redis.get(keys.image(assessment_id, index))
+    if image is None:
+        raise NotFound(f"segment {index}: its composite is built when its Stage-1 job starts; try again later")
+    fmt = await async_redis.hget(keys.segment(assessment_id, index), "image_format")
+    media = "image/png" if fmt == b"png" else "image/jpeg"
+    return Response(content=image, media_type=media)

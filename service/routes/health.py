@@ -1,0 +1,46 @@
+"""Liveness, readiness and metrics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from redis.exceptions import RedisError
+from rq import Queue, Worker
+
+from service.deps import KeysDep, RedisDep, require_api_key
+from service.metrics import REGISTRY
+
+router = APIRouter(tags=["operations"])
+
+
+@router.get("/healthz", summary="The process is up")
+def healthz() -> dict:
+    return {"status": "ok"}
+
+
+@router.get("/readyz", summary="Redis reachable, a worker registered, a VLM configured", dependencies=[Depends(require_api_key)])
+def readyz(redis: RedisDep, keys: KeysDep) -> JSONResponse:
+    problems: list[str] = []
+    workers: list[str] = []
+    vlms: list[str] = []
+    try:
+        redis.ping()
+        live = {w.name for w in Worker.all(queue=Queue(keys.stage1_queue, connection=redis))}
+        workers = sorted(live)
+        vlms = sorted({v.decode() for name, v in redis.hgetall(keys.worker_vlms).items() if name.decode() in live})
+        if not workers:
+            problems.append("no worker is registered: start one with `alva worker`")
+        elif not vlms:
+            problems.append("no live worker reports a VLM: set ALVA_VLM_PROVIDER for the workers")
+    except RedisError as exc:
+        problems.append(f"Redis unreachable ({exc.__class__.__name__}): check ALVA_REDIS_URL")
+    body = {"status": "ready" if not problems else "not ready", "workers": len(workers), "vlm": vlms}
+    if problems:
+        body["detail"] = "; ".join(problems)
+    return JSONResponse(body, status_code=200 if not problems else 503)
+
+
+@router.get("/metrics", summary="Prometheus metrics", dependencies=[Depends(require_api_key)], response_class=Response)
+def metrics() -> Response:
+    return Response(generate_latest(REGISTRY), media_type=CONTENT_TYPE_LATEST)

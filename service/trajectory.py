@@ -1,0 +1,256 @@
+"""Turning an upload into a checked trajectory: decode once, validate, re-encode compactly.
+
+Every check raises an `AlvaError` whose detail names the field and the fix. Frames are held as
+RGB uint8 arrays of one size; they leave this module as encoded JPEG or PNG bytes.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from alva.settings import Settings
+from service.errors import InvalidTrajectory, PayloadTooLarge, UnsupportedMediaType
+
+MAX_ACTION_CHARS = 200
+IMAGE_FORMATS = {"PNG", "JPEG"}
+# Pillow's own bomb guard is replaced by our explicit pixel limit, checked before decoding.
+Image.MAX_IMAGE_PIXELS = None
+
+
+class Options(BaseModel):
+    """Per-request options (the `options` field)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    segment_length: int | None = Field(
+        None, description="Frames per segment F (consecutive segments share a frame). Default 10."
+    )
+    use_actions: bool = Field(True, description="List the executed actions in the Stage-1 prompt.")
+    use_timesteps: bool = Field(True, description="Label every frame of the composite with its timestep.")
+    metadata: Any = Field(None, description="Any JSON; echoed back in the result.")
+
+
+@dataclass
+class Trajectory:
+    instruction: str
+    actions: list[str]
+    frames: list[np.ndarray]  # RGB uint8 [H, W, 3], all the same size
+    options: Options
+
+
+def _errors_text(err: ValidationError, prefix: str) -> str:
+    parts = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"])
+        msg = "unknown option (allowed: segment_length, use_actions, use_timesteps, metadata)" if e[
+            "type"
+        ] == "extra_forbidden" else e["msg"]
+        parts.append(f"{prefix}.{loc}: {msg}" if loc else f"{prefix}: {msg}")
+    return "; ".join(parts)
+
+
+def load_json_field(value: str, field: str) -> Any:
+    try:
+        return json.loads(value)
+    except (ValueError, RecursionError) as exc:
+        raise InvalidTrajectory(f"{field}: not valid JSON ({exc.__class__.__name__}); send a JSON value") from None
+
+
+def parse_instruction(value: Any, settings: Settings) -> str:
+    if not isinstance(value, str) or not value.strip():
+        raise InvalidTrajectory("instruction: missing or empty; send the task in natural language")
+    text = value.strip()
+    if len(text) > settings.max_instruction_chars:
+        raise InvalidTrajectory(
+            f"instruction: {len(text)} characters, over the limit of {settings.max_instruction_chars}; shorten it"
+        )
+    return text
+
+
+def parse_actions(value: Any) -> list[str]:
+    """`value` is a JSON text (form field) or an already decoded list (JSON body, .npz)."""
+    if isinstance(value, str):
+        value = load_json_field(value, "actions")
+    example = 'e.g. ["MoveAhead","Pickup"]'
+    if not isinstance(value, list) or not value:
+        raise InvalidTrajectory(f"actions: expected a non-empty JSON array of action names, {example}")
+    for i, name in enumerate(value):
+        if not isinstance(name, str) or not name.strip():
+            raise InvalidTrajectory(f"actions[{i}]: expected a non-empty string (an action name), {example}")
+        if len(name) > MAX_ACTION_CHARS:
+            raise InvalidTrajectory(f"actions[{i}]: over {MAX_ACTION_CHARS} characters; use the action's name")
+    return [name.strip() for name in value]
+
+
+def parse_options(value: Any, settings: Settings) -> Options:
+    if value is None or value == "":
+        value = {}
+    if isinstance(value, str):
+        value = load_json_field(value, "options")
+    if not isinstance(value, dict):
+        raise InvalidTrajectory('options: expected a JSON object, e.g. {"segment_length": 10}')
+    try:
+        options = Options.model_validate(value)
+    except ValidationError as err:
+        raise InvalidTrajectory(_errors_text(err, "options")) from None
+    if options.segment_length is None:
+        options.segment_length = settings.default_segment_length
+    if not 2 <= options.segment_length <= settings.max_segment_length:
+        raise InvalidTrajectory(
+            f"options.segment_length: {options.segment_length} is out of range; "
+            f"use 2 to {settings.max_segment_length} frames"
+        )
+    return options
+
+
+class PixelBudget:
+    """Bounds the pixels one request may decode, so no upload can exhaust memory."""
+
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.left = settings.max_frames * settings.max_frame_pixels
+
+    def take(self, width: int, height: int, field: str) -> None:
+        pixels = width * height
+        if pixels > self.settings.max_frame_pixels:
+            raise PayloadTooLarge(
+                f"{field}: {width}x{height} is {pixels} pixels, over the limit of "
+                f"{self.settings.max_frame_pixels} per frame; downscale the frames"
+            )
+        self.left -= pixels
+        if self.left < 0:
+            raise PayloadTooLarge(f"{field}: the trajectory's frames exceed the total pixel limit; send fewer or smaller frames")
+
+
+def check_frame_count(n: int, settings: Settings, field: str) -> None:
+    if n > settings.max_frames:
+        raise PayloadTooLarge(f"{field}: {n} frames, over the limit of {settings.max_frames}; split the trajectory")
+
+
+def decode_image(data: bytes, field: str, budget: PixelBudget) -> np.ndarray:
+    """One PNG or JPEG file to an RGB array; the size is checked from the header before decoding."""
+    if not data:
+        raise InvalidTrajectory(f"{field}: empty file; send a PNG or JPEG image")
+    try:
+        image = Image.open(io.BytesIO(data))
+    except UnidentifiedImageError:
+        raise InvalidTrajectory(f"{field}: not a decodable image; send a PNG or JPEG file") from None
+    if image.format not in IMAGE_FORMATS:
+        raise UnsupportedMediaType(f"{field}: {image.format} images are not supported; send PNG or JPEG")
+    budget.take(image.width, image.height, field)
+    try:
+        image.load()
+        return np.asarray(image.convert("RGB"))
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise InvalidTrajectory(f"{field}: the image is truncated or corrupt ({exc}); re-encode it") from None
+
+
+def decode_video(data: bytes, settings: Settings, budget: PixelBudget) -> list[np.ndarray]:
+    """Every decoded frame of one video file is one I_t."""
+    if not data:
+        raise InvalidTrajectory("video: empty file; send an MP4, WebM, AVI or MKV video")
+    with tempfile.NamedTemporaryFile(suffix=".video") as tmp:
+        tmp.write(data)
+        tmp.flush()
+        capture = cv2.VideoCapture(tmp.name)
+        try:
+            if not capture.isOpened():
+                raise InvalidTrajectory("video: not a decodable video; send an MP4, WebM, AVI or MKV file")
+            width = int(capture.get(cv2.CAP_PROP_FRAME_WIDTH))
+            height = int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
+            frames = []
+            while True:
+                budget.take(width, height, f"video frame {len(frames)}")
+                ok, bgr = capture.read()
+                if not ok:
+                    break
+                frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+                check_frame_count(len(frames), settings, "video")
+        finally:
+            capture.release()
+    if not frames:
+        raise InvalidTrajectory("video: no frame could be decoded; re-encode the video (e.g. H.264 in MP4)")
+    return frames
+
+
+def load_npz(data: bytes, settings: Settings) -> tuple[list[np.ndarray], list[str], str | None]:
+    """A `.npz` with `frames` uint8 [T+1,H,W,3], `actions` [T] strings, optional `instruction`.
+
+    Never unpickles (allow_pickle=False), and checks declared sizes before loading anything.
+    """
+    field = "trajectory"
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(data))
+        sizes = {info.filename: info.file_size for info in archive.infolist()}
+    except zipfile.BadZipFile:
+        raise InvalidTrajectory(f"{field}: not a .npz archive; save it with numpy.savez or savez_compressed") from None
+    limit = settings.max_frames * settings.max_frame_pixels * 3 + 64 * 1024 * 1024
+    if sum(sizes.values()) > limit:
+        raise PayloadTooLarge(f"{field}: the archive unpacks to over {limit} bytes; send fewer or smaller frames")
+    try:
+        npz = np.load(io.BytesIO(data), allow_pickle=False)
+        if "frames" not in npz.files or "actions" not in npz.files:
+            raise InvalidTrajectory(f"{field}: needs arrays 'frames' and 'actions' (found {sorted(npz.files)})")
+        frames = npz["frames"]
+        actions = npz["actions"]
+        instruction = npz["instruction"] if "instruction" in npz.files else None
+    except ValueError as exc:
+        raise InvalidTrajectory(
+            f"{field}: {exc}; store strings as unicode arrays (np.array(names, dtype=str)), never objects"
+        ) from None
+    if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+        raise InvalidTrajectory(
+            f"{field}.frames: expected uint8 [T+1, H, W, 3] RGB, got {frames.dtype} {list(frames.shape)}"
+        )
+    if frames.shape[1] * frames.shape[2] > settings.max_frame_pixels:
+        raise PayloadTooLarge(f"{field}.frames: {frames.shape[2]}x{frames.shape[1]} is over the per-frame pixel limit")
+    check_frame_count(frames.shape[0], settings, f"{field}.frames")
+    if actions.dtype.kind not in "US" or actions.ndim != 1:
+        raise InvalidTrajectory(f"{field}.actions: expected a 1-D array of strings, got {actions.dtype} {list(actions.shape)}")
+    names = [a.decode() if isinstance(a, bytes) else str(a) for a in actions.tolist()]
+    text = None
+    if instruction is not None:
+        if instruction.dtype.kind not in "US" or instruction.size != 1:
+            raise InvalidTrajectory(f"{field}.instruction: expected one string, got {instruction.dtype} {list(instruction.shape)}")
+        text = str(instruction.reshape(()).item())
+        text = text.decode() if isinstance(text, bytes) else text
+    return list(frames), names, text
+
+
+def check_consistent(frames: list[np.ndarray], actions: list[str], field: str) -> None:
+    if len(frames) != len(actions) + 1:
+        raise InvalidTrajectory(
+            f"{field}: {len(frames)} frames for {len(actions)} actions; a trajectory of T actions "
+            f"has T+1 frames (I_0 … I_T), so send {len(actions) + 1} frames or {len(frames) - 1} actions"
+        )
+    first = frames[0].shape
+    for i, frame in enumerate(frames):
+        if frame.size == 0:
+            raise InvalidTrajectory(f"{field}[{i}]: empty frame")
+        if frame.shape != first:
+            raise InvalidTrajectory(
+                f"{field}[{i}]: {frame.shape[1]}x{frame.shape[0]} differs from frame 0's "
+                f"{first[1]}x{first[0]}; all frames must have one size"
+            )
+
+
+def encode_frames(frames: list[np.ndarray], fmt: str) -> list[bytes]:
+    """RGB arrays to compact JPEG (quality 95) or PNG bytes, the form frames take in Redis."""
+    ext, params = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, 95]) if fmt == "jpeg" else (".png", [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    out = []
+    for frame in frames:
+        ok, buf = cv2.imencode(ext, cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2BGR), params)
+        if not ok:
+            raise InvalidTrajectory("frames: a frame could not be re-encoded")
+        out.append(buf.tobytes())
+    return out

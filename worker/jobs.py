@@ -1,0 +1,162 @@
+"""The RQ jobs: Stage 1 (one per segment) and Stage 2 (fanned in over all of them).
+
+Job arguments are ids and plain JSON (RQ's JSON serializer); frames are read from Redis.
+A job that raises is failed by RQ; its failure callback records why, so the assessment ends
+`failed` with the reason instead of staying `running`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+from redis import Redis
+from rq import get_current_job
+from rq.exceptions import NoSuchJobError
+from rq.job import Job, JobStatus
+from rq.serializers import JSONSerializer
+
+from alva.settings import get_settings
+from alva.store import Keys, utcnow
+from worker.composite import build_composite, decode_frames, encode_image
+from worker.prompts import prompt_version, stage1_prompt, stage2_prompt
+from worker.scoring import parse_score
+from worker.vlm import get_vlm
+
+# Moves an assessment from queued to running, but never back from a final status.
+MARK_RUNNING = """
+if redis.call('HGET', KEYS[1], 'status') == 'queued' then
+  redis.call('HSET', KEYS[1], 'status', 'running', 'provider', ARGV[1], 'model', ARGV[2], 'prompt_version', ARGV[3])
+end
+"""
+
+
+def _context() -> tuple[Redis, Keys, int]:
+    settings = get_settings()
+    return get_current_job().connection, Keys(settings.key_prefix), settings.data_ttl_s
+
+
+def _meta(redis: Redis, keys: Keys, aid: str) -> dict:
+    raw = redis.hget(keys.assessment(aid), "meta")
+    if raw is None:
+        raise LookupError(f"assessment {aid} is gone from Redis (expired or deleted)")
+    return json.loads(raw)
+
+
+def summarise_segment(assessment_id: str, index: int) -> dict:
+    """Stage 1: build segment `index`'s composite, ask the VLM how the scene changed."""
+    settings = get_settings()
+    redis, keys, ttl = _context()
+    meta = _meta(redis, keys, assessment_id)
+    start, end = meta["segments"][index]
+    options = meta["options"]
+    vlm = get_vlm()
+    seg_key = keys.segment(assessment_id, index)
+    redis.eval(MARK_RUNNING, 1, keys.assessment(assessment_id), vlm.provider, vlm.model, prompt_version())
+    redis.hset(seg_key, mapping={"status": "running", "started_at": utcnow()})
+    redis.expire(seg_key, ttl)
+
+    frames = decode_frames(redis.lrange(keys.frames(assessment_id), start, end))
+    timesteps = list(range(start, end + 1)) if options["use_timesteps"] else None
+    image = encode_image(build_composite(frames, timesteps, settings.composite_max_side), settings.composite_format)
+    redis.set(keys.image(assessment_id, index), image, ex=ttl)
+    redis.hset(seg_key, "image_format", settings.composite_format)
+
+    prompt = stage1_prompt(
+        meta["instruction"],
+        meta["actions"][start:end],
+        start,
+        end,
+        index,
+        len(meta["segments"]),
+        use_actions=options["use_actions"],
+        use_timesteps=options["use_timesteps"],
+    )
+    began = time.perf_counter()
+    summary = vlm.complete(prompt, [image], settings.vlm_max_tokens_stage1)
+    latency = round(time.perf_counter() - began, 4)
+    redis.hset(seg_key, mapping={"status": "done", "summary": summary, "latency_s": latency, "finished_at": utcnow()})
+    return {"summary": summary, "latency_s": latency}
+
+
+def score_assessment(assessment_id: str, stage1_job_ids: list[str]) -> dict:
+    """Stage 2: score the ordered summaries, or end the assessment `failed` if a segment failed."""
+    settings = get_settings()
+    redis, keys, _ = _context()
+    meta = _meta(redis, keys, assessment_id)
+    vlm = get_vlm()
+    summaries, failures = [], []
+    for k, job_id in enumerate(stage1_job_ids):
+        try:
+            job = Job.fetch(job_id, connection=redis, serializer=JSONSerializer)
+            status = job.get_status()
+        except NoSuchJobError:
+            job, status = None, None
+        if status == JobStatus.FINISHED:
+            start, end = meta["segments"][k]
+            summaries.append((start, end, job.return_value()["summary"]))
+        else:
+            reason = redis.hget(keys.segment(assessment_id, k), "error")
+            failures.append(f"segment {k}: {reason.decode() if reason else f'Stage-1 job ended {status}'}")
+    if failures:
+        return finalize(redis, keys, assessment_id, "failed", vlm=vlm, error="Stage 1 failed: " + "; ".join(failures))
+
+    prompt = stage2_prompt(meta["instruction"], summaries)
+    began = time.perf_counter()
+    response = vlm.complete(prompt, [], settings.vlm_max_tokens_stage2)
+    stage2 = {"response": response, "latency_s": round(time.perf_counter() - began, 4)}
+    score = parse_score(response)
+    if score is None:
+        return finalize(
+            redis, keys, assessment_id, "invalid", vlm=vlm, stage2=stage2,
+            error="invalid evaluator output: Stage 2 answered something other than exactly one of 0, 1, 2, 3",
+        )
+    return finalize(redis, keys, assessment_id, "done", vlm=vlm, stage2=stage2, score=score)
+
+
+def finalize(redis: Redis, keys: Keys, aid: str, status: str, vlm=None, **result) -> dict:
+    """Write the final status and result, count it, and wake whoever waits on it."""
+    result = {
+        "score": None,
+        "stage2": None,
+        "error": None,
+        **result,
+        "provider": vlm.provider if vlm else None,
+        "model": vlm.model if vlm else None,
+        "prompt_version": _safe_prompt_version(),
+        "finished_at": utcnow(),
+    }
+    with redis.pipeline(transaction=True) as pipe:
+        pipe.hset(keys.assessment(aid), mapping={"status": status, "result": json.dumps(result)})
+        pipe.hincrby(keys.final_stats, status, 1)
+        pipe.publish(keys.done_channel(aid), status)
+        pipe.execute()
+    return {"status": status, **result}
+
+
+def _safe_prompt_version() -> str | None:
+    try:
+        return prompt_version()
+    except OSError:  # unreadable templates must not keep an assessment from ending
+        return None
+
+
+def _reason(exc_type, exc_value) -> str:
+    return f"{getattr(exc_type, '__name__', exc_type)}: {exc_value}"
+
+
+def on_segment_failure(job: Job, connection: Redis, exc_type, exc_value, traceback) -> None:
+    """Stage-1 failure callback: record why; Stage 2 (allow_failure) then ends the assessment."""
+    aid, index = job.args
+    keys = Keys(get_settings().key_prefix)
+    connection.hset(keys.segment(aid, index), mapping={"status": "failed", "error": _reason(exc_type, exc_value)})
+
+
+def on_stage2_failure(job: Job, connection: Redis, exc_type, exc_value, traceback) -> None:
+    aid = job.args[0]
+    settings = get_settings()
+    try:
+        vlm = get_vlm()
+    except Exception:  # the provider itself may be what failed to load
+        vlm = None
+    finalize(connection, Keys(settings.key_prefix), aid, "failed", vlm=vlm, error="Stage 2 failed: " + _reason(exc_type, exc_value))

@@ -1,0 +1,21 @@
+"""The `mock` provider: a dry run for trying the plumbing without a model.
+
+Its answers are made up from a hash of the prompt (so they are repeatable) and say so: every
+summary starts with "[mock]", and every result records `provider: "mock"`, `model: "mock"`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Sequence
+
+
+class MockVLM:
+    provider = "mock"
+    model = "mock"
+
+    def complete(self, prompt: str, images: Sequence[bytes], max_tokens: int) -> str:
+        digest = hashlib.sha256(prompt.encode()).hexdigest()
+        if images:
+            return f"[mock] dry-run summary of {len(images)} composite image(s), prompt {digest[:8]}; no model was called."
+        return str(int(digest, 16) % 4)

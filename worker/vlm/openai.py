@@ -1,0 +1,140 @@
+"""The `openai` provider: any OpenAI-compatible Chat Completions endpoint, over httpx.
+
+Images go as base64 data URLs in `image_url` content parts. Timeouts, connection errors, 429
+(honouring Retry-After) and 5xx are retried with exponential back-off and jitter, up to
+`ALVA_VLM_MAX_ATTEMPTS` attempts; anything else fails the call at once.
+"""
+
+from __future__ import annotations
+
+import base64
+import email.utils
+import time
+from typing import Sequence
+
+import httpx
+from tenacity import Retrying, retry_if_exception_type, stop_after_attempt, wait_exponential_jitter
+
+from alva.settings import Settings
+from worker.vlm.base import VLMError
+
+
+class TransientVLMError(VLMError):
+    """Worth retrying: the server was busy, slow or unreachable."""
+
+    def __init__(self, message: str, retry_after: float | None = None):
+        super().__init__(message)
+        self.retry_after = retry_after
+
+
+def parse_retry_after(value: str | None) -> float | None:
+    """Retry-After as seconds or an HTTP date; None when absent or unreadable."""
+    if not value:
+        return None
+    try:
+        return max(0.0, float(value))
+    except ValueError:
+        pass
+    try:
+        return max(0.0, email.utils.parsedate_to_datetime(value).timestamp() - time.time())
+    except (TypeError, ValueError):
+        return None
+
+
+def sniff_mime(image: bytes) -> str:
+    return "image/png" if image.startswith(b"\x89PNG") else "image/jpeg"
+
+
+def answer_text(body: object) -> str:
+    """The text of `choices[0].message.content` (a string, or a list of text parts)."""
+    try:
+        content = body["choices"][0]["message"]["content"]  # type: ignore[index]
+    except (KeyError, IndexError, TypeError):
+        raise VLMError("malformed response: no choices[0].message.content") from None
+    if isinstance(content, list):
+        content = "".join(p.get("text", "") for p in content if isinstance(p, dict))
+    if not isinstance(content, str):
+        raise VLMError("malformed response: choices[0].message.content holds no text")
+    return content
+
+
+class OpenAIVLM:
+    provider = "openai"
+
+    def __init__(
+        self,
+        base_url: str,
+        model: str,
+        api_key: str | None = None,
+        timeout_s: float = 60.0,
+        max_attempts: int = 5,
+        backoff_s: float = 1.0,
+        backoff_max_s: float = 30.0,
+        temperature: float = 0.0,
+    ):
+        self.model = model
+        self.temperature = temperature
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.client = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout_s, headers=headers)
+        exponential = wait_exponential_jitter(initial=backoff_s, max=backoff_max_s)
+
+        def wait(state) -> float:
+            exc = state.outcome.exception()
+            if isinstance(exc, TransientVLMError) and exc.retry_after is not None:
+                return min(exc.retry_after, backoff_max_s)
+            return exponential(state)
+
+        self.retrying = Retrying(
+            stop=stop_after_attempt(max_attempts),
+            wait=wait,
+            retry=retry_if_exception_type(TransientVLMError),
+            reraise=True,
+        )
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> "OpenAIVLM":
+        key = settings.vlm_api_key.get_secret_value() if settings.vlm_api_key else None
+        return cls(
+            base_url=settings.vlm_base_url,
+            model=settings.vlm_model or "",
+            api_key=key,
+            timeout_s=settings.vlm_timeout_s,
+            max_attempts=settings.vlm_max_attempts,
+            backoff_s=settings.vlm_backoff_s,
+            backoff_max_s=settings.vlm_backoff_max_s,
+            temperature=settings.vlm_temperature,
+        )
+
+    def complete(self, prompt: str, images: Sequence[bytes], max_tokens: int) -> str:
+        content: list[dict] = [
+            {"type": "image_url", "image_url": {"url": f"data:{sniff_mime(img)};base64,{base64.b64encode(img).decode()}"}}
+            for img in images
+        ]
+        content.append({"type": "text", "text": prompt})
+        body = {
+            "model": self.model,
+            "messages": [{"role": "user", "content": content}],
+            "max_tokens": max_tokens,
+            "temperature": self.temperature,
+        }
+        return self.retrying(self._call, body)
+
+    def _call(self, body: dict) -> str:
+        try:
+            response = self.client.post("/chat/completions", json=body)
+        except httpx.TimeoutException as exc:
+            raise TransientVLMError(f"VLM call timed out ({exc.__class__.__name__})") from None
+        except httpx.TransportError as exc:
+            raise TransientVLMError(f"VLM unreachable ({exc.__class__.__name__}: {exc})") from None
+        status = response.status_code
+        if status == 429 or status >= 500:
+            raise TransientVLMError(
+                f"VLM answered HTTP {status}", retry_after=parse_retry_after(response.headers.get("retry-after"))
+            )
+        if status >= 400:
+            raise VLMError(f"VLM refused the request: HTTP {status}: {response.text[:300]}")
+        try:
+            payload = response.json()
+        except ValueError:
+            raise VLMError(f"malformed response: not JSON ({response.text[:100]!r})") from None
+        return answer_text(payload)
