@@ -1,0 +1,198 @@
+"""A fake VLM: a real HTTP server speaking the OpenAI Chat Completions protocol, for tests.
+
+It records every request, and can be scripted: the replies of each stage (a string or a
+function of the request body), a latency per stage, and faults served before normal replies
+(an HTTP status with optional Retry-After, a hang past the client's timeout, a malformed body).
+A request with an `image_url` part is a Stage-1 call; one without is Stage 2.
+
+Run alone (for benchmarks and manual tries): `python tests/fakevlm.py --port 8100`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any, Callable
+
+Reply = str | Callable[[dict], str]
+
+
+def prompt_text(body: dict) -> str:
+    parts = body["messages"][-1]["content"]
+    if isinstance(parts, str):
+        return parts
+    return "".join(p.get("text", "") for p in parts if p.get("type") == "text")
+
+
+def image_urls(body: dict) -> list[str]:
+    parts = body["messages"][-1]["content"]
+    if isinstance(parts, str):
+        return []
+    return [p["image_url"]["url"] for p in parts if p.get("type") == "image_url"]
+
+
+def default_summary(body: dict) -> str:
+    """Names the segment's frame range, so tests can check the order of summaries in Stage 2."""
+    found = re.search(r"timesteps (\d+) to (\d+)", prompt_text(body))
+    return f"SUMMARY[{found.group(1)}-{found.group(2)}]" if found else "SUMMARY[?]"
+
+
+@dataclass
+class Fault:
+    status: int = 500
+    retry_after: str | None = None
+    hang_s: float = 0.0  # sleep before answering (past the client's timeout: a hang)
+    body: bytes | None = None  # a raw body instead of an error JSON (e.g. malformed JSON with 200)
+    stage: int | None = None  # only for calls of this stage (1 or 2); None: any call
+
+
+@dataclass
+class Call:
+    body: dict
+    stage: int
+    started: float
+    ended: float = 0.0
+
+    @property
+    def prompt(self) -> str:
+        return prompt_text(self.body)
+
+    @property
+    def images(self) -> list[str]:
+        return image_urls(self.body)
+
+
+@dataclass
+class FakeVLM:
+    host: str = "127.0.0.1"
+    port: int = 0
+    stage1_reply: Reply = default_summary
+    stage2_reply: Reply = "3"
+    stage1_latency_s: float = 0.0
+    stage2_latency_s: float = 0.0
+    calls: list[Call] = field(default_factory=list)
+    faults: deque = field(default_factory=deque)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    # --- scripting ----------------------------------------------------------------------
+    def fail_next(self, n: int = 1, **fault: Any) -> None:
+        with self._lock:
+            self.faults.extend(Fault(**fault) for _ in range(n))
+
+    def reset(self) -> None:
+        with self._lock:
+            self.calls.clear()
+            self.faults.clear()
+        self.stage1_reply, self.stage2_reply = default_summary, "3"
+        self.stage1_latency_s = self.stage2_latency_s = 0.0
+
+    def stage_calls(self, stage: int) -> list[Call]:
+        with self._lock:
+            return [c for c in self.calls if c.stage == stage and c.ended]
+
+    @property
+    def requests(self) -> list[dict]:
+        with self._lock:
+            return [c.body for c in self.calls]
+
+    @property
+    def base_url(self) -> str:
+        return f"http://{self.host}:{self.port}/v1"
+
+    # --- serving ------------------------------------------------------------------------
+    def _take_fault(self, stage: int) -> Fault | None:
+        with self._lock:
+            for fault in list(self.faults):
+                if fault.stage in (None, stage):
+                    self.faults.remove(fault)
+                    return fault
+        return None
+
+    def handle(self, body: dict) -> tuple[int, dict[str, str], bytes]:
+        stage = 1 if image_urls(body) else 2
+        call = Call(body=body, stage=stage, started=time.monotonic())
+        with self._lock:
+            self.calls.append(call)
+        fault = self._take_fault(stage)
+        if fault is not None:
+            time.sleep(fault.hang_s)
+            call.ended = time.monotonic()
+            headers = {"Retry-After": fault.retry_after} if fault.retry_after is not None else {}
+            payload = fault.body if fault.body is not None else json.dumps({"error": {"message": f"fake fault {fault.status}"}}).encode()
+            return fault.status, headers, payload
+        time.sleep(self.stage1_latency_s if stage == 1 else self.stage2_latency_s)
+        reply = self.stage1_reply if stage == 1 else self.stage2_reply
+        text = reply(body) if callable(reply) else reply
+        call.ended = time.monotonic()
+        answer = {
+            "id": f"fake-{len(self.calls)}",
+            "object": "chat.completion",
+            "model": body.get("model", "fake"),
+            "choices": [{"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": "stop"}],
+            "usage": {"prompt_tokens": 0, "completion_tokens": 0, "total_tokens": 0},
+        }
+        return 200, {}, json.dumps(answer).encode()
+
+    def start(self) -> "FakeVLM":
+        fake = self
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args):  # quiet
+                pass
+
+            def do_POST(self):
+                length = int(self.headers.get("content-length", 0))
+                raw = self.rfile.read(length)
+                if not self.path.rstrip("/").endswith("/chat/completions"):
+                    return self._send(404, {}, b'{"error": "not found"}')
+                try:
+                    body = json.loads(raw)
+                except ValueError:
+                    return self._send(400, {}, b'{"error": "bad json"}')
+                self._send(*fake.handle(body))
+
+            def _send(self, status, headers, payload):
+                try:
+                    self.send_response(status)
+                    self.send_header("Content-Type", "application/json")
+                    self.send_header("Content-Length", str(len(payload)))
+                    for k, v in headers.items():
+                        self.send_header(k, v)
+                    self.end_headers()
+                    self.wfile.write(payload)
+                except (BrokenPipeError, ConnectionResetError):
+                    pass  # the client gave up (a timeout): nothing to answer
+
+        self._server = ThreadingHTTPServer((self.host, self.port), Handler)
+        self._server.daemon_threads = True
+        self.port = self._server.server_address[1]
+        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._server.shutdown()
+        self._server.server_close()
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--port", type=int, default=8100)
+    parser.add_argument("--stage1-latency", type=float, default=0.0)
+    parser.add_argument("--stage2-latency", type=float, default=0.0)
+    parser.add_argument("--stage2-reply", default="3")
+    args = parser.parse_args()
+    server = FakeVLM(port=args.port, stage1_latency_s=args.stage1_latency, stage2_latency_s=args.stage2_latency, stage2_reply=args.stage2_reply).start()
+    print(f"fake VLM at {server.base_url}", flush=True)
+    try:
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        server.stop()
