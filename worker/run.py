@@ -18,6 +18,26 @@ from worker.vlm import get_vlm
 log = logging.getLogger("alva.worker")
 
 
+class PromptStopMixin:
+    """RQ's command listener polls with a 60 s timeout, and closing it waits for that poll, so an
+    idle worker took a minute to stop after SIGTERM. Polling every second keeps shutdown prompt."""
+
+    def subscribe(self):
+        self.pubsub = self.connection.pubsub()
+        self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
+        self.pubsub_thread = self.pubsub.run_in_thread(
+            sleep_time=1, daemon=True, exception_handler=self._pubsub_exception_handler
+        )
+
+
+class AlvaSimpleWorker(PromptStopMixin, SimpleWorker):
+    pass
+
+
+class AlvaForkWorker(PromptStopMixin, Worker):
+    pass
+
+
 def run_worker(settings: Settings, burst: bool = False) -> None:
     """Serve jobs until stopped (SIGTERM: finish the current job, then exit; a second: at once)."""
     if not settings.redis_url:
@@ -27,7 +47,7 @@ def run_worker(settings: Settings, burst: bool = False) -> None:
     keys = Keys(settings.key_prefix)
     # Queues are listed in priority order: a trajectory whose summaries are ready is scored first.
     queues = [Queue(name, connection=redis, serializer=JSONSerializer) for name in (keys.stage2_queue, keys.stage1_queue)]
-    worker_class = SimpleWorker if settings.worker_class == "simple" else Worker
+    worker_class = AlvaSimpleWorker if settings.worker_class == "simple" else AlvaForkWorker
     name = f"{keys.prefix}-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
     worker = worker_class(queues, name=name, connection=redis, serializer=JSONSerializer)
     redis.hset(keys.worker_vlms, name, f"{vlm.provider}:{vlm.model}")
