@@ -1,0 +1,382 @@
+"""Evaluators: who turns a finished episode into its terminal reward.
+
+The interface is small so further baselines plug in beside these:
+
+    ev.needs_frames          # does it read the RGB frames? (the collector renders them only then)
+    ev.can_submit() -> bool  # room for one more episode (a bounded number in flight)
+    ev.submit(episode) -> str            # a handle; never blocks on the network
+    ev.poll() -> list[Result]            # finished ones: (episode, reward | None, status, detail)
+    ev.pending() -> int                  # submitted, not yet returned by poll()
+    ev.stats() -> dict                   # counters for the metrics CSV
+    ev.state() / ev.load_state(state)    # pending episodes, for checkpoints and resuming
+    ev.close()
+
+`status` is `done` (reward set) or `invalid` / `failed` / `rejected` (reward None: the
+trainer stores nothing and counts it).
+
+- `oracle`: the env's ground truth, `score_max` (3) when both sub-tasks are done, else 0.
+- `alva`: the assessment service over HTTP (shared/DESIGN.md): POST /assess with one `.npz`,
+  poll GET /assess/{id}?wait=S. A background thread does the network; a service that is down
+  or slow (connection errors, timeouts, 429, 5xx) only delays rewards: the post is retried with
+  back-off and accepted ids are kept and polled until they reach a final status.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import random
+import threading
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+from .buffer import Episode
+
+log = logging.getLogger("alva.trainer")
+
+
+@dataclass
+class Result:
+    episode: Episode
+    reward: float | None
+    status: str  # done | invalid | failed | rejected
+    detail: str | None = None
+    latency_s: float = 0.0  # from submit to result
+
+
+class EvaluatorError(RuntimeError):
+    """A configuration error no retry can fix (e.g. a wrong API key): the trainer stops."""
+
+
+class Evaluator(Protocol):
+    name: str
+    needs_frames: bool
+
+    def can_submit(self) -> bool: ...
+    def submit(self, episode: Episode) -> str: ...
+    def poll(self) -> list[Result]: ...
+    def pending(self) -> int: ...
+    def stats(self) -> dict: ...
+    def state(self) -> dict: ...
+    def load_state(self, state: dict) -> None: ...
+    def close(self) -> None: ...
+
+
+class OracleEvaluator:
+    """Ground-truth completion: `score_max` when the env reports success, else 0."""
+
+    name = "oracle"
+    needs_frames = False
+
+    def __init__(self, score_max: float = 3.0):
+        self.score_max = score_max
+        self._done: list[Result] = []
+
+    def can_submit(self) -> bool:
+        return True
+
+    def submit(self, episode: Episode) -> str:
+        if episode.success is None:
+            raise ValueError("the oracle evaluator needs an env that reports info['success']")
+        self._done.append(Result(episode, self.score_max if episode.success else 0.0, "done"))
+        return str(episode.uid)
+
+    def poll(self) -> list[Result]:
+        out, self._done = self._done, []
+        return out
+
+    def pending(self) -> int:
+        return len(self._done)
+
+    def stats(self) -> dict:
+        return {}
+
+    def state(self) -> dict:
+        return {"done": [(r.episode.compact(), r.reward) for r in self._done]}
+
+    def load_state(self, state: dict) -> None:
+        self._done = [Result(Episode.from_compact(c), r, "done") for c, r in state.get("done", [])]
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass
+class _Item:
+    episode: Episode
+    npz: bytes | None
+    submitted_at: float
+    id: str | None = None  # set once the service accepted it (202)
+    attempts: int = 0
+    next_try: float = 0.0
+
+
+class AlvaEvaluator:
+    """The ALVA service as the evaluator (HTTP only, see module docstring)."""
+
+    name = "alva"
+    needs_frames = True
+
+    def __init__(self, url: str, api_key: str | None = None, max_in_flight: int = 8,
+                 options: dict | None = None, poll_wait_s: float = 2.0, poll_interval_s: float = 0.2,
+                 request_timeout_s: float = 60.0, backoff_s: float = 1.0, backoff_max_s: float = 30.0,
+                 transport=None):
+        import httpx
+
+        self.url = url.rstrip("/")
+        self.max_in_flight = max_in_flight
+        self.options = dict(options or {})
+        self.poll_wait_s = poll_wait_s
+        self.poll_interval_s = poll_interval_s
+        self.backoff_s = backoff_s
+        self.backoff_max_s = backoff_max_s
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self._client = httpx.Client(
+            headers=headers, timeout=httpx.Timeout(request_timeout_s + poll_wait_s), transport=transport
+        )
+        self._lock = threading.Lock()
+        self._to_post: collections.deque[_Item] = collections.deque()
+        self._accepted: collections.OrderedDict[str, _Item] = collections.OrderedDict()
+        self._results: list[Result] = []
+        self._fatal: str | None = None
+        self._counts = collections.Counter()
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="alva-evaluator", daemon=True)
+        self._thread.start()
+
+    # -- the interface ----------------------------------------------------------------------
+    def can_submit(self) -> bool:
+        self._raise_fatal()
+        with self._lock:
+            return len(self._to_post) + len(self._accepted) < self.max_in_flight
+
+    def submit(self, episode: Episode) -> str:
+        self._raise_fatal()
+        npz = episode.to_npz()
+        episode.frames = None  # the frames live on only in the npz until it is accepted
+        with self._lock:
+            self._to_post.append(_Item(episode, npz, time.monotonic()))
+            self._counts["submitted"] += 1
+        self._wake.set()
+        return str(episode.uid)
+
+    def poll(self) -> list[Result]:
+        self._raise_fatal()
+        with self._lock:
+            out, self._results = self._results, []
+        return out
+
+    def pending(self) -> int:
+        with self._lock:
+            return len(self._to_post) + len(self._accepted) + len(self._results)
+
+    def stats(self) -> dict:
+        with self._lock:
+            return {
+                "posting": len(self._to_post), "accepted_pending": len(self._accepted),
+                "post_retries": self._counts["post_retries"], "poll_errors": self._counts["poll_errors"],
+            }
+
+    def state(self) -> dict:
+        """Unfinished work: accepted ids (kept polling after a resume) and unposted episodes."""
+        with self._lock:
+            return {
+                "accepted": [(i.id, i.episode.compact()) for i in self._accepted.values()],
+                "to_post": [(i.episode.compact(), i.npz) for i in self._to_post],
+                "results": [(r.episode.compact(), r.reward, r.status, r.detail) for r in self._results],
+            }
+
+    def load_state(self, state: dict) -> None:
+        now = time.monotonic()
+        with self._lock:
+            for rid, c in state.get("accepted", []):
+                self._accepted[rid] = _Item(Episode.from_compact(c), None, now, id=rid)
+            for c, npz in state.get("to_post", []):
+                self._to_post.append(_Item(Episode.from_compact(c), npz, now))
+            for c, reward, status, detail in state.get("results", []):
+                self._results.append(Result(Episode.from_compact(c), reward, status, detail))
+        self._wake.set()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=10)
+        self._client.close()
+
+    # -- the network thread -----------------------------------------------------------------
+    def _raise_fatal(self) -> None:
+        if self._fatal:
+            raise EvaluatorError(self._fatal)
+
+    def _backoff(self, attempts: int, retry_after: float | None = None) -> float:
+        wait = min(self.backoff_max_s, self.backoff_s * 2 ** max(0, attempts - 1))
+        wait *= 0.5 + random.random()  # jitter
+        if retry_after is not None:
+            wait = max(wait, min(retry_after, self.backoff_max_s))
+        return wait
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                busy = self._post_some()
+                busy |= self._poll_some()
+            except Exception as exc:  # noqa: BLE001 - the thread must outlive any surprise
+                log.exception("evaluator thread: %s", exc)
+                busy = False
+            if not busy:
+                self._wake.wait(self.poll_interval_s)
+                self._wake.clear()
+
+    def _post_some(self) -> bool:
+        import httpx
+
+        with self._lock:
+            item = self._to_post[0] if self._to_post else None
+            full = len(self._accepted) >= self.max_in_flight
+        if item is None or full or time.monotonic() < item.next_try:
+            return False
+        files = {"trajectory": (f"episode-{item.episode.uid}.npz", item.npz, "application/octet-stream")}
+        options = dict(self.options)
+        options["metadata"] = {**options.get("metadata", {}), **item.episode.meta, "uid": item.episode.uid}
+        retry_after = None
+        try:
+            resp = self._client.post(f"{self.url}/assess", files=files, data={"options": json.dumps(options)})
+        except httpx.HTTPError as exc:
+            problem = f"{type(exc).__name__}: {exc}"
+        else:
+            if resp.status_code == 202:
+                rid = resp.json()["id"]
+                with self._lock:
+                    self._to_post.popleft()
+                    item.id, item.npz = rid, None
+                    self._accepted[rid] = item
+                return True
+            if resp.status_code in (401, 403):
+                self._fatal = f"the service refused the API key ({resp.status_code}): {_detail(resp)}"
+                return False
+            if resp.status_code == 429 or resp.status_code >= 500:
+                problem = f"HTTP {resp.status_code}: {_detail(resp)}"
+                retry_after = _retry_after(resp)
+            else:  # 413, 415, 422: this episode can never be accepted
+                with self._lock:
+                    self._to_post.popleft()
+                    self._results.append(Result(item.episode, None, "rejected",
+                                                f"HTTP {resp.status_code}: {_detail(resp)}",
+                                                time.monotonic() - item.submitted_at))
+                log.warning("episode %s rejected: HTTP %s %s", item.episode.uid, resp.status_code, _detail(resp))
+                return True
+        item.attempts += 1
+        item.next_try = time.monotonic() + self._backoff(item.attempts, retry_after)
+        with self._lock:
+            self._counts["post_retries"] += 1
+        log.warning("POST /assess failed (%s); retrying in %.1fs", problem, item.next_try - time.monotonic())
+        return False
+
+    def _poll_some(self) -> bool:
+        """GET every accepted id once (wait=0); when none finished, long-poll the oldest."""
+        with self._lock:
+            now = time.monotonic()
+            ids = [rid for rid, it in self._accepted.items() if now >= it.next_try]
+        if not ids:
+            return False
+        for rid in ids:
+            if self._stop.is_set():
+                return False
+            outcome = self._get(rid, 0)
+            if outcome == "error":
+                return False
+            if outcome == "final":
+                return True
+        with self._lock:
+            can_post = bool(self._to_post) and len(self._accepted) < self.max_in_flight
+        if can_post or self._stop.is_set():
+            return False
+        return self._get(ids[0], self.poll_wait_s) == "final"
+
+    def _get(self, rid: str, wait: float) -> str:
+        """One GET /assess/{rid}: 'final', 'pending' or 'error'."""
+        import httpx
+
+        with self._lock:
+            item = self._accepted.get(rid)
+        if item is None:
+            return "pending"
+        try:
+            resp = self._client.get(f"{self.url}/assess/{rid}", params={"wait": wait})
+        except httpx.HTTPError as exc:
+            self._poll_error(item, f"{type(exc).__name__}: {exc}")
+            return "error"
+        if resp.status_code == 200:
+            body = resp.json()
+            status = body.get("status")
+            if status not in ("done", "invalid", "failed"):
+                return "pending"
+            reward = float(body["score"]) if status == "done" else None
+            detail = None
+            if status == "invalid":
+                detail = f"stage 2 answered {((body.get('stage2') or {}).get('response'))!r}"
+            elif status == "failed":
+                detail = str(body.get("error"))
+            self._finish(rid, Result(item.episode, reward, status, detail, time.monotonic() - item.submitted_at))
+            return "final"
+        if resp.status_code == 404:
+            self._finish(rid, Result(item.episode, None, "failed", f"assessment {rid} is gone (404)",
+                                     time.monotonic() - item.submitted_at))
+            return "final"
+        if resp.status_code in (401, 403):
+            self._fatal = f"the service refused the API key ({resp.status_code}): {_detail(resp)}"
+            return "error"
+        self._poll_error(item, f"HTTP {resp.status_code}: {_detail(resp)}", _retry_after(resp))
+        return "error"
+
+    def _finish(self, rid: str, result: Result) -> None:
+        with self._lock:
+            self._accepted.pop(rid, None)
+            self._results.append(result)
+            self._counts[result.status] += 1
+        if result.status != "done":
+            log.warning("episode %s: assessment %s %s (%s)", result.episode.uid, rid, result.status, result.detail)
+
+    def _poll_error(self, item: _Item, problem: str, retry_after: float | None = None) -> None:
+        item.attempts += 1
+        delay = self._backoff(item.attempts, retry_after)
+        now = time.monotonic()
+        with self._lock:
+            self._counts["poll_errors"] += 1
+            for it in self._accepted.values():  # the service is unwell: back off on all of them
+                it.next_try = max(it.next_try, now + delay)
+        log.warning("GET /assess failed (%s); retrying in %.1fs", problem, delay)
+
+
+def _detail(resp) -> str:
+    try:
+        return str(resp.json().get("detail"))
+    except Exception:  # noqa: BLE001
+        return resp.text[:200]
+
+
+def _retry_after(resp) -> float | None:
+    try:
+        return float(resp.headers.get("Retry-After"))
+    except (TypeError, ValueError):
+        return None
+
+
+def make_evaluator(cfg) -> Evaluator:
+    """The evaluator a TrainConfig names."""
+    if cfg.evaluator == "oracle":
+        return OracleEvaluator(score_max=cfg.score_max)
+    if cfg.evaluator == "alva":
+        options = {k: v for k, v in {
+            "segment_length": cfg.segment_length, "use_actions": cfg.use_actions,
+            "use_timesteps": cfg.use_timesteps,
+        }.items() if v is not None}
+        return AlvaEvaluator(
+            cfg.service_url, api_key=cfg.api_key, max_in_flight=cfg.max_in_flight, options=options,
+            poll_wait_s=cfg.poll_wait_s, request_timeout_s=cfg.request_timeout_s,
+            backoff_s=cfg.backoff_s, backoff_max_s=cfg.backoff_max_s,
+        )
+    raise ValueError(f"unknown evaluator {cfg.evaluator!r} (oracle or alva)")

@@ -1,0 +1,481 @@
+"""The closed loop (the paper's Algorithm 1): roll out, evaluate, store, update.
+
+    demos (BabyAI bot) -> buffer
+    repeat:
+        step `num_envs` envs with the policy (sampled actions, the last `context_len` steps);
+        each finished episode -> evaluator.submit()      (never waits for the reward)
+        evaluator.poll() -> store (score as the last reward) or count invalid / failed
+        every `iteration_env_steps` env steps: `update_period` IQL gradient steps
+        every `eval_every_steps`: greedy episodes on the fixed evaluation tasks -> metrics.csv
+        every `checkpoint_every_steps`: checkpoint.pt (resumable)
+
+When the evaluator has `max_in_flight` episodes pending, collection pauses (the time counts as
+`reward_wait_s`) and the learner keeps updating on what is stored.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import os
+import time
+from collections import Counter
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from .buffer import Episode, ReplayBuffer
+from .config import TrainConfig, config_from_dict
+from .evaluators import Evaluator, Result, make_evaluator
+from .features import FeatureSpec, MissionTokenizer, infer_spec, step_features
+from .iql import IQLAgent
+
+log = logging.getLogger("alva.trainer")
+
+METRIC_FIELDS = [
+    "time_s", "env_steps", "updates", "episodes", "workspace", "evaluator", "seed",
+    "success_rate", "subtask_rate", "eval_episodes", "train_success_rate",
+    "buffer_transitions", "buffer_episodes", "pending", "stored", "invalid", "failed", "rejected",
+    "reward_wait_s", "reward_latency_s", "loss_q", "loss_v", "loss_pi", "q_mean", "v_mean",
+]
+
+
+# -- environments ---------------------------------------------------------------------------
+def make_envs(cfg: TrainConfig, n: int, render_rgb: bool) -> list[gym.Env]:
+    from . import envs as alva_envs  # registers alva/*
+
+    env_id = alva_envs.ENV_IDS.get(cfg.workspace, cfg.workspace)
+    kwargs = dict(cfg.env_kwargs)
+    if env_id in alva_envs.ENV_IDS.values():
+        kwargs.setdefault("render_rgb", render_rgb)
+    return [gym.make(env_id, **kwargs) for _ in range(n)]
+
+
+def action_names_of(env: gym.Env) -> list[str]:
+    try:
+        names = env.get_wrapper_attr("action_names")
+    except AttributeError:
+        names = None
+    if names is None:
+        raise ValueError("the env must expose `action_names` (one readable name per discrete action)")
+    if len(names) != env.action_space.n:
+        raise ValueError(f"{len(names)} action names for {env.action_space.n} actions")
+    return list(names)
+
+
+def num_tasks_of(env: gym.Env) -> int | None:
+    try:
+        return int(env.get_wrapper_attr("num_tasks"))
+    except AttributeError:
+        return None
+
+
+def success_of(info: dict, reward: float, terminated: bool) -> bool:
+    if "success" in info:
+        return bool(info["success"])
+    return bool(terminated and reward > 0)
+
+
+class EpisodeRecorder:
+    """One env's episode in progress: features, actions and (optionally) frames."""
+
+    def __init__(self, spec: FeatureSpec, keep_frames: bool):
+        self.spec, self.keep_frames = spec, keep_frames
+        self.feats: list[np.ndarray] = []
+        self.dirs: list[int] = []
+        self.actions: list[int] = []
+        self.frames: list[np.ndarray] = []
+        self.mission = ""
+        self.task = None
+
+    def start(self, obs: dict, info: dict) -> None:
+        self.feats, self.dirs, self.actions, self.frames = [], [], [], []
+        self.mission = str(obs["mission"])
+        self.task = info.get("task")
+        self._add(obs)
+
+    def _add(self, obs: dict) -> None:
+        f, d = step_features(obs, self.spec)
+        self.feats.append(f)
+        self.dirs.append(d)
+        if self.keep_frames:
+            self.frames.append(np.asarray(obs["rgb"], dtype=np.uint8))
+
+    def step(self, action: int, obs: dict) -> None:
+        self.actions.append(int(action))
+        self._add(obs)
+
+    def finish(self, uid: int, names: list[str], info: dict, success: bool, demo: bool = False) -> Episode:
+        return Episode(
+            uid=uid, mission=self.mission, feats=np.stack(self.feats), direction=np.array(self.dirs, np.int8),
+            actions=np.array(self.actions, np.int64), action_names=[names[a] for a in self.actions],
+            task=self.task, frames=list(self.frames) if self.keep_frames else None, success=success,
+            subtasks_done=info.get("subtasks_done"), demo=demo,
+        )
+
+
+def contexts(recs: list[EpisodeRecorder], L: int, num_actions: int, tokenizer: MissionTokenizer) -> dict[str, torch.Tensor]:
+    """The acting batch: each recorder's last L steps (left-padded), as the buffer samples them."""
+    B = len(recs)
+    shape = recs[0].spec.shape
+    feats = np.zeros((B, L, *shape), np.uint8)
+    direction = np.zeros((B, L), np.int64)
+    prev = np.full((B, L), num_actions, np.int64)
+    mask = np.zeros((B, L), bool)
+    mission = np.zeros((B, tokenizer.max_len), np.int64)
+    for b, r in enumerate(recs):
+        n = min(L, len(r.feats))
+        feats[b, L - n:] = np.stack(r.feats[-n:])
+        direction[b, L - n:] = r.dirs[-n:]
+        acts = [num_actions] + r.actions  # prev action of obs t is actions[t-1]
+        prev[b, L - n:] = acts[len(r.feats) - n: len(r.feats)]
+        mask[b, L - n:] = True
+        mission[b] = tokenizer.encode(r.mission)
+    return to_torch({"feats": feats, "direction": direction, "prev_action": prev, "mask": mask, "mission": mission})
+
+
+def to_torch(tree):
+    if isinstance(tree, dict):
+        return {k: to_torch(v) for k, v in tree.items()}
+    return torch.from_numpy(np.ascontiguousarray(tree))
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, run_dir: str | os.PathLike | None = None, resume: bool = False,
+                 evaluator: Evaluator | None = None):
+        self.cfg = cfg
+        self.run_dir = Path(run_dir) if run_dir else Path(cfg.runs_dir) / cfg.name
+        ckpt = self.run_dir / "checkpoint.pt"
+        if resume and ckpt.exists():
+            saved = json.loads((self.run_dir / "config.json").read_text())
+            keep = {"total_env_steps", "time_budget_s", "progress", "service_url", "api_key"}
+            merged = {**saved, **{k: getattr(cfg, k) for k in keep}}
+            self.cfg = cfg = config_from_dict(merged)
+        elif (self.run_dir / "metrics.csv").exists():
+            raise FileExistsError(f"{self.run_dir} holds a run already: pass --resume, or another --run-name")
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        torch.set_num_threads(max(1, cfg.torch_threads))
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.torch_gen = torch.Generator().manual_seed(cfg.seed)
+
+        self.evaluator = evaluator or make_evaluator(cfg)
+        self.keep_frames = bool(self.evaluator.needs_frames)
+        self.envs = make_envs(cfg, cfg.num_envs, render_rgb=self.keep_frames)
+        probe_obs, _ = self.envs[0].reset(seed=cfg.seed)
+        self.spec = infer_spec(probe_obs, cfg.encoder, cfg.rgb_size)
+        self.action_names = action_names_of(self.envs[0])
+        self.num_actions = len(self.action_names)
+        self.num_tasks = num_tasks_of(self.envs[0])
+        self.tokenizer = MissionTokenizer(cfg.mission_max_len, cfg.hash_buckets)
+        self.agent = IQLAgent(self.spec, self.num_actions, self.tokenizer.size, cfg.iql())
+        self.buffer = ReplayBuffer(self.spec, self.num_actions, cfg.mission_max_len, cfg.context_len,
+                                   cfg.buffer_capacity, cfg.keep_demos)
+
+        self.env_steps = 0
+        self.updates = 0
+        self.episodes = 0
+        self.next_uid = 0
+        self.counts: Counter = Counter()
+        self.reward_wait_s = 0.0
+        self.latencies: list[float] = []
+        self.recent_success: list[bool] = []
+        self.last_losses: dict[str, float] = {}
+        self.elapsed_before = 0.0
+        self.next_eval = 0
+        self.next_ckpt = cfg.checkpoint_every_steps
+        self.demos_done = False
+        self.best_success = 0.0
+
+        (self.run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+        if resume and ckpt.exists():
+            self._load(ckpt)
+
+    # -- demonstrations ----------------------------------------------------------------------
+    def collect_demos(self) -> None:
+        cfg = self.cfg
+        if cfg.demos_per_task <= 0 or self.demos_done:
+            self.demos_done = True
+            return
+        env = self.envs[0].unwrapped
+        if not hasattr(env, "bot"):
+            log.warning("the env has no bot: no demonstrations")
+            self.demos_done = True
+            return
+        from .envs import bot_solve
+
+        tasks = range(self.num_tasks or 1)
+        rec = EpisodeRecorder(self.spec, self.keep_frames)
+        for task in tasks:
+            for k in range(cfg.demos_per_task):
+                noise = 0.0 if k == 0 else cfg.demo_noise
+                try:
+                    run = bot_solve(env, task, noise=noise, rng=self.rng)
+                except Exception as exc:  # noqa: BLE001 - the bot can fail on a perturbed state
+                    log.info("bot failed on task %s: %s", task, exc)
+                    continue
+                if not run["actions"]:
+                    continue
+                rec.start(run["obs"][0], {"task": task})
+                for a, o in zip(run["actions"], run["obs"][1:]):
+                    rec.step(a, o)
+                info = run["info"]
+                ep = rec.finish(self._uid(), self.action_names, info, bool(info.get("success")), demo=True)
+                ep.meta = {"demo": True, "task": task}
+                if cfg.demo_reward == "evaluator":
+                    self._submit_blocking(ep)
+                else:
+                    reward = cfg.score_max if (cfg.demo_reward == "max" or ep.success) else 0.0
+                    self._store(Result(ep, reward, "done"))
+        self.demos_done = True
+
+    def _submit_blocking(self, ep: Episode) -> None:
+        t0 = time.monotonic()
+        while not self.evaluator.can_submit():
+            self._ingest()
+            time.sleep(0.05)
+        self.reward_wait_s += time.monotonic() - t0
+        self.evaluator.submit(ep)
+
+    def _uid(self) -> int:
+        self.next_uid += 1
+        return self.next_uid - 1
+
+    # -- storing results ---------------------------------------------------------------------
+    def _store(self, res: Result) -> None:
+        ep = res.episode
+        if res.status != "done" or res.reward is None:
+            self.counts[res.status] += 1
+            return
+        self.counts["stored"] += 1
+        self.latencies.append(res.latency_s)
+        self.buffer.add(ep, float(res.reward), self.tokenizer.encode(ep.mission))
+
+    def _ingest(self) -> int:
+        results = self.evaluator.poll()
+        for r in results:
+            self._store(r)
+        return len(results)
+
+    # -- learning ------------------------------------------------------------------------------
+    def _update(self, n: int) -> None:
+        if self.buffer.num_transitions < max(self.cfg.learning_starts, 1):
+            return
+        for _ in range(n):
+            batch = self.buffer.sample(self.cfg.batch_size, self.rng)
+            self.last_losses = self.agent.update(to_torch(batch))
+            self.updates += 1
+
+    # -- evaluation points -----------------------------------------------------------------------
+    def evaluate(self) -> dict:
+        cfg = self.cfg
+        n_tasks = self.num_tasks or 10
+        jobs = [(t, k) for t in range(n_tasks) for k in range(cfg.eval_episodes_per_task)]
+        if not hasattr(self, "_eval_envs"):
+            self._eval_envs = make_envs(cfg, len(jobs), render_rgb=False)
+        recs = [EpisodeRecorder(self.spec, False) for _ in jobs]
+        done = [False] * len(jobs)
+        success = [False] * len(jobs)
+        subtasks = [0.0] * len(jobs)
+        for i, ((t, k), env) in enumerate(zip(jobs, self._eval_envs)):
+            if self.num_tasks:
+                obs, info = env.reset(seed=cfg.seed * 1000 + k, options={"task": t})
+            else:
+                obs, info = env.reset(seed=10_000 + i)
+            recs[i].start(obs, info)
+        gen = torch.Generator().manual_seed(cfg.seed + 12345)
+        while not all(done):
+            live = [i for i in range(len(jobs)) if not done[i]]
+            acts = self.agent.act(contexts([recs[i] for i in live], cfg.context_len, self.num_actions, self.tokenizer),
+                                  greedy=cfg.eval_greedy, generator=gen).numpy()
+            for i, a in zip(live, acts):
+                obs, r, term, trunc, info = self._eval_envs[i].step(int(a))
+                recs[i].step(int(a), obs)
+                if term or trunc:
+                    done[i] = True
+                    success[i] = success_of(info, r, term)
+                    if "subtasks_done" in info:
+                        n_sub = len(info.get("subtasks", [0, 0])) or 2
+                        subtasks[i] = info["subtasks_done"] / n_sub
+                    else:
+                        subtasks[i] = float(success[i])
+        return {"success_rate": float(np.mean(success)), "subtask_rate": float(np.mean(subtasks)),
+                "eval_episodes": len(jobs)}
+
+    def _metrics_row(self, ev: dict) -> dict:
+        stats = self.evaluator.stats()
+        recent = self.recent_success[-100:]
+        row = {
+            "time_s": round(self.elapsed(), 1), "env_steps": self.env_steps, "updates": self.updates,
+            "episodes": self.episodes, "workspace": self.cfg.workspace, "evaluator": self.cfg.evaluator,
+            "seed": self.cfg.seed, **ev,
+            "train_success_rate": round(float(np.mean(recent)), 4) if recent else "",
+            "buffer_transitions": self.buffer.num_transitions, "buffer_episodes": self.buffer.num_episodes,
+            "pending": self.evaluator.pending(), "stored": self.counts["stored"],
+            "invalid": self.counts["invalid"], "failed": self.counts["failed"], "rejected": self.counts["rejected"],
+            "reward_wait_s": round(self.reward_wait_s, 2),
+            "reward_latency_s": round(float(np.mean(self.latencies[-100:])), 3) if self.latencies else "",
+        }
+        for k in ("loss_q", "loss_v", "loss_pi", "q_mean", "v_mean"):
+            v = self.last_losses.get(k)
+            row[k] = round(v, 5) if v is not None else ""
+        del stats
+        return row
+
+    def _log_eval(self) -> dict:
+        ev = self.evaluate()
+        row = self._metrics_row(ev)
+        path = self.run_dir / "metrics.csv"
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
+            if new:
+                w.writeheader()
+            w.writerow(row)
+        self.best_success = max(self.best_success, ev["success_rate"])
+        return row
+
+    # -- the loop ----------------------------------------------------------------------------------
+    def elapsed(self) -> float:
+        return self.elapsed_before + (time.monotonic() - self._t0)
+
+    def run(self) -> dict:
+        cfg = self.cfg
+        self._t0 = time.monotonic()
+        bar = None
+        if cfg.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.total_env_steps, initial=self.env_steps, unit="step", dynamic_ncols=True,
+                       desc=f"{cfg.evaluator}:{cfg.workspace}")
+        try:
+            self.collect_demos()
+            recs = [EpisodeRecorder(self.spec, self.keep_frames) for _ in self.envs]
+            for i, (env, rec) in enumerate(zip(self.envs, recs)):
+                obs, info = env.reset(seed=cfg.seed * 100_003 + self.next_uid + i)
+                rec.start(obs, info)
+            if self.next_eval <= self.env_steps:
+                row = self._log_eval()
+                self.next_eval = self.env_steps + cfg.eval_every_steps
+                if bar:
+                    bar.set_postfix(success=row["success_rate"])
+            since_update = 0
+            row = None
+            while self.env_steps < cfg.total_env_steps:
+                if cfg.time_budget_s and self.elapsed() >= cfg.time_budget_s:
+                    break
+                self._ingest()
+                if not self.evaluator.can_submit():  # too many in flight: wait, keep learning
+                    t0 = time.monotonic()
+                    if self.buffer.num_transitions >= cfg.learning_starts:
+                        self._update(1)
+                    else:
+                        time.sleep(0.05)
+                    self.reward_wait_s += time.monotonic() - t0
+                    continue
+                ctx = contexts(recs, cfg.context_len, self.num_actions, self.tokenizer)
+                acts = self.agent.act(ctx, temperature=cfg.sample_temperature, generator=self.torch_gen).numpy()
+                for env, rec, a in zip(self.envs, recs, acts):
+                    obs, r, term, trunc, info = env.step(int(a))
+                    rec.step(int(a), obs)
+                    self.env_steps += 1
+                    since_update += 1
+                    if term or trunc:
+                        ok = success_of(info, r, term)
+                        ep = rec.finish(self._uid(), self.action_names, info, ok)
+                        ep.meta = {"task": ep.task, "workspace": cfg.workspace, "env_steps": self.env_steps}
+                        self.episodes += 1
+                        self.recent_success.append(ok)
+                        self.evaluator.submit(ep)
+                        obs, info = env.reset()
+                        rec.start(obs, info)
+                if bar:
+                    bar.update(len(self.envs))
+                if since_update >= cfg.iteration_env_steps:
+                    since_update -= cfg.iteration_env_steps
+                    self._update(cfg.update_period)
+                if self.env_steps >= self.next_eval:
+                    row = self._log_eval()
+                    self.next_eval += cfg.eval_every_steps
+                    if bar:
+                        bar.set_postfix(success=row["success_rate"], best=self.best_success,
+                                        pending=self.evaluator.pending(), buffer=self.buffer.num_transitions)
+                if self.env_steps >= self.next_ckpt:
+                    self.save()
+                    self.next_ckpt += cfg.checkpoint_every_steps
+            self._drain()
+            row = self._log_eval()
+            self.save()
+            return {"run_dir": str(self.run_dir), "best_success_rate": self.best_success,
+                    "final_success_rate": row["success_rate"], "env_steps": self.env_steps,
+                    "updates": self.updates, "stored": self.counts["stored"], "invalid": self.counts["invalid"],
+                    "failed": self.counts["failed"], "rejected": self.counts["rejected"]}
+        finally:
+            if bar:
+                bar.close()
+
+    def _drain(self) -> None:
+        """At the end: wait up to `final_drain_s` for pending rewards (the rest stay in the checkpoint)."""
+        t0 = time.monotonic()
+        self._ingest()
+        while self.evaluator.pending() and time.monotonic() - t0 < self.cfg.final_drain_s:
+            time.sleep(0.1)
+            self._ingest()
+        self.reward_wait_s += time.monotonic() - t0
+
+    def close(self) -> None:
+        self.evaluator.close()
+        for env in self.envs + getattr(self, "_eval_envs", []):
+            env.close()
+
+    # -- checkpoints -----------------------------------------------------------------------------
+    def save(self) -> Path:
+        path = self.run_dir / "checkpoint.pt"
+        state = {
+            "agent": self.agent.state_dict(), "optim": self.agent.optim_state(),
+            "buffer": self.buffer.state(), "evaluator": self.evaluator.state(),
+            "counters": {"env_steps": self.env_steps, "updates": self.updates, "episodes": self.episodes,
+                         "next_uid": self.next_uid, "counts": dict(self.counts), "reward_wait_s": self.reward_wait_s,
+                         "elapsed": self.elapsed(), "next_eval": self.next_eval, "next_ckpt": self.next_ckpt,
+                         "demos_done": self.demos_done, "best_success": self.best_success,
+                         "recent_success": self.recent_success[-100:]},
+            "rng": self.rng.bit_generator.state, "torch_gen": self.torch_gen.get_state(),
+            "torch_rng": torch.get_rng_state(), "spec": self.spec.to_dict(),
+        }
+        tmp = path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+        return path
+
+    def _load(self, path: Path) -> None:
+        state = torch.load(path, weights_only=False)
+        self.agent.load_state_dict(state["agent"])
+        self.agent.load_optim_state(state["optim"])
+        self.buffer.load_state(state["buffer"])
+        self.evaluator.load_state(state["evaluator"])
+        c = state["counters"]
+        self.env_steps, self.updates, self.episodes = c["env_steps"], c["updates"], c["episodes"]
+        self.next_uid, self.reward_wait_s = c["next_uid"], c["reward_wait_s"]
+        self.counts = Counter(c["counts"])
+        self.elapsed_before = c["elapsed"]
+        self.next_eval, self.next_ckpt = c["next_eval"], c["next_ckpt"]
+        self.demos_done, self.best_success = c["demos_done"], c["best_success"]
+        self.recent_success = list(c["recent_success"])
+        self.rng.bit_generator.state = state["rng"]
+        self.torch_gen.set_state(state["torch_gen"])
+        torch.set_rng_state(state["torch_rng"])
+
+
+def train(cfg: TrainConfig, run_dir: str | None = None, resume: bool = False, evaluator: Evaluator | None = None) -> dict:
+    trainer = Trainer(cfg, run_dir=run_dir, resume=resume, evaluator=evaluator)
+    try:
+        return trainer.run()
+    except KeyboardInterrupt:
+        if hasattr(trainer, "_t0"):
+            trainer.save()
+        raise
+    finally:
+        trainer.close()
