@@ -73,9 +73,9 @@ class Settings(BaseSettings):
         None, description="When set, every route but /healthz needs `Authorization: Bearer <key>`."
     )
     max_upload_bytes: int = Field(256 * 1024 * 1024, description="Largest request body (413 above).")
-    max_frames: int = Field(2001, ge=2, description="Most frames in one trajectory (422 above).")
+    max_frames: int = Field(2001, ge=2, description="Most frames in one trajectory (413 above).")
     max_frame_pixels: int = Field(
-        4096 * 4096, description="Most pixels in one frame; a larger image is refused as a decompression bomb."
+        4096 * 4096, description="Most pixels in one frame; a larger image is refused (413) before it is decoded."
     )
     max_instruction_chars: int = Field(2000, description="Longest instruction, in characters.")
     default_segment_length: int = Field(10, ge=2, description="Frames per segment F when a request gives none.")
