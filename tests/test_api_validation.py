@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import action_names, make_frames, npz_bytes, png_bytes
+from support import action_names, make_frames, npz_bytes, png_bytes
 
 LIMITS = {"ALVA_MAX_UPLOAD_BYTES": str(3 * 1024 * 1024), "ALVA_MAX_FRAMES": "40", "ALVA_MAX_INSTRUCTION_CHARS": "100"}
 
@@ -23,7 +23,7 @@ def api(redis_url, fake_vlm_server, tmp_path_factory):
     # Module-scoped: one API process for every case here (alva_stack is per test).
     from alva.processes import Supervisor
     from alva.redis_server import free_port
-    from conftest import Stack, base_env, wait_until
+    from support import Stack, base_env, wait_until
     import httpx
     import sys
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from alva.redis_server import free_port
-from conftest import ROOT, action_names, make_frames, npz_bytes, wait_until
+from support import ROOT, action_names, make_frames, npz_bytes, wait_until
 
 EXAMPLE = ROOT / "examples" / "pickup_ball.npz"
 

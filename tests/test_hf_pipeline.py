@@ -5,7 +5,7 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("transformers")
 
-from conftest import action_names, make_frames, npz_bytes  # noqa: E402
+from support import action_names, make_frames, npz_bytes  # noqa: E402
 from tiny_idefics3 import build_tiny_idefics3  # noqa: E402
 
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import action_names, make_frames, npz_bytes, png_bytes, wait_until
+from support import action_names, make_frames, npz_bytes, png_bytes, wait_until
 
 
 def post_npz(client, frames, actions, instruction="pick up the ball, then open the door", options=None):
