@@ -88,12 +88,16 @@ def report(
     metric: str = typer.Option("success_rate", "--metric", help="the metrics.csv column to report"),
     baseline: bool = typer.Option(False, "--random-baseline", help="add a random policy's rate per workspace"),
     title: str = typer.Option("Training report", "--title"),
+    report_name: str = typer.Option("report.md", "--report-name", help="file name of the Markdown report"),
+    preamble: Path = typer.Option(None, "--preamble", exists=True, dir_okay=False,
+                                  help="a Markdown file put under the title"),
 ) -> None:
     """Learning curves (mean ± std over seeds, one panel per workspace) and the max-rate table."""
     from .report import write_report
 
     try:
-        res = write_report(runs, out, metric=metric, baseline=baseline, title=title)
+        res = write_report(runs, out, metric=metric, baseline=baseline, title=title, report_name=report_name,
+                           preamble=preamble.read_text().rstrip() + "\n\n" if preamble else "")
     except FileNotFoundError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1)

@@ -155,10 +155,10 @@ class AlvaEvaluator:
 
     def submit(self, episode: Episode) -> str:
         self._raise_fatal()
-        npz = episode.to_npz()
-        episode.frames = None  # the frames live on only in the npz until it is accepted
-        with self._lock:
-            self._to_post.append(_Item(episode, npz, time.monotonic()))
+        if episode.frames is None:
+            raise ValueError("the alva evaluator needs the episode's RGB frames")
+        with self._lock:  # encoded to .npz by the network thread, off the collector's path
+            self._to_post.append(_Item(episode, None, time.monotonic()))
             self._counts["submitted"] += 1
         self._wake.set()
         return str(episode.uid)
@@ -183,6 +183,8 @@ class AlvaEvaluator:
     def state(self) -> dict:
         """Unfinished work: accepted ids (kept polling after a resume) and unposted episodes."""
         with self._lock:
+            for item in self._to_post:
+                self._encode(item)
             return {
                 "accepted": [(i.id, i.episode.compact()) for i in self._accepted.values()],
                 "to_post": [(i.episode.compact(), i.npz) for i in self._to_post],
@@ -230,6 +232,12 @@ class AlvaEvaluator:
                 self._wake.wait(self.poll_interval_s)
                 self._wake.clear()
 
+    @staticmethod
+    def _encode(item: _Item) -> None:
+        if item.npz is None:
+            item.npz = item.episode.to_npz()
+            item.episode.frames = None  # the frames live on only in the npz until it is accepted
+
     def _post_some(self) -> bool:
         import httpx
 
@@ -238,6 +246,8 @@ class AlvaEvaluator:
             full = len(self._accepted) >= self.max_in_flight
         if item is None or full or time.monotonic() < item.next_try:
             return False
+        with self._lock:
+            self._encode(item)
         files = {"trajectory": (f"episode-{item.episode.uid}.npz", item.npz, "application/octet-stream")}
         options = dict(self.options)
         options["metadata"] = {**options.get("metadata", {}), **item.episode.meta, "uid": item.episode.uid}

@@ -40,6 +40,7 @@ METRIC_FIELDS = [
     "success_rate", "subtask_rate", "eval_episodes", "train_success_rate",
     "buffer_transitions", "buffer_episodes", "pending", "stored", "invalid", "failed", "rejected",
     "reward_wait_s", "reward_latency_s", "loss_q", "loss_v", "loss_pi", "q_mean", "v_mean",
+    "post_retries", "poll_errors",
 ]
 
 
@@ -149,6 +150,8 @@ class Trainer:
         self.cfg = cfg
         self.run_dir = Path(run_dir) if run_dir else Path(cfg.runs_dir) / cfg.name
         ckpt = self.run_dir / "checkpoint.pt"
+        if resume and not ckpt.exists() and (self.run_dir / "metrics.csv").exists():
+            raise FileNotFoundError(f"{self.run_dir} has no checkpoint.pt to resume from")
         if resume and ckpt.exists():
             saved = json.loads((self.run_dir / "config.json").read_text())
             keep = {"total_env_steps", "time_budget_s", "progress", "service_url", "api_key"}
@@ -189,6 +192,8 @@ class Trainer:
         self.next_ckpt = cfg.checkpoint_every_steps
         self.demos_done = False
         self.best_success = 0.0
+        self._last_eval_at: tuple[int, int] | None = None
+        self._last_row: dict = {}
 
         (self.run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
         if resume and ckpt.exists():
@@ -322,7 +327,8 @@ class Trainer:
         for k in ("loss_q", "loss_v", "loss_pi", "q_mean", "v_mean"):
             v = self.last_losses.get(k)
             row[k] = round(v, 5) if v is not None else ""
-        del stats
+        row["post_retries"] = stats.get("post_retries", "")
+        row["poll_errors"] = stats.get("poll_errors", "")
         return row
 
     def _log_eval(self) -> dict:
@@ -336,6 +342,8 @@ class Trainer:
                 w.writeheader()
             w.writerow(row)
         self.best_success = max(self.best_success, ev["success_rate"])
+        self._last_eval_at = (self.env_steps, self.updates)
+        self._last_row = row
         return row
 
     # -- the loop ----------------------------------------------------------------------------------
@@ -407,10 +415,11 @@ class Trainer:
                     self.save()
                     self.next_ckpt += cfg.checkpoint_every_steps
             self._drain()
-            row = self._log_eval()
+            if self._last_eval_at != (self.env_steps, self.updates):
+                row = self._log_eval()
             self.save()
             return {"run_dir": str(self.run_dir), "best_success_rate": self.best_success,
-                    "final_success_rate": row["success_rate"], "env_steps": self.env_steps,
+                    "final_success_rate": self._last_row.get("success_rate"), "env_steps": self.env_steps,
                     "updates": self.updates, "stored": self.counts["stored"], "invalid": self.counts["invalid"],
                     "failed": self.counts["failed"], "rejected": self.counts["rejected"]}
         finally:

@@ -168,7 +168,8 @@ def random_baseline(workspace: str, episodes_per_task: int = 20, seed: int = 0) 
 
 
 def write_report(paths: list[str | Path], out_dir: str | Path, metric: str = "success_rate",
-                 baseline: bool = False, title: str = "Training report") -> dict:
+                 baseline: bool = False, title: str = "Training report", report_name: str = "report.md",
+                 preamble: str = "") -> dict:
     runs = find_runs(paths)
     if not runs:
         raise FileNotFoundError("no runs found")
@@ -192,11 +193,11 @@ def write_report(paths: list[str | Path], out_dir: str | Path, metric: str = "su
                 f"{r['at_time_s']:.0f} | {100 * r['final']:.0f}% | {last.get('env_steps', '')} | {last.get('updates', '')} | "
                 f"{last.get('stored', '')} | {last.get('invalid', '')} | {last.get('failed', '')} | {last.get('time_s', '')} |")
     (out / "table.md").write_text(md)
-    text = (f"# {title}\n\nMaximum task-completion rate (%) over the evaluation points, mean ± std over "
+    text = (f"# {title}\n\n{preamble}Maximum task-completion rate (%) over the evaluation points, mean ± std over "
             f"seeds.\n\n{md}\n![learning curves]({png.name})\n\n## Runs\n\n" + "\n".join(detail) + "\n")
-    (out / "report.md").write_text(text)
+    (out / report_name).write_text(text)
     summary = {f"{ev}/{ws}": {k: v for k, v in c.items() if k != "runs"} for (ev, ws), c in table.items()}
     if baselines:
         summary["random"] = baselines
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return {"png": str(png), "table": md, "report": str(out / "report.md"), "summary": summary}
+    return {"png": str(png), "table": md, "report": str(out / report_name), "summary": summary}

@@ -86,9 +86,9 @@ def test_alva_posts_one_npz_with_the_bearer_key_and_returns_the_score():
     ev = alva(svc, api_key="sekret", options={"segment_length": 5})
     ep = episode(7)
     ev.submit(ep)
-    assert ep.frames is None  # released: only the npz lives on until it is accepted
     res = wait_results(ev, 1)
     ev.close()
+    assert ep.frames is None  # released once encoded: only the npz lived on until it was accepted
     assert [(r.reward, r.status, r.episode.uid) for r in res] == [(2.0, "done", 7)]
     body = svc.posted[0]["body"]
     assert b'name="trajectory"' in body and b'name="options"' in body and b"PK" in body  # a zip (.npz)
