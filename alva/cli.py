@@ -96,7 +96,13 @@ def serve(
     if not settings.redis_url:
         typer.echo("alva: ALVA_REDIS_URL is not set; point it at Redis, or use `alva up` for an embedded one.", err=True)
         raise typer.Exit(2)
-    uvicorn.run("service.app:create_app", factory=True, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=10)
+    from alva.logs import configure_logging
+
+    configure_logging(settings.log_format, log_level, "api")
+    uvicorn.run(
+        "service.app:create_app", factory=True, host=host, port=port, log_config=None, log_level=log_level,
+        timeout_graceful_shutdown=10,
+    )
 
 
 @app.command()

@@ -21,8 +21,9 @@ class Supervisor:
     children: list[tuple[str, subprocess.Popen]] = field(default_factory=list)
     _stop_requested: bool = False
 
-    def start(self, name: str, args: list[str], env: dict[str, str] | None = None) -> subprocess.Popen:
-        process = subprocess.Popen(args, env=env, start_new_session=True)
+    def start(self, name: str, args: list[str], env: dict[str, str] | None = None, log=None) -> subprocess.Popen:
+        """Start a child; `log`, an open file, takes its stdout and stderr (default: ours)."""
+        process = subprocess.Popen(args, env=env, start_new_session=True, stdout=log, stderr=log)
         self.children.append((name, process))
         return process
 

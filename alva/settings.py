@@ -57,6 +57,10 @@ class Settings(BaseSettings):
     vlm_max_tokens_stage1: int = Field(512, description="Token budget of one segment summary.")
     vlm_max_tokens_stage2: int = Field(16, description="Token budget of the Stage-2 answer.")
     vlm_temperature: float = Field(0.0, description="Sampling temperature (0: greedy).")
+    vlm_max_concurrency: int = Field(
+        0, ge=0, description="Most VLM requests in flight across all workers sharing this Redis (0: no cap)."
+    )
+    vlm_max_rpm: int = Field(0, ge=0, description="Most VLM requests per minute across all workers (0: no limit).")
     hf_device: str = Field("cpu", description="torch device of the `hf` provider (`cpu`, `cuda`, ...).")
 
     # --- The composite image (Ω) -----------------------------------------------------------
@@ -81,6 +85,12 @@ class Settings(BaseSettings):
     default_segment_length: int = Field(10, ge=2, description="Frames per segment F when a request gives none.")
     max_segment_length: int = Field(64, ge=2, description="Largest `segment_length` a request may ask for.")
     max_wait_s: float = Field(120.0, description="Longest `?wait=` a GET may hold the request.")
+
+    # --- Operations ------------------------------------------------------------------------
+    log_format: Literal["json", "text"] = Field(
+        "json", description="`json`: one JSON object per log line, with `assessment_id` where it applies."
+    )
+    log_level: str = Field("INFO", description="Level of the service's and workers' logs.")
 
 
 @lru_cache

@@ -9,6 +9,8 @@ Keys, all under `ALVA_KEY_PREFIX` (default `alva`) and all expiring after `ALVA_
 - `{p}:done:{id}`        pub/sub channel: one message when the assessment reaches a final status
 - `{p}:stats:final`      hash: count of assessments by final status (exported on /metrics)
 - `{p}:vlm`              hash: worker name -> "provider:model" of the live workers (for /readyz)
+- `{p}:c:{id}`           hash: a pairwise comparison (POST /compare): `meta` (JSON), `status`, `result` (JSON)
+- `{p}:cdone:{id}`       pub/sub channel: one message when the comparison reaches a final status
 """
 
 from __future__ import annotations
@@ -68,6 +70,16 @@ class Keys:
 
     def stage2_job_id(self, aid: str) -> str:
         return f"{aid}-s2"
+
+    # Pairwise comparisons (POST /compare): one record and one job on the Stage-2 queue each.
+    def comparison(self, cid: str) -> str:
+        return f"{self.prefix}:c:{cid}"
+
+    def comparison_done_channel(self, cid: str) -> str:
+        return f"{self.prefix}:cdone:{cid}"
+
+    def compare_job_id(self, cid: str) -> str:
+        return f"{cid}-cmp"
 
 
 def _text(value: Any) -> str | None:

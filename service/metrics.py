@@ -1,4 +1,4 @@
-"""Prometheus metrics of the API process, plus queue and worker state read from Redis at scrape.
+"""Prometheus metrics of the API process, plus what the workers record, read from Redis at scrape.
 
 Workers are separate processes (often on other machines), so what they know is read from the
 shared Redis when /metrics is scraped: queue depths, live workers, assessments by final status.
@@ -14,6 +14,7 @@ from rq import Queue, Worker
 from rq.registry import StartedJobRegistry
 from rq.serializers import JSONSerializer
 
+from alva.shared_metrics import SharedMetrics
 from alva.store import Keys
 
 REGISTRY = CollectorRegistry()
@@ -45,6 +46,7 @@ class QueueCollector:
             workers.add_metric([], Worker.count(queue=Queue(self.keys.stage1_queue, connection=self.redis)))
             for status, count in self.redis.hgetall(self.keys.final_stats).items():
                 final.add_metric([status.decode()], int(count))
+            shared = list(SharedMetrics(self.redis, self.keys.prefix).collect())
         except RedisError:
             return  # /metrics stays up when Redis is down; /readyz reports it
-        yield from (depth, running, workers, final)
+        yield from (depth, running, workers, final, *shared)

@@ -57,7 +57,7 @@ def alva_stack(redis_url, fake_vlm_server):
     """
     started: list[Supervisor] = []
 
-    def make(workers: int = 1, env: dict | None = None, ready_timeout_s: float = 60) -> Stack:
+    def make(workers: int = 1, env: dict | None = None, ready_timeout_s: float = 60, worker_log=None) -> Stack:
         stack_env = base_env(redis_url, fake_vlm_server)
         stack_env.update(env or {})
         port = free_port()
@@ -66,7 +66,7 @@ def alva_stack(redis_url, fake_vlm_server):
         me = [sys.executable, "-m", "alva"]
         supervisor.start("api", me + ["serve", "--port", str(port), "--log-level", "warning"], stack_env)
         if workers:
-            supervisor.start("workers", me + ["worker", "-n", str(workers)], stack_env)
+            supervisor.start("workers", me + ["worker", "-n", str(workers)], stack_env, log=worker_log)
         stack = Stack(f"http://127.0.0.1:{port}", stack_env["ALVA_KEY_PREFIX"], stack_env, supervisor)
         headers = {"Authorization": f"Bearer {stack_env['ALVA_API_KEY']}"} if stack_env.get("ALVA_API_KEY") else {}
 

@@ -8,7 +8,9 @@ A job that raises is failed by RQ; its failure callback records why, so the asse
 from __future__ import annotations
 
 import json
+import logging
 import time
+from contextlib import contextmanager
 
 from redis import Redis
 from rq import get_current_job
@@ -16,7 +18,9 @@ from rq.exceptions import NoSuchJobError
 from rq.job import Job, JobStatus
 from rq.serializers import JSONSerializer
 
+from alva.logs import current_assessment
 from alva.settings import get_settings
+from alva.shared_metrics import STAGE_DURATION, VLM_CALL_DURATION, SharedMetrics
 from alva.store import Keys, utcnow
 from worker.composite import build_composite, decode_frames, encode_image
 from worker.prompts import prompt_version, stage1_prompt, stage2_prompt
@@ -29,6 +33,29 @@ if redis.call('HGET', KEYS[1], 'status') == 'queued' then
   redis.call('HSET', KEYS[1], 'status', 'running', 'provider', ARGV[1], 'model', ARGV[2], 'prompt_version', ARGV[3])
 end
 """
+
+
+log = logging.getLogger("alva.worker")
+
+
+@contextmanager
+def _stage(redis: Redis, prefix: str, aid: str, stage: str):
+    """Tags the job's log lines with the assessment id, and times the stage."""
+    token = current_assessment.set(aid)
+    began = time.perf_counter()
+    try:
+        yield
+    finally:
+        SharedMetrics(redis, prefix).observe(STAGE_DURATION, time.perf_counter() - began, stage=stage)
+        current_assessment.reset(token)
+
+
+def _timed_call(redis: Redis, prefix: str, vlm, stage: str, prompt: str, images: list[bytes], max_tokens: int) -> tuple[str, float]:
+    began = time.perf_counter()
+    try:
+        return vlm.complete(prompt, images, max_tokens), round(time.perf_counter() - began, 4)
+    finally:
+        SharedMetrics(redis, prefix).observe(VLM_CALL_DURATION, time.perf_counter() - began, provider=vlm.provider, stage=stage)
 
 
 def _context() -> tuple[Redis, Keys, int]:
@@ -47,6 +74,11 @@ def summarise_segment(assessment_id: str, index: int) -> dict:
     """Stage 1: build segment `index`'s composite, ask the VLM how the scene changed."""
     settings = get_settings()
     redis, keys, ttl = _context()
+    with _stage(redis, keys.prefix, assessment_id, "stage1"):
+        return _summarise(settings, redis, keys, ttl, assessment_id, index)
+
+
+def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str, index: int) -> dict:
     meta = _meta(redis, keys, assessment_id)
     start, end = meta["segments"][index]
     options = meta["options"]
@@ -72,10 +104,9 @@ def summarise_segment(assessment_id: str, index: int) -> dict:
         use_actions=options["use_actions"],
         use_timesteps=options["use_timesteps"],
     )
-    began = time.perf_counter()
-    summary = vlm.complete(prompt, [image], settings.vlm_max_tokens_stage1)
-    latency = round(time.perf_counter() - began, 4)
+    summary, latency = _timed_call(redis, keys.prefix, vlm, "stage1", prompt, [image], settings.vlm_max_tokens_stage1)
     redis.hset(seg_key, mapping={"status": "done", "summary": summary, "latency_s": latency, "finished_at": utcnow()})
+    log.info("segment %d (frames %d-%d) summarised in %.2f s", index, start, end, latency)
     return {"summary": summary, "latency_s": latency}
 
 
@@ -83,6 +114,11 @@ def score_assessment(assessment_id: str, stage1_job_ids: list[str]) -> dict:
     """Stage 2: score the ordered summaries, or end the assessment `failed` if a segment failed."""
     settings = get_settings()
     redis, keys, _ = _context()
+    with _stage(redis, keys.prefix, assessment_id, "stage2"):
+        return _score(settings, redis, keys, assessment_id, stage1_job_ids)
+
+
+def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_ids: list[str]) -> dict:
     meta = _meta(redis, keys, assessment_id)
     vlm = get_vlm()
     summaries, failures = [], []
@@ -102,9 +138,8 @@ def score_assessment(assessment_id: str, stage1_job_ids: list[str]) -> dict:
         return finalize(redis, keys, assessment_id, "failed", vlm=vlm, error="Stage 1 failed: " + "; ".join(failures))
 
     prompt = stage2_prompt(meta["instruction"], summaries)
-    began = time.perf_counter()
-    response = vlm.complete(prompt, [], settings.vlm_max_tokens_stage2)
-    stage2 = {"response": response, "latency_s": round(time.perf_counter() - began, 4)}
+    response, latency = _timed_call(redis, keys.prefix, vlm, "stage2", prompt, [], settings.vlm_max_tokens_stage2)
+    stage2 = {"response": response, "latency_s": latency}
     score = parse_score(response)
     if score is None:
         return finalize(
@@ -131,6 +166,7 @@ def finalize(redis: Redis, keys: Keys, aid: str, status: str, vlm=None, **result
         pipe.hincrby(keys.final_stats, status, 1)
         pipe.publish(keys.done_channel(aid), status)
         pipe.execute()
+    log.info("assessment %s %s (score %s)", aid, status, result["score"], extra={"error": result["error"]})
     return {"status": status, **result}
 
 

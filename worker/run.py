@@ -11,6 +11,7 @@ from redis import Redis
 from rq import Queue, SimpleWorker, Worker
 from rq.serializers import JSONSerializer
 
+from alva.logs import configure_logging
 from alva.settings import Settings
 from alva.store import Keys
 from worker.vlm import get_vlm
@@ -42,6 +43,7 @@ def run_worker(settings: Settings, burst: bool = False) -> None:
     """Serve jobs until stopped (SIGTERM: finish the current job, then exit; a second: at once)."""
     if not settings.redis_url:
         raise SystemExit("ALVA_REDIS_URL is not set: a worker needs the Redis the API writes to")
+    configure_logging(settings.log_format, settings.log_level, "worker")
     vlm = get_vlm()  # fail fast on a bad configuration; a local model loads here, once
     redis = Redis.from_url(settings.redis_url)
     keys = Keys(settings.key_prefix)
@@ -53,6 +55,6 @@ def run_worker(settings: Settings, burst: bool = False) -> None:
     redis.hset(keys.worker_vlms, name, f"{vlm.provider}:{vlm.model}")
     log.info("worker %s: provider %s, model %s, queues %s", name, vlm.provider, vlm.model, [q.name for q in queues])
     try:
-        worker.work(burst=burst, logging_level="INFO", with_scheduler=False)
+        worker.work(burst=burst, logging_level=settings.log_level.upper(), with_scheduler=False)
     finally:
         redis.hdel(keys.worker_vlms, name)

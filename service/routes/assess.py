@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import re
 import time
 
@@ -19,6 +20,7 @@ from service.schemas import Accepted, AssessmentOut, ErrorOut
 from service.submit import create_assessment
 
 router = APIRouter(tags=["assessments"])
+log = logging.getLogger("alva.api")
 ID_PATTERN = re.compile(r"^[0-9a-f]{32}$")
 
 _ERRORS = {
@@ -112,6 +114,7 @@ async def post_assess(request: Request, response: Response, settings: SettingsDe
         )
     accepted = await run_in_threadpool(create_assessment, redis, settings, trajectory)
     ASSESSMENTS_ACCEPTED.inc()
+    log.info("accepted assessment %s: %d frames, %d segments", accepted["id"], accepted["num_frames"], accepted["num_segments"])
     response.headers["Location"] = f"/assess/{accepted['id']}"
     return accepted
 

@@ -5,7 +5,10 @@ Each provider module is imported only when chosen, so torch and transformers loa
 
 from __future__ import annotations
 
+import hashlib
 from functools import lru_cache
+
+from redis import Redis
 
 from alva.settings import Settings, get_settings
 from worker.vlm.base import VLM, VLMError
@@ -13,8 +16,12 @@ from worker.vlm.base import VLM, VLMError
 __all__ = ["VLM", "VLMError", "make_vlm", "get_vlm"]
 
 
-def make_vlm(settings: Settings) -> VLM:
-    """Build the provider the settings name; a clear error when none or an incomplete one is set."""
+def make_vlm(settings: Settings, redis=None) -> VLM:
+    """Build the provider the settings name; a clear error when none or an incomplete one is set.
+
+    With `redis`, the openai provider records its errors and retries in the shared metrics and
+    obeys the concurrency and rate limits shared by every worker on that Redis.
+    """
     provider = settings.vlm_provider
     if provider is None:
         raise VLMError("no VLM configured: set ALVA_VLM_PROVIDER to openai, hf or mock")
@@ -27,7 +34,18 @@ def make_vlm(settings: Settings) -> VLM:
     if provider == "openai":
         from worker.vlm.openai import OpenAIVLM
 
-        return OpenAIVLM.from_settings(settings)
+        if redis is None:
+            return OpenAIVLM.from_settings(settings)
+        from alva.shared_metrics import SharedMetrics
+        from worker.limits import SharedLimiter
+
+        metrics = SharedMetrics(redis, settings.key_prefix)
+        scope = f"{settings.key_prefix}:limit:{hashlib.sha256(settings.vlm_base_url.encode()).hexdigest()[:10]}"
+        limiter = SharedLimiter(
+            redis, scope, settings.vlm_max_concurrency, settings.vlm_max_rpm,
+            lease_s=settings.vlm_timeout_s + 30, max_wait_s=settings.job_timeout_s / 2, metrics=metrics,
+        )
+        return OpenAIVLM.from_settings(settings, limiter=limiter, metrics=metrics)
     from worker.vlm.hf import HFVLM
 
     return HFVLM.from_settings(settings)
@@ -36,4 +54,6 @@ def make_vlm(settings: Settings) -> VLM:
 @lru_cache
 def get_vlm() -> VLM:
     """The worker process's provider, built once (a local model is loaded once per process)."""
-    return make_vlm(get_settings())
+    settings = get_settings()
+    redis = Redis.from_url(settings.redis_url) if settings.redis_url else None
+    return make_vlm(settings, redis)

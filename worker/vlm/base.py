@@ -6,7 +6,15 @@ from typing import Protocol, Sequence
 
 
 class VLMError(Exception):
-    """A VLM call failed for good (after the provider's own retries); the job fails with it."""
+    """A VLM call failed for good (after the provider's own retries); the job fails with it.
+
+    `kind` names the failure for the metrics: timeout, connection, http_429, http_5xx,
+    http_4xx, malformed, limit, or other.
+    """
+
+    def __init__(self, message: str, kind: str = "other"):
+        super().__init__(message)
+        self.kind = kind
 
 
 class VLM(Protocol):

@@ -10,20 +10,23 @@ from __future__ import annotations
 import base64
 import email.utils
 import time
+from contextlib import nullcontext
 from typing import Sequence
 
 import httpx
 from tenacity import Retrying, retry_if_exception_type, stop_after_attempt, wait_exponential_jitter
 
 from alva.settings import Settings
+from alva.shared_metrics import VLM_ERRORS, VLM_RETRIES, SharedMetrics
+from worker.limits import LimitTimeout, SharedLimiter
 from worker.vlm.base import VLMError
 
 
 class TransientVLMError(VLMError):
     """Worth retrying: the server was busy, slow or unreachable."""
 
-    def __init__(self, message: str, retry_after: float | None = None):
-        super().__init__(message)
+    def __init__(self, message: str, kind: str, retry_after: float | None = None):
+        super().__init__(message, kind)
         self.retry_after = retry_after
 
 
@@ -50,11 +53,11 @@ def answer_text(body: object) -> str:
     try:
         content = body["choices"][0]["message"]["content"]  # type: ignore[index]
     except (KeyError, IndexError, TypeError):
-        raise VLMError("malformed response: no choices[0].message.content") from None
+        raise VLMError("malformed response: no choices[0].message.content", "malformed") from None
     if isinstance(content, list):
         content = "".join(p.get("text", "") for p in content if isinstance(p, dict))
     if not isinstance(content, str):
-        raise VLMError("malformed response: choices[0].message.content holds no text")
+        raise VLMError("malformed response: choices[0].message.content holds no text", "malformed")
     return content
 
 
@@ -71,9 +74,13 @@ class OpenAIVLM:
         backoff_s: float = 1.0,
         backoff_max_s: float = 30.0,
         temperature: float = 0.0,
+        limiter: SharedLimiter | None = None,
+        metrics: SharedMetrics | None = None,
     ):
         self.model = model
         self.temperature = temperature
+        self.limiter = limiter
+        self.metrics = metrics
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self.client = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout_s, headers=headers)
         exponential = wait_exponential_jitter(initial=backoff_s, max=backoff_max_s)
@@ -84,15 +91,20 @@ class OpenAIVLM:
                 return min(exc.retry_after, backoff_max_s)
             return exponential(state)
 
+        def count_retry(state) -> None:
+            if self.metrics:
+                self.metrics.inc(VLM_RETRIES, provider=self.provider, kind=state.outcome.exception().kind)
+
         self.retrying = Retrying(
             stop=stop_after_attempt(max_attempts),
             wait=wait,
             retry=retry_if_exception_type(TransientVLMError),
+            before_sleep=count_retry,
             reraise=True,
         )
 
     @classmethod
-    def from_settings(cls, settings: Settings) -> "OpenAIVLM":
+    def from_settings(cls, settings: Settings, limiter: SharedLimiter | None = None, metrics: SharedMetrics | None = None) -> "OpenAIVLM":
         key = settings.vlm_api_key.get_secret_value() if settings.vlm_api_key else None
         return cls(
             base_url=settings.vlm_base_url,
@@ -103,6 +115,8 @@ class OpenAIVLM:
             backoff_s=settings.vlm_backoff_s,
             backoff_max_s=settings.vlm_backoff_max_s,
             temperature=settings.vlm_temperature,
+            limiter=limiter,
+            metrics=metrics,
         )
 
     def complete(self, prompt: str, images: Sequence[bytes], max_tokens: int) -> str:
@@ -117,24 +131,44 @@ class OpenAIVLM:
             "max_tokens": max_tokens,
             "temperature": self.temperature,
         }
-        return self.retrying(self._call, body)
+        return self.retrying(self._attempt, body)
 
-    def _call(self, body: dict) -> str:
+    def _attempt(self, body: dict) -> str:
+        """One request, under the shared limits; a failure is counted by kind, then raised."""
         try:
-            response = self.client.post("/chat/completions", json=body)
+            try:
+                with self.limiter.slot() if self.limiter else nullcontext():
+                    response = self._post(body)
+            except LimitTimeout as exc:
+                raise TransientVLMError(str(exc), "limit") from None
+            return self._answer(response)
+        except VLMError as exc:
+            if self.metrics:
+                self.metrics.inc(VLM_ERRORS, provider=self.provider, kind=exc.kind)
+            raise
+
+    def _post(self, body: dict) -> httpx.Response:
+        try:
+            return self.client.post("/chat/completions", json=body)
         except httpx.TimeoutException as exc:
-            raise TransientVLMError(f"VLM call timed out ({exc.__class__.__name__})") from None
+            raise TransientVLMError(f"VLM call timed out ({exc.__class__.__name__})", "timeout") from None
         except httpx.TransportError as exc:
-            raise TransientVLMError(f"VLM unreachable ({exc.__class__.__name__}: {exc})") from None
+            raise TransientVLMError(f"VLM unreachable ({exc.__class__.__name__}: {exc})", "connection") from None
+
+    @staticmethod
+    def _answer(response: httpx.Response) -> str:
         status = response.status_code
         if status == 429 or status >= 500:
             raise TransientVLMError(
-                f"VLM answered HTTP {status}", retry_after=parse_retry_after(response.headers.get("retry-after"))
+                f"VLM answered HTTP {status}",
+                "http_429" if status == 429 else "http_5xx",
+                retry_after=parse_retry_after(response.headers.get("retry-after")),
             )
         if status >= 400:
-            raise VLMError(f"VLM refused the request: HTTP {status}: {response.text[:300]}")
+            raise VLMError(f"VLM refused the request: HTTP {status}: {response.text[:300]}", "http_4xx")
         try:
             payload = response.json()
         except ValueError:
-            raise VLMError(f"malformed response: not JSON ({response.text[:100]!r})") from None
+            raise VLMError(f"malformed response: not JSON ({response.text[:100]!r})", "malformed") from None
         return answer_text(payload)
+

@@ -1,0 +1,237 @@
+"""POST /compare and GET /compare/{id}: pairwise preference between two assessed trajectories.
+
+The preference-based counterpart of the evaluative score: the VLM is given the Stage-1 summaries
+of two assessments of the same instruction and asked which made more progress. The summaries are
+reused from Redis (no image is sent again); one text-only VLM call per comparison, in one RQ job
+on the Stage-2 queue. The answer is valid only if, stripped, it is exactly `A` or `B`.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+import uuid
+from typing import Any, Literal
+
+from fastapi import APIRouter, Query, Response
+from pydantic import BaseModel, ConfigDict, Field
+from redis.exceptions import RedisError
+from rq import Queue
+from rq.callbacks import Callback
+from rq.job import Job
+from rq.serializers import JSONSerializer
+
+from alva.store import FINAL_STATUSES, Keys, utcnow
+from service.deps import AsyncRedisDep, KeysDep, RedisDep, SettingsDep
+from service.errors import AlvaError, InvalidTrajectory, NotFound, QueueUnavailable
+from service.schemas import ErrorOut
+
+router = APIRouter(tags=["comparisons"])
+ID_PATTERN = re.compile(r"^[0-9a-f]{32}$")
+
+# Named by import path, so the API never imports the workers' code.
+COMPARE_FUNC = "worker.compare.compare_pair"
+COMPARE_FAILURE = "worker.compare.on_compare_failure"
+
+
+class NotReady(AlvaError):
+    """A referenced assessment has no complete set of Stage-1 summaries (yet, or ever)."""
+
+    status_code = 409
+
+
+class CompareIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    a: str = Field(description="Id of the first assessment (shown to the VLM as agent A).")
+    b: str = Field(description="Id of the second assessment (agent B); same instruction as `a`.")
+    metadata: Any = Field(None, description="Any JSON, echoed back in the result.")
+
+
+class CompareAccepted(BaseModel):
+    id: str
+    status: Literal["queued"]
+    a: str
+    b: str
+
+
+class ComparisonOut(BaseModel):
+    id: str
+    status: Literal["queued", "running", "done", "invalid", "failed"]
+    preferred: Literal["a", "b"] | None = Field(None, description="Set only when status is done.")
+    a: str
+    b: str
+    response: str | None = Field(None, description="The raw VLM answer (kept as is when it is invalid).")
+    latency_s: float | None = Field(None, description="Seconds of the comparison's VLM call.")
+    error: str | None = None
+    provider: str | None = None
+    model: str | None = None
+    prompt_version: str | None = None
+    instruction: str
+    metadata: Any = None
+    created_at: str
+    finished_at: str | None = None
+
+
+_POST_ERRORS = {
+    code: {"model": ErrorOut, "description": text}
+    for code, text in {
+        401: "Missing or wrong API key (when ALVA_API_KEY is set).",
+        404: "`a` or `b` names no assessment (never existed, or expired).",
+        409: "An assessment's Stage-1 summaries are not all ready (retry later), or one of its segments failed (never).",
+        422: "Malformed body, `a` equal to `b`, or the two assessments have different instructions.",
+        503: "The queue (Redis) cannot be reached; nothing was stored.",
+    }.items()
+}
+
+
+def _text(value) -> str | None:
+    return value.decode() if isinstance(value, bytes) else value
+
+
+def _check_summaries(redis, keys: Keys, field: str, aid: str) -> dict:
+    """The assessment's meta, once every segment has its summary; 404 / 409 otherwise."""
+    if not ID_PATTERN.match(aid):
+        raise NotFound(f"{field}: no assessment with id {aid!r} (ids are 32 hex digits, from POST /assess)")
+    raw = redis.hget(keys.assessment(aid), "meta")
+    if raw is None:
+        raise NotFound(f"{field}: no assessment with id {aid!r}: it never existed or has expired (ALVA_DATA_TTL_S)")
+    meta = json.loads(raw)
+    with redis.pipeline(transaction=False) as pipe:
+        for k in range(len(meta["segments"])):
+            pipe.hmget(keys.segment(aid, k), "status", "error")
+        segments = pipe.execute()
+    failed = [(k, _text(err)) for k, (status, err) in enumerate(segments) if _text(status) == "failed"]
+    if failed:
+        k, err = failed[0]
+        raise NotReady(
+            f"{field}: assessment {aid} has a failed segment ({k}: {err}); its summaries will never be ready, "
+            "so it cannot be compared"
+        )
+    done = sum(_text(status) == "done" for status, _ in segments)
+    if done < len(segments):
+        raise NotReady(
+            f"{field}: assessment {aid} has {done} of {len(segments)} segment summaries; retry once "
+            f"GET /assess/{aid} shows every segment done (or the assessment final)"
+        )
+    return meta
+
+
+@router.post(
+    "/compare",
+    status_code=202,
+    response_model=CompareAccepted,
+    responses=_POST_ERRORS,
+    summary="Ask which of two assessed trajectories made more progress (answers at once)",
+)
+def post_compare(body: CompareIn, response: Response, redis: RedisDep, keys: KeysDep, settings: SettingsDep) -> dict:
+    if body.a == body.b:
+        raise InvalidTrajectory("b: must differ from a; a comparison needs two different assessments")
+    meta_a = _check_summaries(redis, keys, "a", body.a)
+    meta_b = _check_summaries(redis, keys, "b", body.b)
+    if meta_a["instruction"] != meta_b["instruction"]:
+        raise InvalidTrajectory(
+            f"b: its instruction ({meta_b['instruction']!r}) differs from a's ({meta_a['instruction']!r}); "
+            "a preference compares two attempts at one instruction"
+        )
+    cid = uuid.uuid4().hex
+    meta = {
+        "id": cid,
+        "a": body.a,
+        "b": body.b,
+        "instruction": meta_a["instruction"],
+        "metadata": body.metadata,
+        "created_at": utcnow(),
+    }
+    ttl = settings.data_ttl_s
+    queue = Queue(keys.stage2_queue, connection=redis, serializer=JSONSerializer)
+    job = Job.create(
+        COMPARE_FUNC,
+        args=[cid],
+        id=keys.compare_job_id(cid),
+        description=f"compare {body.a} (A) with {body.b} (B)",
+        on_failure=Callback(COMPARE_FAILURE),
+        connection=redis,
+        serializer=JSONSerializer,
+        timeout=settings.job_timeout_s,
+        result_ttl=ttl,
+        failure_ttl=ttl,
+    )
+    try:
+        with redis.pipeline(transaction=True) as pipe:
+            pipe.multi()
+            pipe.hset(keys.comparison(cid), mapping={"meta": json.dumps(meta), "status": "queued"})
+            pipe.expire(keys.comparison(cid), ttl)
+            queue.enqueue_job(job, pipeline=pipe)
+            pipe.execute()
+    except RedisError as exc:
+        raise QueueUnavailable(
+            f"the queue (Redis) cannot be reached ({exc.__class__.__name__}); nothing was stored, retry later"
+        ) from None
+    response.headers["Location"] = f"/compare/{cid}"
+    return {"id": cid, "status": "queued", "a": body.a, "b": body.b}
+
+
+def assemble_comparison(record: dict) -> dict:
+    """The public JSON of a comparison (the GET /compare/{id} body) from its raw Redis hash."""
+    text = {_text(k): _text(v) for k, v in record.items()}
+    meta = json.loads(text["meta"])
+    result = json.loads(text["result"]) if text.get("result") else {}
+    status = text.get("status", "queued")
+    return {
+        "id": meta["id"],
+        "status": status,
+        "preferred": result.get("preferred") if status == "done" else None,
+        "a": meta["a"],
+        "b": meta["b"],
+        "response": result.get("response"),
+        "latency_s": result.get("latency_s"),
+        "error": result.get("error"),
+        "provider": result.get("provider") or text.get("provider"),
+        "model": result.get("model") or text.get("model"),
+        "prompt_version": result.get("prompt_version") or text.get("prompt_version"),
+        "instruction": meta["instruction"],
+        "metadata": meta.get("metadata"),
+        "created_at": meta["created_at"],
+        "finished_at": result.get("finished_at"),
+    }
+
+
+def _not_found(cid: str) -> NotFound:
+    return NotFound(f"no comparison with id {cid!r}: it never existed or has expired (ALVA_DATA_TTL_S)")
+
+
+async def _load(async_redis, keys: Keys, cid: str) -> dict | None:
+    record = await async_redis.hgetall(keys.comparison(cid))
+    return assemble_comparison(record) if record else None
+
+
+@router.get("/compare/{comparison_id}", response_model=ComparisonOut, responses={404: {"model": ErrorOut}, 401: {"model": ErrorOut}})
+async def get_comparison(
+    comparison_id: str,
+    async_redis: AsyncRedisDep,
+    keys: KeysDep,
+    settings: SettingsDep,
+    wait: float = Query(0, ge=0, description="Hold the request up to this many seconds until the comparison is final."),
+) -> dict:
+    """The comparison; with `?wait=S`, answered as soon as it is final or after S seconds."""
+    if not ID_PATTERN.match(comparison_id):
+        raise _not_found(comparison_id)
+    result = await _load(async_redis, keys, comparison_id)
+    if result is None:
+        raise _not_found(comparison_id)
+    if result["status"] in FINAL_STATUSES or wait <= 0:
+        return result
+    deadline = time.monotonic() + min(wait, settings.max_wait_s)
+    async with async_redis.pubsub() as pubsub:
+        await pubsub.subscribe(keys.comparison_done_channel(comparison_id))
+        # Re-read after subscribing, so a finish between the first read and now is not missed.
+        while (result := await _load(async_redis, keys, comparison_id)) and result["status"] not in FINAL_STATUSES:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            await pubsub.get_message(ignore_subscribe_messages=True, timeout=min(left, 1.0))
+    if result is None:
+        raise _not_found(comparison_id)
+    return result
