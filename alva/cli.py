@@ -138,7 +138,7 @@ def worker(
 @app.command()
 def assess(
     path: Path = typer.Argument(..., exists=True, help="A .npz, a video, or a folder of frames."),
-    url: str = typer.Option("http://127.0.0.1:8000", envvar="ALVA_URL", help="The service's base URL."),
+    url: str = typer.Option("http://127.0.0.1:8000", envvar="ALVA_SERVICE_URL", help="The service's base URL."),
     actions: Optional[str] = typer.Option(None, help='JSON array of action names, or @file.json (videos, folders).'),
     instruction: Optional[str] = typer.Option(None, help="The instruction (else from the .npz or instruction.txt)."),
     segment_length: Optional[int] = typer.Option(None, help="Frames per segment (default: the service's, 10)."),
@@ -178,13 +178,41 @@ def assess(
     raise typer.Exit(c.exit_code(result))
 
 
+@app.command()
+def ready(
+    url: str = typer.Option("http://127.0.0.1:8000", envvar="ALVA_SERVICE_URL", help="The service's base URL."),
+    api_key: Optional[str] = typer.Option(None, envvar="ALVA_API_KEY", help="Bearer token, when the service needs one."),
+    timeout: float = typer.Option(5.0, help="Seconds to wait for the answer."),
+) -> None:
+    """Exit 0 when GET /readyz says ready, 1 otherwise (a health check for containers and scripts)."""
+    import httpx
+
+    headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+    try:
+        response = httpx.get(url.rstrip("/") + "/readyz", headers=headers, timeout=timeout)
+    except httpx.HTTPError as exc:
+        typer.echo(f"not ready: {url} cannot be reached ({exc})", err=True)
+        raise typer.Exit(1)
+    body = response.json() if response.headers.get("content-type", "").startswith("application/json") else {}
+    if response.status_code != 200:
+        typer.echo(f"not ready: HTTP {response.status_code}: {body.get('detail', response.text)}", err=True)
+        raise typer.Exit(1)
+    typer.echo(f"ready: {body.get('workers')} worker(s), VLM {', '.join(body.get('vlm', []))}")
+
+
 def _mount_optional_parts() -> None:
-    """`alva train` comes from trainer/ (its heavy imports stay inside its commands)."""
+    """`alva train` comes from trainer/, `alva eval` from evaluation/ (heavy imports stay inside their commands)."""
     try:
         from trainer.cli import app as train_app
     except ImportError:
+        pass
+    else:
+        app.add_typer(train_app, name="train")
+    try:
+        from evaluation.cli import app as eval_app
+    except ImportError:
         return
-    app.add_typer(train_app, name="train")
+    app.add_typer(eval_app, name="eval")
 
 
 _mount_optional_parts()

@@ -1,0 +1,40 @@
+# One image for the api, the workers, the dashboard and (target `trainer`) the trainer.
+#   docker build -t alva .                      # api, worker, dashboard: no torch
+#   docker build --target trainer -t alva-trainer .
+#   docker build --target hf -t alva-hf .        # workers with the local `hf` provider
+FROM python:3.11-slim AS base
+ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+# OpenCV (headless) needs glib; curl-free health checks use `alva ready`.
+RUN apt-get update && apt-get install -y --no-install-recommends libglib2.0-0 && rm -rf /var/lib/apt/lists/* \
+    && useradd --create-home --uid 1000 alva
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY alva ./alva
+COPY service ./service
+COPY worker ./worker
+COPY prompts ./prompts
+COPY trainer ./trainer
+RUN pip install ".[dashboard]"
+USER alva
+EXPOSE 8000
+# SIGTERM: uvicorn drains, RQ workers finish their current job (warm shutdown).
+STOPSIGNAL SIGTERM
+CMD ["alva", "serve", "--host", "0.0.0.0", "--port", "8000"]
+
+# torch comes from TORCH_INDEX_URL when given (set it to PyTorch's CPU wheel index for a small
+# image), else from the default index.
+FROM base AS trainer
+ARG TORCH_INDEX_URL=""
+USER root
+RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install --index-url "$TORCH_INDEX_URL" torch==2.13.0; fi \
+    && pip install ".[trainer]"
+USER alva
+CMD ["alva", "train", "--help"]
+
+FROM base AS hf
+ARG TORCH_INDEX_URL=""
+USER root
+RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install --index-url "$TORCH_INDEX_URL" torch==2.13.0; fi \
+    && pip install ".[hf]"
+USER alva
+CMD ["alva", "worker"]
