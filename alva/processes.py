@@ -8,11 +8,20 @@ at the end of it. Every child is gone within `grace_s` of the stop.
 
 from __future__ import annotations
 
+import ctypes
 import signal
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
+
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """Linux: the child gets SIGTERM when its supervisor dies, even by SIGKILL, so none is orphaned."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 @dataclass
@@ -23,7 +32,9 @@ class Supervisor:
 
     def start(self, name: str, args: list[str], env: dict[str, str] | None = None, log=None) -> subprocess.Popen:
         """Start a child; `log`, an open file, takes its stdout and stderr (default: ours)."""
-        process = subprocess.Popen(args, env=env, start_new_session=True, stdout=log, stderr=log)
+        process = subprocess.Popen(
+            args, env=env, start_new_session=True, stdout=log, stderr=log, preexec_fn=die_with_parent
+        )
         self.children.append((name, process))
         return process
 

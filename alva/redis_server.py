@@ -16,6 +16,8 @@ from pathlib import Path
 from redis import Redis
 from redis.exceptions import RedisError
 
+from alva.processes import die_with_parent
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -51,7 +53,9 @@ class EmbeddedRedis:
         args = [redis_binary(), "--bind", "127.0.0.1", "--port", str(self.port), "--dir", str(self.data_dir),
                 "--save", "", "--protected-mode", "yes", "--logfile", str(self.data_dir / "redis.log")]
         args += ["--appendonly", "yes", "--appendfsync", "everysec"] if self.persist else ["--appendonly", "no"]
-        self.process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.process = subprocess.Popen(
+            args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=die_with_parent
+        )
         client = Redis.from_url(self.url, socket_connect_timeout=0.5)
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:

@@ -27,6 +27,15 @@ class Settings(BaseSettings):
         description="How long an assessment (frames, summaries, result) is kept in Redis, in seconds.",
     )
     job_timeout_s: int = Field(600, description="RQ job timeout for one Stage-1 or Stage-2 job.")
+    job_retries: int = Field(
+        2, ge=0, description="Re-runs of a job whose worker died or was stopped mid-job (not of a VLM that keeps failing)."
+    )
+    job_heartbeat_s: int = Field(
+        10, ge=1, description="Heartbeat of a running job; a job silent for 3 heartbeats is abandoned and re-queued."
+    )
+    maintenance_interval_s: int = Field(
+        15, ge=1, description="How often each worker looks for abandoned jobs (RQ's registry cleaning)."
+    )
     worker_class: Literal["simple", "fork"] = Field(
         "simple",
         description="`simple` runs jobs in the worker process, so a provider (an HTTP pool, a local "

@@ -12,7 +12,7 @@ import uuid
 
 from redis import Redis
 from redis.exceptions import RedisError
-from rq import Queue
+from rq import Queue, Retry
 from rq.callbacks import Callback
 from rq.job import Dependency, Job, JobStatus
 from rq.serializers import JSONSerializer
@@ -56,6 +56,9 @@ def create_assessment(redis: Redis, settings: Settings, trajectory: Trajectory) 
         timeout=settings.job_timeout_s,
         result_ttl=ttl,
         failure_ttl=ttl,
+        # Re-runs a job whose worker died or handed it back; the failure callbacks cancel the
+        # retry for any other error, so a VLM that keeps failing is not asked again.
+        retry=Retry(max=settings.job_retries) if settings.job_retries else None,
     )
     stage1 = Queue(keys.stage1_queue, connection=redis, serializer=JSONSerializer)
     stage2 = Queue(keys.stage2_queue, connection=redis, serializer=JSONSerializer)

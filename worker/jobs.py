@@ -14,7 +14,7 @@ from contextlib import contextmanager
 
 from redis import Redis
 from rq import get_current_job
-from rq.exceptions import NoSuchJobError
+from rq.exceptions import AbandonedJobError, NoSuchJobError
 from rq.job import Job, JobStatus
 from rq.serializers import JSONSerializer
 
@@ -22,6 +22,7 @@ from alva.logs import current_assessment
 from alva.settings import get_settings
 from alva.shared_metrics import STAGE_DURATION, VLM_CALL_DURATION, SharedMetrics
 from alva.store import Keys, utcnow
+from worker.classes import JobHandedBack
 from worker.composite import build_composite, decode_frames, encode_image
 from worker.prompts import prompt_version, stage1_prompt, stage2_prompt
 from worker.scoring import parse_score
@@ -56,6 +57,16 @@ def _timed_call(redis: Redis, prefix: str, vlm, stage: str, prompt: str, images:
         return vlm.complete(prompt, images, max_tokens), round(time.perf_counter() - began, 4)
     finally:
         SharedMetrics(redis, prefix).observe(VLM_CALL_DURATION, time.perf_counter() - began, provider=vlm.provider, stage=stage)
+
+# Writes a final status once: a Stage-2 job run again (its worker died after finishing) changes nothing.
+FINALIZE = """
+local status = redis.call('HGET', KEYS[1], 'status')
+if status == 'done' or status == 'invalid' or status == 'failed' then return 0 end
+redis.call('HSET', KEYS[1], 'status', ARGV[1], 'result', ARGV[2])
+redis.call('HINCRBY', KEYS[2], ARGV[1], 1)
+redis.call('PUBLISH', KEYS[3], ARGV[1])
+return 1
+"""
 
 
 def _context() -> tuple[Redis, Keys, int]:
@@ -161,11 +172,9 @@ def finalize(redis: Redis, keys: Keys, aid: str, status: str, vlm=None, **result
         "prompt_version": _safe_prompt_version(),
         "finished_at": utcnow(),
     }
-    with redis.pipeline(transaction=True) as pipe:
-        pipe.hset(keys.assessment(aid), mapping={"status": status, "result": json.dumps(result)})
-        pipe.hincrby(keys.final_stats, status, 1)
-        pipe.publish(keys.done_channel(aid), status)
-        pipe.execute()
+    if not redis.eval(FINALIZE, 3, keys.assessment(aid), keys.final_stats, keys.done_channel(aid), status, json.dumps(result)):
+        log.warning("assessment %s was already final; this %s result is dropped", aid, status)
+        return {"status": status, **result}
     log.info("assessment %s %s (score %s)", aid, status, result["score"], extra={"error": result["error"]})
     return {"status": status, **result}
 
@@ -181,15 +190,30 @@ def _reason(exc_type, exc_value) -> str:
     return f"{getattr(exc_type, '__name__', exc_type)}: {exc_value}"
 
 
+def _will_run_again(job: Job, exc_type) -> bool:
+    """A job whose worker died or handed it back keeps its retry; any other failure is final."""
+    if exc_type in (AbandonedJobError, JobHandedBack) and job.retries_left:
+        return True
+    job.retries_left = 0  # RQ reads this right after the callback: no retry of a real failure
+    return False
+
+
 def on_segment_failure(job: Job, connection: Redis, exc_type, exc_value, traceback) -> None:
     """Stage-1 failure callback: record why; Stage 2 (allow_failure) then ends the assessment."""
     aid, index = job.args
     keys = Keys(get_settings().key_prefix)
+    if _will_run_again(job, exc_type):
+        log.warning("segment %d of %s: %s; it goes back to the queue", index, aid, _reason(exc_type, exc_value))
+        connection.hset(keys.segment(aid, index), "status", "queued")
+        return
     connection.hset(keys.segment(aid, index), mapping={"status": "failed", "error": _reason(exc_type, exc_value)})
 
 
 def on_stage2_failure(job: Job, connection: Redis, exc_type, exc_value, traceback) -> None:
     aid = job.args[0]
+    if _will_run_again(job, exc_type):
+        log.warning("stage 2 of %s: %s; it goes back to the queue", aid, _reason(exc_type, exc_value))
+        return
     settings = get_settings()
     try:
         vlm = get_vlm()

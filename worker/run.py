@@ -8,35 +8,16 @@ import socket
 import uuid
 
 from redis import Redis
-from rq import Queue, SimpleWorker, Worker
+from rq import Queue
 from rq.serializers import JSONSerializer
 
 from alva.logs import configure_logging
 from alva.settings import Settings
 from alva.store import Keys
+from worker.classes import AlvaForkWorker, AlvaSimpleWorker
 from worker.vlm import get_vlm
 
 log = logging.getLogger("alva.worker")
-
-
-class PromptStopMixin:
-    """RQ's command listener polls with a 60 s timeout, and closing it waits for that poll, so an
-    idle worker took a minute to stop after SIGTERM. Polling every second keeps shutdown prompt."""
-
-    def subscribe(self):
-        self.pubsub = self.connection.pubsub()
-        self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
-        self.pubsub_thread = self.pubsub.run_in_thread(
-            sleep_time=1, daemon=True, exception_handler=self._pubsub_exception_handler
-        )
-
-
-class AlvaSimpleWorker(PromptStopMixin, SimpleWorker):
-    pass
-
-
-class AlvaForkWorker(PromptStopMixin, Worker):
-    pass
 
 
 def run_worker(settings: Settings, burst: bool = False) -> None:
@@ -51,7 +32,14 @@ def run_worker(settings: Settings, burst: bool = False) -> None:
     queues = [Queue(name, connection=redis, serializer=JSONSerializer) for name in (keys.stage2_queue, keys.stage1_queue)]
     worker_class = AlvaSimpleWorker if settings.worker_class == "simple" else AlvaForkWorker
     name = f"{keys.prefix}-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
-    worker = worker_class(queues, name=name, connection=redis, serializer=JSONSerializer)
+    worker_class.heartbeat_s = settings.job_heartbeat_s
+    worker = worker_class(
+        queues, name=name, connection=redis, serializer=JSONSerializer,
+        job_monitoring_interval=settings.job_heartbeat_s, maintenance_interval=settings.maintenance_interval_s,
+        # RQ blocks on the queues for worker_ttl - 15 s and cleans registries only between
+        # blocks: this makes an idle worker look for abandoned jobs every maintenance interval.
+        worker_ttl=settings.maintenance_interval_s + 15,
+    )
     redis.hset(keys.worker_vlms, name, f"{vlm.provider}:{vlm.model}")
     log.info("worker %s: provider %s, model %s, queues %s", name, vlm.provider, vlm.model, [q.name for q in queues])
     try:

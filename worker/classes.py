@@ -1,0 +1,81 @@
+"""ALVA's RQ worker classes: RQ's, with the three changes this service needs.
+
+1. Prompt shutdown. RQ's command listener polls with a 60 s timeout and closing it waits for
+   that poll, so an idle worker took a minute to stop after SIGTERM; it polls every second here.
+2. Abandoned jobs are found fast. A job's execution lives in RQ's StartedJobRegistry for a
+   heartbeat TTL of 3 heartbeats (`ALVA_JOB_HEARTBEAT_S`, default 10 s), renewed while the job
+   runs (for `SimpleWorker` by a thread: RQ renews only forked work horses), and every worker
+   cleans the registries every `ALVA_MAINTENANCE_INTERVAL_S`. A worker killed mid-job (SIGKILL,
+   a lost machine) is noticed within heartbeat TTL + maintenance interval (45 s by default), and
+   RQ re-queues its job (`Retry(max=ALVA_JOB_RETRIES)` on every job) instead of the 11 minutes
+   RQ's defaults would take for a 600 s job timeout.
+3. Hand-back on a forced stop. A second SIGTERM (cold shutdown) interrupts the running job with
+   `JobHandedBack`; the job's failure callback leaves its retry in place, so RQ re-queues it for
+   another worker instead of failing the assessment.
+"""
+
+from __future__ import annotations
+
+import threading
+from datetime import timedelta
+
+from rq import SimpleWorker, Worker
+from rq.utils import now
+from rq.worker import WorkerStatus
+
+
+class JobHandedBack(BaseException):
+    """Raised inside a running job when its worker is stopped for good: the job goes back to its queue."""
+
+
+class AlvaWorkerMixin:
+    heartbeat_s: float = 10.0
+
+    def subscribe(self):
+        self.pubsub = self.connection.pubsub()
+        self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
+        self.pubsub_thread = self.pubsub.run_in_thread(
+            sleep_time=1, daemon=True, exception_handler=self._pubsub_exception_handler
+        )
+
+    def get_heartbeat_ttl(self, job, working_time: float = 0.0) -> int:
+        return int(self.heartbeat_s * 3)
+
+
+class AlvaSimpleWorker(AlvaWorkerMixin, SimpleWorker):
+    """Runs jobs in its own process (the provider is loaded once), renewing their heartbeats."""
+
+    def execute_job(self, job, queue):
+        execution = self.prepare_execution(job)
+        done = threading.Event()
+
+        def beat():
+            while not done.wait(self.heartbeat_s):
+                try:
+                    self.maintain_heartbeats(job, execution)
+                except Exception as exc:  # a missed beat is retried at the next one
+                    self.log.warning("heartbeat of job %s failed: %s", job.id, exc)
+
+        beater = threading.Thread(target=beat, name="alva-heartbeat", daemon=True)
+        beater.start()
+        try:
+            self.perform_job(job, queue, execution)
+        finally:
+            done.set()
+            beater.join()
+            self.set_state(WorkerStatus.IDLE)
+
+    def request_force_stop(self, signum, frame):
+        # RQ ignores a repeat of the first signal within a second (a pool and a terminal both sending it).
+        if self._shutdown_requested_date and now() - self._shutdown_requested_date < timedelta(seconds=1):
+            return
+        job = self.get_current_job() if self.get_state() == WorkerStatus.BUSY else None
+        if job is None:
+            return super().request_force_stop(signum, frame)
+        self.log.warning("Worker %s: cold shut down; handing job %s back to its queue", self.name, job.id)
+        self._stop_requested = True
+        raise JobHandedBack(f"worker {self.name} was stopped")
+
+
+class AlvaForkWorker(AlvaWorkerMixin, Worker):
+    """RQ's default model: a work horse forked per job (RQ renews its heartbeats itself)."""
