@@ -2,8 +2,10 @@
 
 It records every request, and can be scripted: the replies of each stage (a string or a
 function of the request body), a latency per stage, and faults served before normal replies
-(an HTTP status with optional Retry-After, a hang past the client's timeout, a malformed body).
-A request with an `image_url` part is a Stage-1 call; one without is Stage 2.
+(an HTTP status with optional Retry-After, a hang past the client's timeout, a malformed body,
+a connection reset, an answer dripped a byte at a time), or at random for a set share of calls
+(`fail_share`, seeded). A request with an `image_url` part is a Stage-1 call; one without is
+Stage 2.
 
 Run alone (for benchmarks and manual tries): `python tests/fakevlm.py --port 8100`.
 """
@@ -12,7 +14,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import random
 import re
+import socket
+import struct
 import threading
 import time
 from collections import deque
@@ -50,6 +55,8 @@ class Fault:
     hang_s: float = 0.0  # sleep before answering (past the client's timeout: a hang)
     body: bytes | None = None  # a raw body instead of an error JSON (e.g. malformed JSON with 200)
     stage: int | None = None  # only for calls of this stage (1 or 2); None: any call
+    reset: bool = False  # drop the connection with a TCP reset instead of answering
+    drip_s: float = 0.0  # send the (normal) answer one byte every drip_s s: no single read times out
 
 
 @dataclass
@@ -58,6 +65,8 @@ class Call:
     stage: int
     started: float
     ended: float = 0.0
+    headers: dict = field(default_factory=dict)
+    fault: Fault | None = None  # the fault served instead of a normal answer, if any
 
     @property
     def prompt(self) -> str:
@@ -78,6 +87,10 @@ class FakeVLM:
     stage2_latency_s: float = 0.0
     calls: list[Call] = field(default_factory=list)
     faults: deque = field(default_factory=deque)
+    fail_share: float = 0.0  # after the scripted faults: this share of calls gets `share_fault`
+    share_fault: Fault = field(default_factory=lambda: Fault(status=503))
+    seed: int = 0
+    _rng: random.Random = field(default_factory=random.Random)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     # --- scripting ----------------------------------------------------------------------
@@ -89,6 +102,8 @@ class FakeVLM:
         with self._lock:
             self.calls.clear()
             self.faults.clear()
+            self.fail_share, self.share_fault = 0.0, Fault(status=503)
+            self._rng = random.Random(self.seed)
         self.stage1_reply, self.stage2_reply = default_summary, "3"
         self.stage1_latency_s = self.stage2_latency_s = 0.0
 
@@ -112,20 +127,27 @@ class FakeVLM:
                 if fault.stage in (None, stage):
                     self.faults.remove(fault)
                     return fault
+            if self.fail_share and self._rng.random() < self.fail_share:
+                return self.share_fault
         return None
 
-    def handle(self, body: dict) -> tuple[int, dict[str, str], bytes]:
+    def injected(self, stage: int | None = None) -> int:
+        """How many calls (of a stage) were served a fault."""
+        with self._lock:
+            return sum(1 for c in self.calls if c.fault is not None and stage in (None, c.stage))
+
+    def handle(self, body: dict, headers: dict | None = None) -> tuple[int, dict[str, str], bytes, Fault | None]:
         stage = 1 if image_urls(body) else 2
-        call = Call(body=body, stage=stage, started=time.monotonic())
+        call = Call(body=body, stage=stage, started=time.monotonic(), headers=dict(headers or {}))
         with self._lock:
             self.calls.append(call)
-        fault = self._take_fault(stage)
-        if fault is not None:
+        fault = call.fault = self._take_fault(stage)
+        if fault is not None and not fault.drip_s:
             time.sleep(fault.hang_s)
             call.ended = time.monotonic()
             headers = {"Retry-After": fault.retry_after} if fault.retry_after is not None else {}
             payload = fault.body if fault.body is not None else json.dumps({"error": {"message": f"fake fault {fault.status}"}}).encode()
-            return fault.status, headers, payload
+            return fault.status, headers, payload, fault
         time.sleep(self.stage1_latency_s if stage == 1 else self.stage2_latency_s)
         reply = self.stage1_reply if stage == 1 else self.stage2_reply
         text = reply(body) if callable(reply) else reply
@@ -137,10 +159,11 @@ class FakeVLM:
             "choices": [{"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": "stop"}],
             "usage": {"prompt_tokens": 0, "completion_tokens": 0, "total_tokens": 0},
         }
-        return 200, {}, json.dumps(answer).encode()
+        return 200, {}, json.dumps(answer).encode(), fault
 
     def start(self) -> "FakeVLM":
         fake = self
+        self._rng = random.Random(self.seed)
 
         class Handler(BaseHTTPRequestHandler):
             protocol_version = "HTTP/1.1"
@@ -157,9 +180,18 @@ class FakeVLM:
                     body = json.loads(raw)
                 except ValueError:
                     return self._send(400, {}, b'{"error": "bad json"}')
-                self._send(*fake.handle(body))
+                status, headers, payload, fault = fake.handle(body, self.headers)
+                if fault is not None and fault.reset:
+                    return self._reset()
+                self._send(status, headers, payload, fault.drip_s if fault else 0.0)
 
-            def _send(self, status, headers, payload):
+            def _reset(self):
+                # SO_LINGER 0: close() sends RST, the client sees "connection reset by peer".
+                self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                self.connection.close()
+                self.close_connection = True
+
+            def _send(self, status, headers, payload, drip_s=0.0):
                 try:
                     self.send_response(status)
                     self.send_header("Content-Type", "application/json")
@@ -167,8 +199,14 @@ class FakeVLM:
                     for k, v in headers.items():
                         self.send_header(k, v)
                     self.end_headers()
-                    self.wfile.write(payload)
-                except (BrokenPipeError, ConnectionResetError):
+                    if not drip_s:
+                        return self.wfile.write(payload)
+                    self.wfile.flush()
+                    for i in range(len(payload)):  # bounded: one byte per step
+                        self.wfile.write(payload[i : i + 1])
+                        self.wfile.flush()
+                        time.sleep(drip_s)
+                except (BrokenPipeError, ConnectionResetError, OSError):
                     pass  # the client gave up (a timeout): nothing to answer
 
         self._server = ThreadingHTTPServer((self.host, self.port), Handler)

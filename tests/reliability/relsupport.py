@@ -1,0 +1,111 @@
+"""Helpers of the reliability tests: stacks on a Redis of their own choosing, submitting, and
+counting every assessment a stack's key prefix holds.
+
+Imported as `from relsupport import ...` (pytest puts this folder on sys.path; the name is
+unique so that it collides with no other folder's helpers).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import httpx
+from redis import Redis
+
+from alva.processes import Supervisor
+from alva.redis_server import free_port
+from alva.store import FINAL_STATUSES
+from support import Stack, action_names, base_env, make_frames, npz_bytes, wait_until
+
+ALVA = [sys.executable, "-m", "alva"]
+
+
+def start_api(supervisor: Supervisor, env: dict, port: int, log=None):
+    return supervisor.start("api", ALVA + ["serve", "--port", str(port), "--log-level", "warning"], env, log=log)
+
+
+def start_stack(redis_url: str, fake, workers: int = 1, env: dict | None = None, log=None,
+                separate_workers: bool = False, ready_timeout_s: float = 60) -> Stack:
+    """`alva serve` and `alva worker -n N` (or N single `alva worker` processes when
+    `separate_workers`, so one can be killed alone); the caller stops `stack.supervisor`."""
+    stack_env = base_env(redis_url, fake) | (env or {})
+    port = free_port()
+    supervisor = Supervisor(grace_s=10)
+    stack = Stack(f"http://127.0.0.1:{port}", stack_env["ALVA_KEY_PREFIX"], stack_env, supervisor)
+    try:
+        start_api(supervisor, stack_env, port, log)
+        if separate_workers:
+            for i in range(workers):
+                supervisor.start(f"worker {i}", ALVA + ["worker", "-n", "1"], stack_env, log=log)
+        elif workers:
+            supervisor.start("workers", ALVA + ["worker", "-n", str(workers)], stack_env, log=log)
+        wait_ready(stack, workers, ready_timeout_s)
+    except BaseException:
+        supervisor.stop()
+        raise
+    return stack
+
+
+def auth(env: dict) -> dict:
+    return {"Authorization": f"Bearer {env['ALVA_API_KEY']}"} if env.get("ALVA_API_KEY") else {}
+
+
+def wait_ready(stack: Stack, workers: int, timeout_s: float = 60) -> None:
+    def ready():
+        for name, process in stack.supervisor.children:
+            if process.poll() is not None and name == "api":
+                raise AssertionError(f"{name} exited with {process.returncode} while starting")
+        try:
+            if not workers:
+                return httpx.get(stack.url + "/healthz", timeout=1).status_code == 200
+            r = httpx.get(stack.url + "/readyz", timeout=1, headers=auth(stack.env))
+            return r.status_code == 200 and r.json()["workers"] >= workers
+        except httpx.HTTPError:
+            return False
+
+    wait_until(ready, timeout_s, 0.1, "the stack to be ready")
+
+
+def trajectory(num_frames: int = 12, instruction: str = "pick up the ball", seed: int = 0) -> bytes:
+    return npz_bytes(make_frames(num_frames, seed=seed), action_names(num_frames - 1), instruction)
+
+
+def submit(client: httpx.Client, npz: bytes, options: dict | None = None) -> str:
+    data = {"options": json.dumps(options)} if options else {}
+    r = client.post("/assess", files={"trajectory": ("t.npz", npz)}, data=data)
+    assert r.status_code == 202, r.text
+    return r.json()["id"]
+
+
+def wait_final(client: httpx.Client, aid: str, timeout_s: float) -> dict:
+    """The assessment once final; fails the test if it is not final within timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        left = deadline - time.monotonic()
+        try:
+            result = client.get(f"/assess/{aid}", params={"wait": max(0.0, min(left, 10))}).json()
+        except httpx.TransportError:
+            result = {"status": "unreachable"}
+        if result.get("status") in FINAL_STATUSES:
+            return result
+        if left <= 0:
+            raise AssertionError(f"assessment {aid} still {result.get('status')} after {timeout_s} s: {result}")
+        time.sleep(0.05)
+
+
+def statuses_in_redis(redis_url: str, prefix: str) -> dict[str, str]:
+    """id -> status of every assessment record under `prefix`, read from Redis itself."""
+    r = Redis.from_url(redis_url)
+    out = {}
+    for key in r.scan_iter(match=f"{prefix}:a:*", count=1000):
+        parts = key.decode().split(":")
+        if len(parts) == 3:  # {p}:a:{id}, not its frames, segments or images
+            out[parts[2]] = (r.hget(key, "status") or b"?").decode()
+    return out
+
+
+def final_stats(redis_url: str, prefix: str) -> dict[str, int]:
+    raw = Redis.from_url(redis_url).hgetall(f"{prefix}:stats:final")
+    return {k.decode(): int(v) for k, v in raw.items()}
