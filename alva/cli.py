@@ -88,6 +88,7 @@ def serve(
     host: str = typer.Option("127.0.0.1", help="Address to bind."),
     port: int = typer.Option(8000, help="Port to bind."),
     log_level: str = typer.Option("info", help="uvicorn log level."),
+    processes: int = typer.Option(1, "--processes", min=1, help="uvicorn worker processes (request metrics are per process)."),
 ) -> None:
     """Run the HTTP API under uvicorn (needs ALVA_REDIS_URL)."""
     import uvicorn
@@ -101,17 +102,18 @@ def serve(
     configure_logging(settings.log_format, log_level, "api")
     uvicorn.run(
         "service.app:create_app", factory=True, host=host, port=port, log_config=None, log_level=log_level,
-        timeout_graceful_shutdown=10,
+        timeout_graceful_shutdown=10, workers=processes,
     )
 
 
 @app.command()
 def worker(
     processes: int = typer.Option(1, "--processes", "-n", min=1, help="Number of worker processes."),
+    threads: int = typer.Option(None, "--threads", "-t", min=1, help="RQ workers per process, in threads (default ALVA_WORKER_THREADS)."),
     provider: Optional[str] = Provider,
     burst: bool = typer.Option(False, help="Exit when the queues are empty (one process only)."),
 ) -> None:
-    """Run assessment workers (RQ, JSON serializer, Stage 2 before Stage 1)."""
+    """Run assessment workers (RQ, JSON serializer, Stage 2 before Stage 1): N processes x T threads."""
     settings = _settings_with(provider)
     _require_provider(settings)
     if not settings.redis_url:
@@ -122,7 +124,7 @@ def worker(
         from worker.vlm import VLMError
 
         try:
-            run_worker(settings, burst=burst)
+            run_worker(settings, burst=burst, threads=threads or settings.worker_threads)
         except VLMError as exc:
             typer.echo(f"alva: {exc}", err=True)
             raise typer.Exit(2)
@@ -131,7 +133,8 @@ def worker(
 
     supervisor = Supervisor()
     for i in range(processes):
-        supervisor.start(f"worker {i}", [sys.executable, "-m", "alva", "worker", "-n", "1"], dict(os.environ))
+        args = [sys.executable, "-m", "alva", "worker", "-n", "1"] + (["--threads", str(threads)] if threads else [])
+        supervisor.start(f"worker {i}", args, dict(os.environ))
     raise typer.Exit(supervisor.wait())
 
 

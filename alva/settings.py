@@ -36,6 +36,10 @@ class Settings(BaseSettings):
     maintenance_interval_s: int = Field(
         15, ge=1, description="How often each worker looks for abandoned jobs (RQ's registry cleaning)."
     )
+    worker_threads: int = Field(
+        1, ge=1, description="RQ workers per worker process, in threads: VLM calls are I/O-bound, so T threads keep "
+        "T calls in flight for the memory of one process (`hf` wants 1: its model is CPU-bound)."
+    )
     worker_class: Literal["simple", "fork"] = Field(
         "simple",
         description="`simple` runs jobs in the worker process, so a provider (an HTTP pool, a local "

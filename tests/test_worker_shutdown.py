@@ -93,3 +93,30 @@ def test_killed_worker_job_runs_again_within_the_bound(alva_stack, fake_vlm):
         assert victim.poll() is None
     finally:
         supervisor.stop()
+
+
+def test_thread_workers_run_concurrently_and_hand_back_on_cold_stop(alva_stack, fake_vlm):
+    stack = alva_stack(workers=0)
+    supervisor = Supervisor(grace_s=20)
+    fake_vlm.stage1_latency_s = 1.5
+    try:
+        worker = supervisor.start("threads", [sys.executable, "-m", "alva", "worker", "-n", "1", "--threads", "3"], stack.env)
+        with stack.client() as client:
+            wait_until(lambda: client.get("/readyz").json()["workers"] == 3, 30, what="three worker threads")
+            r = client.post("/assess", files={"trajectory": ("t.npz", npz_bytes(make_frames(28), action_names(27), "threaded"))})
+            aid = r.json()["id"]
+            wait_until(lambda: [c.stage for c in fake_vlm.calls].count(1) == 3, 30, what="three calls in flight")
+            starts = [c.started for c in fake_vlm.calls]
+            assert max(starts) - min(starts) < 1.0  # all three in flight together
+            worker.send_signal(signal.SIGTERM)
+            time.sleep(0.3)
+            worker.send_signal(signal.SIGTERM)  # cold: the three running jobs go back to the queue
+            worker.wait(timeout=10)
+            assert {s["status"] for s in client.get(f"/assess/{aid}").json()["segments"]} == {"running"}
+            fake_vlm.stage1_latency_s = 0.0
+            start_worker(stack, supervisor)
+            result = client.get(f"/assess/{aid}", params={"wait": 30}).json()
+            assert client.get("/readyz").json()["workers"] == 1  # the stopped threads deregistered
+        assert result["status"] == "done" and [s["status"] for s in result["segments"]] == ["done"] * 3
+    finally:
+        supervisor.stop()

@@ -20,6 +20,8 @@ import threading
 from datetime import timedelta
 
 from rq import SimpleWorker, Worker
+from rq.exceptions import StopRequested
+from rq.timeouts import TimerDeathPenalty
 from rq.utils import now
 from rq.worker import WorkerStatus
 
@@ -75,6 +77,31 @@ class AlvaSimpleWorker(AlvaWorkerMixin, SimpleWorker):
         self.log.warning("Worker %s: cold shut down; handing job %s back to its queue", self.name, job.id)
         self._stop_requested = True
         raise JobHandedBack(f"worker {self.name} was stopped")
+
+
+class AlvaThreadWorker(AlvaSimpleWorker):
+    """One of several workers in threads of one process (`alva worker --threads T`).
+
+    VLM calls are I/O-bound: T threads keep T calls in flight for the memory of one process.
+    Signals belong to the main thread (`worker.run`), which stops these workers; job timeouts
+    use a timer thread instead of SIGALRM.
+    """
+
+    death_penalty_class = TimerDeathPenalty
+
+    def _install_signal_handlers(self):
+        pass
+
+    def procline(self, message):
+        pass  # one process title for all threads
+
+    def heartbeat(self, *args, **kwargs):
+        # RQ's idle loop re-blocks on the queues after each timeout without looking at stop
+        # requests (a signal would interrupt it, but signals go to the main thread); it calls
+        # heartbeat() each round, so an idle thread stops here within one dequeue timeout.
+        if self._stop_requested and self.get_state() != WorkerStatus.BUSY:
+            raise StopRequested()
+        return super().heartbeat(*args, **kwargs)
 
 
 class AlvaForkWorker(AlvaWorkerMixin, Worker):

@@ -4,45 +4,100 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import socket
+import threading
 import uuid
 
 from redis import Redis
 from rq import Queue
+from rq.worker import WorkerStatus
 from rq.serializers import JSONSerializer
 
 from alva.logs import configure_logging
 from alva.settings import Settings
 from alva.store import Keys
-from worker.classes import AlvaForkWorker, AlvaSimpleWorker
+from worker.classes import AlvaForkWorker, AlvaSimpleWorker, AlvaThreadWorker
 from worker.vlm import get_vlm
 
 log = logging.getLogger("alva.worker")
 
 
-def run_worker(settings: Settings, burst: bool = False) -> None:
-    """Serve jobs until stopped (SIGTERM: finish the current job, then exit; a second: at once)."""
+def run_worker(settings: Settings, burst: bool = False, threads: int = 1) -> None:
+    """Serve jobs until stopped (SIGTERM: finish the current job, then exit; a second: hand it back).
+
+    `threads` > 1 runs that many RQ workers in threads of this one process, sharing the provider.
+    """
     if not settings.redis_url:
         raise SystemExit("ALVA_REDIS_URL is not set: a worker needs the Redis the API writes to")
     configure_logging(settings.log_format, settings.log_level, "worker")
     vlm = get_vlm()  # fail fast on a bad configuration; a local model loads here, once
     redis = Redis.from_url(settings.redis_url)
     keys = Keys(settings.key_prefix)
+    if threads > 1:
+        worker_class = AlvaThreadWorker
+    else:
+        worker_class = AlvaSimpleWorker if settings.worker_class == "simple" else AlvaForkWorker
+    worker_class.heartbeat_s = settings.job_heartbeat_s
+    workers = [_make_worker(settings, redis, keys, worker_class) for _ in range(threads)]
+    for worker in workers:
+        redis.hset(keys.worker_vlms, worker.name, f"{vlm.provider}:{vlm.model}")
+    log.info("%d worker(s): provider %s, model %s", len(workers), vlm.provider, vlm.model)
+    try:
+        if threads == 1:
+            workers[0].work(burst=burst, logging_level=settings.log_level.upper(), with_scheduler=False)
+        else:
+            _run_threads(workers, redis, burst, settings.log_level.upper())
+    finally:
+        redis.hdel(keys.worker_vlms, *[w.name for w in workers])
+
+
+def _make_worker(settings: Settings, redis: Redis, keys: Keys, worker_class):
     # Queues are listed in priority order: a trajectory whose summaries are ready is scored first.
     queues = [Queue(name, connection=redis, serializer=JSONSerializer) for name in (keys.stage2_queue, keys.stage1_queue)]
-    worker_class = AlvaSimpleWorker if settings.worker_class == "simple" else AlvaForkWorker
     name = f"{keys.prefix}-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
-    worker_class.heartbeat_s = settings.job_heartbeat_s
-    worker = worker_class(
+    return worker_class(
         queues, name=name, connection=redis, serializer=JSONSerializer,
         job_monitoring_interval=settings.job_heartbeat_s, maintenance_interval=settings.maintenance_interval_s,
-        # RQ blocks on the queues for worker_ttl - 15 s and cleans registries only between
-        # blocks: this makes an idle worker look for abandoned jobs every maintenance interval.
-        worker_ttl=settings.maintenance_interval_s + 15,
+        # RQ blocks on the queues for worker_ttl - 15 s, and cleans registries and checks for a
+        # stop request only between blocks: 5 s keeps both prompt.
+        worker_ttl=20,
     )
-    redis.hset(keys.worker_vlms, name, f"{vlm.provider}:{vlm.model}")
-    log.info("worker %s: provider %s, model %s, queues %s", name, vlm.provider, vlm.model, [q.name for q in queues])
+
+
+def _run_threads(workers: list, redis: Redis, burst: bool, level: str) -> None:
+    """Run workers in threads; the first SIGTERM/SIGINT lets each finish its job, the second hands
+    the running jobs back to their queues and exits at once."""
+    signals = 0
+
+    def on_signal(signum, frame):
+        nonlocal signals
+        signals += 1
+        if signals == 1:
+            log.info("warm shut down of %d worker threads: finishing running jobs", len(workers))
+            for worker in workers:
+                worker._stop_requested = True
+            return
+        for worker in workers:
+            job = worker.get_current_job() if worker.get_state() == WorkerStatus.BUSY else None
+            if job is not None:
+                log.warning("cold shut down: handing job %s back to its queue", job.id)
+                job.started_job_registry.remove_executions(job)
+                Queue(job.origin, connection=redis, serializer=JSONSerializer).enqueue_job(job, at_front=True)
+            worker.register_death()
+        os._exit(0)
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    threads = [
+        threading.Thread(target=w.work, kwargs=dict(burst=burst, logging_level=level, with_scheduler=False), name=w.name)
+        for w in workers
+    ]
     try:
-        worker.work(burst=burst, logging_level=settings.log_level.upper(), with_scheduler=False)
+        for thread in threads:
+            thread.start()
+        while any(t.is_alive() for t in threads):
+            for thread in threads:
+                thread.join(0.2)  # short joins, so the main thread keeps handling signals
     finally:
-        redis.hdel(keys.worker_vlms, name)
+        for s, handler in previous.items():
+            signal.signal(s, handler)

@@ -1,0 +1,350 @@
+"""The performance benchmark: latency, throughput, POST time, streaming and cache, each against its limit.
+
+One command starts everything on loopback (a Redis, the fake OpenAI-compatible VLM of the tests
+as its own process with L1 s per Stage-1 call and L2 s per Stage-2 call, `alva serve`,
+`alva worker -n W`), runs the workloads, compares with a sequential reference (one process
+summarising the segments one after another, then scoring, as the paper's script did) run in the
+same run against the same fake VLM, and prints and writes the results:
+
+    python bench/perf.py                      # every workload
+    python bench/perf.py --only latency cache # some of them
+
+Writes bench/results/perf.json and bench/results/perf.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import numpy as np
+from PIL import Image
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tests"))
+
+from alva.processes import Supervisor  # noqa: E402
+from alva.redis_server import EmbeddedRedis, free_port  # noqa: E402
+
+EXAMPLE = ROOT / "examples" / "pickup_key_random.npz"  # 50 actions, 51 frames of 224x224: 6 segments
+
+
+def percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def rss_mb(pids: list[int]) -> float:
+    total = 0
+    for pid in pids:
+        try:
+            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+        except OSError:
+            pass
+    return total / 1024
+
+
+def descendants(pid: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry.name))
+    found, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.append(child)
+            todo.append(child)
+    return found
+
+
+def trajectory(seed: int, actions: int = 50) -> tuple[np.ndarray, list[str], str]:
+    """The example episode, its length adjusted, with one pixel changed so no two share a cache entry."""
+    data = np.load(EXAMPLE)
+    frames = data["frames"]
+    reps = -(-(actions + 1) // len(frames))
+    frames = np.concatenate([frames] * reps)[: actions + 1].copy()
+    frames[0, 0, 0] = [seed % 256, (seed // 256) % 256, 7]
+    names = (list(data["actions"]) * reps)[:actions]
+    return frames, [str(a) for a in names], str(data["instruction"])
+
+
+def npz(frames, actions, instruction) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, frames=frames, actions=np.array(actions, dtype=str), instruction=np.array(instruction))
+    return buf.getvalue()
+
+
+def jpegs(frames) -> list[bytes]:
+    out = []
+    for f in frames:
+        buf = io.BytesIO()
+        Image.fromarray(f).save(buf, format="JPEG", quality=90)
+        out.append(buf.getvalue())
+    return out
+
+
+@dataclass
+class Stack:
+    url: str
+    supervisor: Supervisor
+    workers_pid: int | None
+
+
+class Bench:
+    def __init__(self, args):
+        self.args = args
+        self.redis = EmbeddedRedis(Path(tempfile.mkdtemp()), persist=False).start()
+        self.fake_port = free_port()
+        self.fake = None
+
+    def fake_vlm(self, l1: float, l2: float) -> str:
+        if self.fake:
+            self.fake.stop()
+        self.fake = Supervisor(grace_s=5)
+        port = free_port()
+        self.fake.start("fake vlm", [sys.executable, str(ROOT / "tests" / "fakevlm.py"), "--port", str(port),
+                                     "--stage1-latency", str(l1), "--stage2-latency", str(l2)], log=open(os.devnull, "w"))
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            try:
+                httpx.post(f"http://127.0.0.1:{port}/v1/chat/completions", json={"model": "x", "messages": [{"role": "user", "content": "ping"}]}, timeout=5)
+                break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        return f"http://127.0.0.1:{port}/v1"
+
+    def stack(self, workers: int, vlm_url: str, env: dict | None = None, api_processes: int = 1) -> Stack:
+        environment = {k: v for k, v in os.environ.items() if not k.startswith("ALVA_")}
+        environment.update(
+            ALVA_REDIS_URL=self.redis.url, ALVA_KEY_PREFIX=f"bench{uuid.uuid4().hex[:8]}", ALVA_VLM_PROVIDER="openai",
+            ALVA_VLM_BASE_URL=vlm_url, ALVA_VLM_MODEL="fake-vlm", ALVA_LOG_LEVEL="WARNING", **(env or {}),
+        )
+        port = free_port()
+        supervisor = Supervisor(grace_s=20)
+        quiet = open(os.devnull, "w")
+        api = [sys.executable, "-m", "alva", "serve", "--port", str(port), "--log-level", "warning"]
+        if api_processes > 1:
+            api += ["--processes", str(api_processes)]
+        supervisor.start("api", api, environment, log=quiet)
+        workers_pid = None
+        if workers:
+            # W workers as P processes x T threads (`alva worker -n P --threads T`).
+            processes = min(self.args.worker_processes, workers)
+            threads = -(-workers // processes)
+            cmd = [sys.executable, "-m", "alva", "worker", "-n", str(processes), "--threads", str(threads)]
+            workers_pid = supervisor.start("workers", cmd, environment, log=quiet).pid
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            try:
+                r = httpx.get(url + "/readyz", timeout=2)
+                if (workers and r.status_code == 200 and r.json()["workers"] >= workers) or (not workers and r.status_code in (200, 503)):
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        else:
+            supervisor.stop()
+            raise RuntimeError("the stack did not become ready")
+        return Stack(url, supervisor, workers_pid)
+
+    def close(self):
+        if self.fake:
+            self.fake.stop()
+        self.redis.stop()
+
+
+def sequential_reference(vlm_url: str, frames, actions, instruction) -> float:
+    """The paper's script: each segment summarised in turn, then the score; one process, no queue."""
+    from alva.segments import split_segments
+    from worker.composite import build_composite, encode_image
+    from worker.prompts import stage1_prompt, stage2_prompt
+    from worker.vlm.openai import OpenAIVLM
+
+    vlm = OpenAIVLM(vlm_url, "fake-vlm")
+    began = time.perf_counter()
+    segments = split_segments(len(frames), 10)
+    summaries = []
+    for s in segments:
+        bgr = [np.ascontiguousarray(f[..., ::-1]) for f in frames[s.frame_start : s.frame_end + 1]]
+        image = encode_image(build_composite(bgr, list(range(s.frame_start, s.frame_end + 1)), 1536), "jpeg")
+        prompt = stage1_prompt(instruction, actions[s.frame_start : s.frame_end], s.frame_start, s.frame_end, s.index, len(segments))
+        summaries.append((s.frame_start, s.frame_end, vlm.complete(prompt, [image], 512)))
+    vlm.complete(stage2_prompt(instruction, summaries), [], 16)
+    return time.perf_counter() - began
+
+
+def post_npz(client: httpx.Client, payload: bytes, options: dict | None = None) -> dict:
+    data = {"options": json.dumps(options)} if options else {}
+    r = client.post("/assess", files={"trajectory": ("t.npz", payload)}, data=data)
+    r.raise_for_status()
+    return r.json()
+
+
+def wait_final(client: httpx.Client, aid: str, timeout: float = 300) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        result = client.get(f"/assess/{aid}", params={"wait": 30}, timeout=40).json()
+        if result["status"] in ("done", "invalid", "failed"):
+            return result
+    raise RuntimeError(f"{aid} not final after {timeout} s")
+
+
+# --- workloads -----------------------------------------------------------------------------
+
+
+def latency(b: Bench) -> dict:
+    l1, l2, workers, repeats = 2.0, 0.2, 8, b.args.repeats
+    vlm = b.fake_vlm(l1, l2)
+    frames, actions, instruction = trajectory(1)
+    reference = statistics.median(sequential_reference(vlm, frames, actions, instruction) for _ in range(2))
+    stack = b.stack(workers, vlm)
+    times = []
+    try:
+        with httpx.Client(base_url=stack.url, timeout=60) as client:
+            for i in range(repeats):
+                payload = npz(*trajectory(100 + i))
+                began = time.perf_counter()
+                result = wait_final(client, post_npz(client, payload)["id"])
+                times.append(time.perf_counter() - began)
+                assert result["status"] == "done", result
+    finally:
+        stack.supervisor.stop()
+    p50 = percentile(times, 50)
+    return {
+        "name": "latency", "workers": workers, "l1_s": l1, "l2_s": l2, "segments": 6, "repeats": repeats,
+        "p50_s": round(p50, 3), "p95_s": round(percentile(times, 95), 3),
+        "limit_s": round(1.15 * (l1 + l2), 3), "critical_path_s": l1 + l2,
+        "sequential_reference_s": round(reference, 3), "speedup": round(reference / p50, 2), "speedup_target": 4.5,
+        "met": p50 <= 1.15 * (l1 + l2) and reference / p50 >= 4.5,
+    }
+
+
+def throughput(b: Bench) -> dict:
+    l1, l2, workers, count = 1.0, 0.2, 32, b.args.trajectories
+    vlm = b.fake_vlm(l1, l2)
+    payloads = [npz(*trajectory(1000 + i)) for i in range(count)]
+    stack = b.stack(workers, vlm)
+    try:
+        pids = descendants(stack.workers_pid)
+        with httpx.Client(base_url=stack.url, timeout=120) as client:
+            began = time.perf_counter()
+            with ThreadPoolExecutor(8) as pool:
+                ids = [a["id"] for a in pool.map(lambda p: post_npz(client, p), payloads)]
+            peak_rss = rss_mb([stack.workers_pid, *pids])
+            results = [wait_final(client, aid, 900) for aid in ids]
+            elapsed = time.perf_counter() - began
+            peak_rss = max(peak_rss, rss_mb([stack.workers_pid, *pids]))
+    finally:
+        stack.supervisor.stop()
+    calls = sum(len(r["segments"]) + 1 for r in results)
+    stage1_calls = sum(len(r["segments"]) for r in results)
+    rate = calls / elapsed
+    return {
+        "name": "throughput", "workers": workers, "worker_processes": min(b.args.worker_processes, workers), "l1_s": l1, "l2_s": l2, "trajectories": count,
+        "done": sum(r["status"] == "done" for r in results), "vlm_calls": calls, "elapsed_s": round(elapsed, 2),
+        "calls_per_s": round(rate, 2), "limit_calls_per_s": round(workers / l1, 2),
+        # Stage-2 calls are shorter than L1, so the ceiling is W / mean call time, not W / L1.
+        "ceiling_calls_per_s": round(workers / ((stage1_calls * l1 + (calls - stage1_calls) * l2) / calls), 2),
+        "share_of_limit": round(rate / (workers / l1), 3), "target_share": 0.85,
+        "workers_rss_mb": round(peak_rss, 1), "rss_limit_mb": 3072,
+        "met": rate >= 0.85 * workers / l1 and peak_rss <= 3072,
+    }
+
+
+def post_time(b: Bench) -> dict:
+    clients, posts = 16, b.args.posts
+    vlm = b.fake_vlm(0.0, 0.0)
+    frames, actions, instruction = trajectory(5)
+    files = [("frames", (f"{i:03d}.jpg", data, "image/jpeg")) for i, data in enumerate(jpegs(frames))]
+    form = {"instruction": instruction, "actions": json.dumps(actions)}
+    stack = b.stack(0, vlm, api_processes=b.args.api_processes)  # the API alone: what a POST costs it
+    times: list[float] = []
+    try:
+        def one(_):
+            with httpx.Client(base_url=stack.url, timeout=60) as client:
+                mine = []
+                for _ in range(posts // clients):
+                    began = time.perf_counter()
+                    r = client.post("/assess", files=files, data=form)
+                    mine.append(time.perf_counter() - began)
+                    assert r.status_code == 202, r.text
+                return mine
+
+        with ThreadPoolExecutor(clients) as pool:
+            for mine in pool.map(one, range(clients)):
+                times.extend(mine)
+    finally:
+        stack.supervisor.stop()
+    p50, p99 = percentile(times, 50) * 1000, percentile(times, 99) * 1000
+    return {
+        "name": "post", "clients": clients, "posts": len(times), "frames": len(frames), "api_processes": b.args.api_processes,
+        "p50_ms": round(p50, 1), "p99_ms": round(p99, 1), "limit_p50_ms": 25, "limit_p99_ms": 100,
+        "met": p50 <= 25 and p99 <= 100,
+    }
+
+
+WORKLOADS = {"latency": latency, "throughput": throughput, "post": post_time}
+
+
+def markdown(rows: list[dict]) -> str:
+    lines = ["| workload | figure | measured | limit | met |", "|---|---|---|---|---|"]
+    for r in rows:
+        if r["name"] == "latency":
+            lines.append(f"| latency (6 segments, W={r['workers']}, L1={r['l1_s']} s, L2={r['l2_s']} s) | p50 / p95 | {r['p50_s']} / {r['p95_s']} s | p50 ≤ {r['limit_s']} s | {'yes' if r['p50_s'] <= r['limit_s'] else 'no'} |")
+            lines.append(f"| latency | speedup over the sequential reference ({r['sequential_reference_s']} s) | {r['speedup']}× | ≥ 4.5× | {'yes' if r['speedup'] >= 4.5 else 'no'} |")
+        elif r["name"] == "throughput":
+            lines.append(f"| throughput ({r['trajectories']} × 50 actions, W={r['workers']}, L1={r['l1_s']} s) | VLM calls/s | {r['calls_per_s']} ({r['share_of_limit']:.0%} of W/L1) | ≥ 85% of {r['limit_calls_per_s']} | {'yes' if r['share_of_limit'] >= 0.85 else 'no'} |")
+            lines.append(f"| throughput | workers' resident memory | {r['workers_rss_mb']} MB | ≤ 3072 MB | {'yes' if r['workers_rss_mb'] <= 3072 else 'no'} |")
+        elif r["name"] == "post":
+            lines.append(f"| POST of {r['frames']} JPEG frames, {r['clients']} clients, {r['api_processes']} API process(es) | p50 / p99 | {r['p50_ms']} / {r['p99_ms']} ms | 25 / 100 ms | {'yes' if r['met'] else 'no'} |")
+        else:
+            lines.append(f"| {r['name']} | {r.get('figure', '')} | {r.get('measured', '')} | {r.get('limit', '')} | {'yes' if r['met'] else 'no'} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", nargs="+", choices=list(WORKLOADS), default=list(WORKLOADS))
+    parser.add_argument("--repeats", type=int, default=5, help="latency: sequential submissions")
+    parser.add_argument("--trajectories", type=int, default=200, help="throughput: trajectories")
+    parser.add_argument("--posts", type=int, default=320, help="post: POSTs in all")
+    parser.add_argument("--api-processes", type=int, default=2, help="post: uvicorn processes")
+    parser.add_argument("--worker-processes", type=int, default=2, help="W workers run as this many processes x W/P threads")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "perf")
+    args = parser.parse_args()
+    bench = Bench(args)
+    rows = []
+    try:
+        for name in args.only:
+            print(f"running {name} ...", file=sys.stderr, flush=True)
+            rows.append(WORKLOADS[name](bench))
+            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    finally:
+        bench.close()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    report = {"date": time.strftime("%Y-%m-%d %H:%M"), "cpus": os.cpu_count(), "rows": rows}
+    args.out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
+    table = markdown(rows)
+    args.out.with_suffix(".md").write_text(table + "\n")
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
