@@ -1,0 +1,290 @@
+"""`alva eval`: collect labelled trajectories, run them through the service, sweep, report.
+
+Mounted by alva/cli.py as `app.add_typer(evaluation.cli.app, name="eval")`; also runnable as
+`python -m evaluation`. gymnasium/minigrid (collect) and matplotlib (report) load inside the
+commands only.
+
+Exit codes: 0 done; 1 a bad data set, run folder or option; 2 a usage error; 3 the service
+refused the API key; 5 some trajectories are still pending after --timeout (rerun to resume);
+6 the service cannot be reached; 130 interrupted (rerun the same command to resume).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(
+    help="The evaluation harness: labelled data sets, runs against the service, sweeps, reports (docs/evaluation.md).",
+    no_args_is_help=True,
+    add_completion=False,
+)
+
+EXIT_OK, EXIT_BAD, EXIT_AUTH, EXIT_PENDING, EXIT_UNREACHABLE, EXIT_INTERRUPTED = 0, 1, 3, 5, 6, 130
+
+Url = typer.Option("http://127.0.0.1:8000", "--url", envvar="ALVA_URL", help="The service's base URL.")
+ApiKey = typer.Option(None, "--api-key", envvar="ALVA_API_KEY", help="Bearer token, when the service needs one.")
+Concurrency = typer.Option(8, "--concurrency", "-j", min=1, help="Trajectories (or pairs) in flight at once.")
+Timeout = typer.Option(900.0, "--timeout", help="Seconds to wait for one trajectory's result before leaving it pending.")
+Progress = typer.Option(None, "--progress/--no-progress", help="Progress bars [default: when stderr is a terminal].")
+Cache = typer.Option(
+    None, "--cache/--no-cache",
+    help="Send options.cache: --no-cache asks the service for fresh VLM answers, not its cached ones for identical "
+    "inputs [default: the service's]. Cached answers are left out of the latencies either way.",
+)
+PollWait = typer.Option(5.0, "--poll-wait", min=0.1, help="Seconds each GET ?wait= holds (Ctrl-C waits for at most this).")
+
+
+def _err(text: str) -> None:
+    typer.echo(f"alva eval: {text}", err=True)
+
+
+def _progress(flag: Optional[bool]) -> bool:
+    return sys.stderr.isatty() if flag is None else flag
+
+
+def _load(dataset: Path):
+    from evaluation.dataset import DatasetError, load_dataset
+
+    try:
+        return load_dataset(dataset)
+    except (DatasetError, OSError, ValueError) as exc:
+        _err(str(exc))
+        raise typer.Exit(EXIT_BAD)
+
+
+def _split_ints(text: str, what: str) -> list[int]:
+    try:
+        values = [int(x) for x in text.replace(" ", "").split(",") if x]
+    except ValueError:
+        raise typer.BadParameter(f"{what}: a comma-separated list of integers, e.g. 5,10,20") from None
+    if not values:
+        raise typer.BadParameter(f"{what}: give at least one value")
+    return values
+
+
+@app.command()
+def collect(
+    out: Path = typer.Argument(..., help="Folder to write the data set to (index.jsonl, trajectories/*.npz)."),
+    workspaces: str = typer.Option(
+        "PickupPutNext,OpenPickup,KeyUnlock,GoToPickup", "--workspaces", help="Comma-separated workspace names."
+    ),
+    tasks: int = typer.Option(3, "--tasks", min=1, max=10, help="Tasks per workspace (of the ten fixed ones)."),
+    per_outcome: int = typer.Option(2, "--per-outcome", min=1, help="Trajectories per task of each outcome: success, partial, failure."),
+    seed: int = typer.Option(0, "--seed", help="Seed of every roll-out (a collection is reproducible)."),
+    max_attempts: int = typer.Option(40, "--max-attempts", min=1, help="Most roll-outs per task to fill the outcome classes."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, help="Episode step limit [default: the workspace's, 48]."),
+    tile_size: int = typer.Option(32, "--tile-size", min=4, help="Pixels per grid tile; frames are 7 tiles square (32: 224x224)."),
+    force: bool = typer.Option(False, "--force", help="Write into a folder that already holds a data set."),
+    progress: Optional[bool] = Progress,
+) -> None:
+    """Roll out controllers of graded skill on the BabyAI workspaces; write .npz files and their labels."""
+    from evaluation.collect import collect as do_collect
+    from evaluation.collect import describe
+
+    if (out / "index.jsonl").exists() and not force:
+        _err(f"{out} already holds a data set (index.jsonl); pass --force to overwrite it")
+        raise typer.Exit(EXIT_BAD)
+    names = [w.strip() for w in workspaces.split(",") if w.strip()]
+    try:
+        entries, warnings = do_collect(out, names, tasks, per_outcome, seed, max_attempts, max_steps, tile_size, _progress(progress))
+    except ValueError as exc:
+        _err(str(exc))
+        raise typer.Exit(EXIT_BAD)
+    typer.echo(f"{len(entries)} trajectories in {out}")
+    typer.echo(describe(entries))
+    for w in warnings:
+        _err("warning: " + w)
+
+
+@app.command()
+def check(dataset: Path = typer.Argument(..., help="A data set folder.")) -> None:
+    """Check a data set folder (your own, or a collected one) and print its outcome mix."""
+    from evaluation.collect import describe
+    from evaluation.dataset import read_trajectory
+
+    ds = _load(dataset)
+    for e in ds:
+        try:
+            t = read_trajectory(ds.path(e))
+        except Exception as exc:  # noqa: BLE001 - report whatever numpy says
+            _err(f"{e['file']}: not a readable .npz ({exc})")
+            raise typer.Exit(EXIT_BAD)
+        frames, actions = t["frames"], t["actions"]
+        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype.name != "uint8":
+            _err(f"{e['file']}: frames must be uint8 [T+1,H,W,3], got {frames.dtype} {frames.shape}")
+            raise typer.Exit(EXIT_BAD)
+        if len(frames) != len(actions) + 1:
+            _err(f"{e['file']}: {len(frames)} frames for {len(actions)} actions (need actions + 1)")
+            raise typer.Exit(EXIT_BAD)
+        if not (t["instruction"] or e.get("instruction")):
+            _err(f"{e['file']}: no instruction in the .npz or the index line")
+            raise typer.Exit(EXIT_BAD)
+    typer.echo(f"{ds.root}: {len(ds)} trajectories, all readable")
+    typer.echo(describe(ds.entries))
+
+
+def _client(url: str, api_key: Optional[str], concurrency: int):
+    from evaluation.client import ServiceClient
+
+    return ServiceClient(url, api_key=api_key, max_connections=concurrency + 4)
+
+
+def _finish(summaries: list, what: str = "trajectories") -> int:
+    code = EXIT_OK
+    for s in summaries:
+        for e in s.errors[:20]:
+            _err(e)
+        if s.aborted:
+            _err(s.aborted)
+            if "API key" in s.aborted:
+                return EXIT_AUTH
+            if s.aborted.startswith("interrupted"):
+                return EXIT_INTERRUPTED
+            return EXIT_UNREACHABLE
+        if s.timed_out:
+            code = EXIT_PENDING
+    return code
+
+
+def _run_one(ds, out: Path, client, config, concurrency, timeout, retry_failed, pairwise, seed, progress, poll_wait,
+             cache: Optional[bool] = None) -> int:
+    from evaluation.runner import run_assessments, run_pairs
+
+    extra = {"cache": cache} if cache is not None else None
+    try:
+        summary = run_assessments(ds, out, client, config, concurrency, timeout, retry_failed, progress, poll_wait,
+                                  log=_err, extra_options=extra)
+    except ValueError as exc:
+        _err(str(exc))
+        return EXIT_BAD
+    typer.echo(f"{config.name}: {summary.line()}  ->  {out}")
+    code = _finish([summary])
+    if code not in (EXIT_OK, EXIT_PENDING) or not pairwise:
+        return code
+    pairs = run_pairs(out, client, concurrency, timeout, seed, None, retry_failed, progress, poll_wait, log=_err)
+    typer.echo(f"{config.name} pairwise: {pairs.line('pairs')}")
+    return max(code, _finish([pairs], "pairs"))
+
+
+@app.command()
+def run(
+    dataset: Path = typer.Argument(..., help="A data set folder (index.jsonl + .npz files)."),
+    url: str = Url,
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Run folder [runs/eval/<data set>/<config>]."),
+    segment_length: int = typer.Option(10, "--segment-length", "-F", min=2, help="Frames per segment F."),
+    no_actions: bool = typer.Option(False, "--no-actions", help="Ablation: leave the action list out of Ψ_S."),
+    no_timesteps: bool = typer.Option(False, "--no-timesteps", help="Ablation: no timestep labels on the composites."),
+    pairwise: bool = typer.Option(False, "--pairwise", help="Then compare pairs of one instruction (POST /compare)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of which trajectory of a pair is shown as A."),
+    concurrency: int = Concurrency,
+    timeout: float = Timeout,
+    retry_failed: bool = typer.Option(False, "--retry-failed", help="Submit again what ended failed or was refused."),
+    api_key: Optional[str] = ApiKey,
+    progress: Optional[bool] = Progress,
+    poll_wait: float = PollWait,
+    cache: Optional[bool] = Cache,
+) -> None:
+    """Assess every trajectory of DATASET (resumable: rerun the same command after an interruption)."""
+    from evaluation.runner import RunConfig
+
+    ds = _load(dataset)
+    config = RunConfig(segment_length, not no_actions, not no_timesteps)
+    out = out or Path("runs") / "eval" / ds.name / config.name
+    client = _client(url, api_key, concurrency)
+    try:
+        code = _run_one(ds, out, client, config, concurrency, timeout, retry_failed, pairwise, seed, _progress(progress), poll_wait, cache)
+    finally:
+        client.close()
+    raise typer.Exit(code)
+
+
+def sweep_configs(segment_lengths: list[int], base_length: int, ablations: bool):
+    """The base configuration first, then the other segment lengths, then the ablations."""
+    from evaluation.runner import ABLATIONS, RunConfig
+
+    configs = [RunConfig(base_length)] + [RunConfig(f) for f in segment_lengths]
+    if ablations:
+        configs += [RunConfig(base_length, a, t) for a, t in ABLATIONS.values()]
+    seen, unique = set(), []
+    for c in configs:
+        if c not in seen:
+            seen.add(c)
+            unique.append(c)
+    return unique
+
+
+@app.command()
+def sweep(
+    dataset: Path = typer.Argument(..., help="A data set folder."),
+    url: str = Url,
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Sweep folder, one run folder per configuration [runs/eval/<data set>]."),
+    segment_lengths: str = typer.Option("5,10,20", "--segment-lengths", help="Segment lengths F to sweep (with actions and timesteps)."),
+    base_length: int = typer.Option(10, "--base-segment-length", min=2, help="F of the base run and of the ablations."),
+    ablations: bool = typer.Option(True, "--ablations/--no-ablations", help="Also video only, + timesteps, + actions at the base F."),
+    pairwise: bool = typer.Option(True, "--pairwise/--no-pairwise", help="Pairwise preferences on the base run."),
+    seed: int = typer.Option(0, "--seed", help="Seed of which trajectory of a pair is shown as A."),
+    report: bool = typer.Option(True, "--report/--no-report", help="Write the report to <out>/report when done."),
+    concurrency: int = Concurrency,
+    timeout: float = Timeout,
+    retry_failed: bool = typer.Option(False, "--retry-failed", help="Submit again what ended failed or was refused."),
+    api_key: Optional[str] = ApiKey,
+    progress: Optional[bool] = Progress,
+    poll_wait: float = PollWait,
+    cache: Optional[bool] = Cache,
+) -> None:
+    """Run the data set under every configuration of the sweep (each run resumable), then report."""
+    from evaluation.runner import RunConfig, now
+
+    ds = _load(dataset)
+    lengths = _split_ints(segment_lengths, "--segment-lengths")
+    if min(lengths) < 2:
+        raise typer.BadParameter("--segment-lengths: every F must be at least 2")
+    configs = sweep_configs(lengths, base_length, ablations)
+    out = out or Path("runs") / "eval" / ds.name
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sweep.json").write_text(json.dumps({
+        "dataset": str(ds.root.resolve()), "base": RunConfig(base_length).name,
+        "runs": [c.name for c in configs], "updated_at": now(),
+    }, indent=2) + "\n")
+    client = _client(url, api_key, concurrency)
+    code = EXIT_OK
+    try:
+        for config in configs:
+            with_pairs = pairwise and config == RunConfig(base_length)
+            code = max(code, _run_one(ds, out / config.name, client, config, concurrency, timeout, retry_failed,
+                                      with_pairs, seed, _progress(progress), poll_wait, cache))
+            if code not in (EXIT_OK, EXIT_PENDING):
+                raise typer.Exit(code)
+    finally:
+        client.close()
+    if report:
+        from evaluation.report import build_report
+
+        path = build_report([out / c.name for c in configs], out / "report", base=RunConfig(base_length).name)
+        typer.echo(f"report: {path}")
+    raise typer.Exit(code)
+
+
+@app.command("report")
+def report_cmd(
+    runs: list[Path] = typer.Argument(..., help="Run folders, or sweep folders holding run folders."),
+    out: Path = typer.Option(Path("report"), "--out", "-o", help="Folder for report.md, metrics.json and figures/."),
+    base: Optional[str] = typer.Option(None, "--base", help="The run of the per-workspace tables [F10-both, if present]."),
+    title: Optional[str] = typer.Option(None, "--title", help="The report's title."),
+    note: Optional[list[str]] = typer.Option(None, "--note", help="A paragraph under the title (repeatable)."),
+    all_confusions: bool = typer.Option(False, "--all-confusions", help="A confusion-matrix figure for every run, not only the base."),
+) -> None:
+    """Write the Markdown report (tables of the paper), PNG figures and metrics.json."""
+    from evaluation.report import build_report
+
+    try:
+        path = build_report(list(runs), out, base=base, title=title, notes=list(note or []), all_confusions=all_confusions)
+    except (FileNotFoundError, ValueError) as exc:
+        _err(str(exc))
+        raise typer.Exit(EXIT_BAD)
+    typer.echo(f"report: {path}")

@@ -1,0 +1,434 @@
+"""`alva eval report`: a Markdown report with the paper's tables, PNG figures and metrics.json.
+
+Input: run folders (`alva eval run`) or sweep folders (`alva eval sweep`, holding run folders).
+Output folder: `report.md`, `metrics.json`, `figures/*.png`:
+
+- `confusion_<run>.png`: the binarised score's confusion matrix per workspace and overall
+- `segment_length.png`: accuracy, precision, recall, F1, FPR and invalid share against F
+- `ablations.png`: the same metrics for video only, + timesteps, + actions, both
+- `latency_accuracy.png`: queue-to-result latency (p50) against accuracy, one point per run
+- `score_by_progress.png`: mean score by ground-truth number of sub-tasks done
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from evaluation.metrics import (
+    evaluative_metrics,
+    implied_preference_metrics,
+    latency_metrics,
+    preference_metrics,
+)
+from evaluation.runner import ABLATION_LABELS, ABLATIONS, RunConfig, RunStore
+
+METRIC_NAMES = {"accuracy": "accuracy", "precision": "precision", "recall": "recall", "f1": "F1", "fpr": "FPR", "invalid_share": "invalid"}
+
+
+@dataclass
+class Run:
+    path: Path
+    info: dict
+    config: RunConfig
+    records: list[dict]
+    pairs: list[dict] = field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        return self.info.get("name") or self.config.name
+
+
+def find_runs(paths: list[Path]) -> list[Path]:
+    """Run folders among `paths`: each path is a run folder or a folder of run folders."""
+    found: list[Path] = []
+    for p in paths:
+        p = Path(p)
+        if (p / "run.json").is_file():
+            found.append(p)
+            continue
+        children = sorted(c for c in p.iterdir() if (c / "run.json").is_file()) if p.is_dir() else []
+        if not children:
+            raise FileNotFoundError(f"{p}: neither a run folder (run.json) nor a folder of run folders")
+        found += children
+    return found
+
+
+def load_runs(paths: list[Path]) -> list[Run]:
+    runs = []
+    for p in find_runs(paths):
+        store = RunStore(p)
+        info = store.info()
+        records = list(store.results().values())
+        runs.append(Run(p, info, RunConfig.from_options(info["options"]), records, list(store.pairs().values())))
+    order = list(ABLATIONS)
+    runs.sort(key=lambda r: (r.config.segment_length, order.index(r.config.ablation)))
+    return runs
+
+
+def pick_base(runs: list[Run], base: str | None) -> Run:
+    if base:
+        for r in runs:
+            if r.name == base:
+                return r
+        raise ValueError(f"no run named {base!r}; runs: {', '.join(r.name for r in runs)}")
+    for r in runs:
+        if r.config == RunConfig():
+            return r
+    both = [r for r in runs if r.config.ablation == "both"]
+    return both[0] if both else runs[0]
+
+
+# --- formatting -------------------------------------------------------------------------------
+
+
+def f3(x) -> str:
+    return "—" if x is None else f"{x:.3f}"
+
+
+def fs(x) -> str:
+    if x is None:
+        return "—"
+    return f"{x * 1000:.0f} ms" if x < 1 else f"{x:.2f} s"
+
+
+def table(header: list[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def yes(flag: bool) -> str:
+    return "yes" if flag else "no"
+
+
+# --- figures ----------------------------------------------------------------------------------
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def fig_confusion(run: Run, metrics: dict, path: Path) -> None:
+    plt = _plt()
+    groups = list(metrics["per_workspace"].items()) + [("overall", metrics["overall"])]
+    fig, axes = plt.subplots(1, len(groups), figsize=(2.6 * len(groups), 2.9), squeeze=False)
+    for ax, (name, m) in zip(axes[0], groups):
+        c = m["confusion"]
+        grid = [[c["tp"], c["fn"]], [c["fp"], c["tn"]]]
+        ax.imshow(grid, cmap="Blues", vmin=0, vmax=max(1, max(map(max, grid))))
+        for i in range(2):
+            for j in range(2):
+                ax.text(j, i, str(grid[i][j]), ha="center", va="center", fontsize=12,
+                        color="white" if grid[i][j] > 0.6 * max(1, max(map(max, grid))) else "black")
+        ax.set_xticks([0, 1], ["score 3", "score < 3"])
+        ax.set_yticks([0, 1], ["success", "not success"])
+        ax.set_title(f"{name}\nacc {f3(m['accuracy'])}, n={m['n_scored']}", fontsize=9)
+        ax.tick_params(labelsize=8)
+    axes[0][0].set_ylabel("ground truth")
+    fig.suptitle(f"Binarised score vs ground truth ({run.config.label})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _metric_lines(ax, xs, series: dict[str, list]) -> None:
+    for key, label in METRIC_NAMES.items():
+        ys = [v if v is not None else float("nan") for v in series[key]]
+        ax.plot(xs, ys, marker="o", label=label)
+    ax.set_ylim(-0.05, 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, ncol=3)
+
+
+def fig_segment_length(runs: list[Run], metrics: dict, path: Path) -> None:
+    plt = _plt()
+    xs = [r.config.segment_length for r in runs]
+    series = {k: [metrics[r.name]["evaluative"]["overall"][k] for r in runs] for k in METRIC_NAMES}
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    _metric_lines(ax, xs, series)
+    ax.set_xticks(xs)
+    ax.set_xlabel("segment length F (frames)")
+    ax.set_title(f"Metrics against segment length ({ABLATION_LABELS[runs[0].config.ablation]})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def fig_ablations(runs: list[Run], metrics: dict, path: Path) -> None:
+    plt = _plt()
+    import numpy as np
+
+    keys = list(METRIC_NAMES)
+    width = 0.8 / len(runs)
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for i, r in enumerate(runs):
+        m = metrics[r.name]["evaluative"]["overall"]
+        ax.bar(np.arange(len(keys)) + i * width, [m[k] or 0 for k in keys], width, label=ABLATION_LABELS[r.config.ablation])
+    ax.set_xticks(np.arange(len(keys)) + width * (len(runs) - 1) / 2, [METRIC_NAMES[k] for k in keys])
+    ax.set_ylim(0, 1.05)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, axis="y")
+    ax.set_title(f"Ablations at F = {runs[0].config.segment_length}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def fig_latency_accuracy(runs: list[Run], metrics: dict, path: Path) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for r in runs:
+        m = metrics[r.name]
+        x, y = m["latency"]["end_to_end"]["p50"], m["evaluative"]["overall"]["accuracy"]
+        if x is None or y is None:
+            continue
+        ax.scatter([x], [y], s=40)
+        ax.annotate(r.name, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
+    ax.set_xlabel("queue-to-result latency per trajectory, p50 (s)")
+    ax.set_ylabel("accuracy (binarised)")
+    ax.set_ylim(-0.05, 1.05)
+    ax.grid(alpha=0.3)
+    ax.set_title("Latency against accuracy, one point per configuration", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def fig_score_by_progress(runs: list[Run], metrics: dict, path: Path) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for r in runs:
+        by = metrics[r.name]["evaluative"]["overall"]["mean_score_by_subtasks"]
+        ks = sorted(int(k) for k in by)
+        ax.plot(ks, [by[k]["mean"] for k in ks], marker="o", label=r.name)
+    ax.set_xlabel("ground-truth sub-tasks done")
+    ax.set_ylabel("mean score")
+    ax.set_ylim(-0.1, 3.1)
+    ax.set_yticks([0, 1, 2, 3])
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title("Mean score by ground-truth progress", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+# --- the report -------------------------------------------------------------------------------
+
+
+def compute(runs: list[Run]) -> dict:
+    out = {}
+    for r in runs:
+        by_id = {x["id"]: x for x in r.records}
+        entry = {
+            "name": r.name,
+            "label": r.config.label,
+            "options": r.config.options(),
+            "evaluative": evaluative_metrics(r.records),
+            "latency": latency_metrics(r.records),
+        }
+        if r.pairs:
+            entry["preference"] = preference_metrics(r.pairs)
+            entry["implied_preference"] = implied_preference_metrics(r.pairs, by_id)
+        out[r.name] = entry
+    return out
+
+
+def _provenance(runs: list[Run]) -> list[str]:
+    models, versions = Counter(), Counter()
+    for r in runs:
+        for x in r.records:
+            body = x.get("result") or {}
+            if body.get("model"):
+                models[f"{body.get('provider')} / {body.get('model')}"] += 1
+            if body.get("prompt_version"):
+                versions[body["prompt_version"]] += 1
+    return [
+        "VLM (provider / model): " + (", ".join(f"`{m}` ({n} assessments)" for m, n in models.items()) or "—"),
+        "prompt version: " + (", ".join(f"`{v}` ({n})" for v, n in versions.items()) or "—"),
+    ]
+
+
+def _dataset_table(base: Run) -> str:
+    counts: dict[str, Counter] = {}
+    controllers: Counter = Counter()
+    for x in base.records:
+        label = x["label"]
+        o = "success" if label["success"] else ("partial" if label["subtasks_done"] else "failure")
+        counts.setdefault(label["workspace"], Counter())[o] += 1
+        controllers[label.get("controller", "—")] += 1
+    rows = [[ws, c["success"], c["partial"], c["failure"], sum(c.values())] for ws, c in sorted(counts.items())]
+    total = Counter()
+    for c in counts.values():
+        total.update(c)
+    rows.append(["**all**", total["success"], total["partial"], total["failure"], sum(total.values())])
+    text = table(["workspace", "success", "partial (some sub-tasks)", "failure (none)", "trajectories"], rows)
+    text += "\n\nControllers: " + ", ".join(f"`{k}` ({v})" for k, v in sorted(controllers.items())) + "."
+    return text
+
+
+def _reliability_rows(runs: list[Run], metrics: dict) -> list[list]:
+    rows = []
+    for r in runs:
+        m = metrics[r.name]["evaluative"]["overall"]
+        rows.append([
+            f"`{r.name}`", r.config.segment_length, yes(r.config.use_timesteps), yes(r.config.use_actions),
+            m["n"], m["n_scored"], f3(m["accuracy"]), f3(m["precision"]), f3(m["recall"]), f3(m["f1"]), f3(m["fpr"]),
+            f3(m["invalid_share"]), m["n_failed"] + m["n_rejected"],
+        ])
+    return rows
+
+
+RELIABILITY_HEADER = ["run", "F", "timesteps", "actions", "n", "scored", "accuracy", "precision", "recall", "F1", "FPR", "invalid share", "failed"]
+
+
+def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], title: str, notes: list[str],
+           sources: list[str] | None = None) -> str:
+    bm = metrics[base.name]
+    lines = [f"# {title}", ""]
+    lines += notes + ([""] if notes else [])
+    lines += [f"Data set: `{base.info.get('dataset_name')}`, {len(base.records)} trajectories. "
+              f"Runs: {', '.join(f'`{r.name}`' for r in runs)}. Base configuration: `{base.name}` ({base.config.label}).", ""]
+    lines += ["- " + p for p in _provenance(runs)] + [""]
+    lines += ["Score binarised as in the paper: predicted success ⇔ score = 3; ground truth: every sub-task done. "
+              "Invalid answers are never turned into a 0: they are counted in *invalid share* "
+              "(invalid / answered) and left out of the confusion matrix; *failed* counts infrastructure "
+              "errors and refusals, left out of everything else (definitions: `docs/evaluation.md`).", ""]
+    lines += ["## Data set", "", _dataset_table(base), ""]
+
+    lines += ["## Reliability by configuration", "", table(RELIABILITY_HEADER, _reliability_rows(runs, metrics)), ""]
+    ablation_runs = [r for r in runs if r.config.segment_length == base.config.segment_length]
+    if len(ablation_runs) > 1:
+        lines += [f"### Ablations (F = {base.config.segment_length})", ""]
+        rows = []
+        for r in ablation_runs:
+            m = metrics[r.name]["evaluative"]["overall"]
+            rows.append([ABLATION_LABELS[r.config.ablation], f3(m["accuracy"]), f3(m["precision"]), f3(m["recall"]),
+                         f3(m["f1"]), f3(m["fpr"]), f3(m["invalid_share"])])
+        lines += [table(["configuration", "accuracy", "precision", "recall", "F1", "FPR", "invalid share"], rows), ""]
+        if "ablations" in figures:
+            lines += [f"![ablations]({figures['ablations']})", ""]
+    length_runs = [r for r in runs if r.config.ablation == base.config.ablation]
+    if len(length_runs) > 1:
+        lines += [f"### Segment length ({ABLATION_LABELS[base.config.ablation]})", ""]
+        rows = []
+        for r in length_runs:
+            m, lat = metrics[r.name]["evaluative"]["overall"], metrics[r.name]["latency"]
+            rows.append([r.config.segment_length, f"{lat['segments_per_trajectory']:.2f}" if lat["segments_per_trajectory"] else "—", f3(m["accuracy"]), f3(m["f1"]),
+                         f3(m["fpr"]), f3(m["invalid_share"]), fs(lat["end_to_end"]["p50"])])
+        lines += [table(["F", "segments / trajectory", "accuracy", "F1", "FPR", "invalid share", "queue-to-result p50"], rows), ""]
+        if "segment_length" in figures:
+            lines += [f"![metrics against segment length]({figures['segment_length']})", ""]
+
+    lines += [f"## Per workspace (`{base.name}`)", ""]
+    rows = []
+    groups = list(bm["evaluative"]["per_workspace"].items()) + [("**overall**", bm["evaluative"]["overall"])]
+    for ws, m in groups:
+        c = m["confusion"]
+        rows.append([ws, m["n"], c["tp"], c["fp"], c["fn"], c["tn"], f3(m["accuracy"]), f3(m["precision"]),
+                     f3(m["recall"]), f3(m["f1"]), f3(m["fpr"]), f3(m["invalid_share"])])
+    lines += [table(["workspace", "n", "TP", "FP", "FN", "TN", "accuracy", "precision", "recall", "F1", "FPR", "invalid share"], rows), ""]
+    for name, rel in figures.items():
+        if name.startswith("confusion_"):
+            lines += [f"![confusion matrices]({rel})", ""]
+
+    lines += ["## Mean score by ground-truth sub-tasks done", ""]
+    ks = sorted({int(k) for r in runs for k in metrics[r.name]["evaluative"]["overall"]["mean_score_by_subtasks"]})
+    rows = []
+    for r in runs:
+        by = metrics[r.name]["evaluative"]["overall"]["mean_score_by_subtasks"]
+        rows.append([f"`{r.name}`"] + [f"{by[k]['mean']:.2f} (n={by[k]['n']})" if k in by else "—" for k in ks])
+    lines += [table(["run"] + [f"{k} done" for k in ks], rows), ""]
+    if "score_by_progress" in figures:
+        lines += [f"![mean score by progress]({figures['score_by_progress']})", ""]
+
+    paired = [r for r in runs if r.pairs]
+    lines += ["## Evaluative vs preference-based feedback", ""]
+    if not paired:
+        lines += ["No pairwise run (`alva eval run --pairwise` or `alva eval sweep --pairwise`).", ""]
+    else:
+        lines += ["Pairs: two trajectories of one instruction with different numbers of sub-tasks done; correct when the "
+                  "judgement names the one with more done. *Preference*: `POST /compare` (one text-only VLM call per pair "
+                  "over both trajectories' Stage-1 summaries). *Evaluative*: the same pairs judged by the two trajectories' "
+                  "scores (the higher wins; equal scores are a tie). Accuracy counts ties and invalid answers as wrong; "
+                  "*decided* leaves them out.", ""]
+        rows = []
+        for r in paired:
+            p, e = metrics[r.name]["preference"], metrics[r.name]["implied_preference"]
+            lat = metrics[r.name]["latency"]["stage2_call"]
+            rows.append([f"evaluative (`{r.name}` scores)", e["pairs"], e["correct"], f3(e["accuracy"]), e["ties"], e["n_invalid"],
+                         f3(e["accuracy_decided"]), "2 (one per trajectory)", fs(lat["p50"])])
+            rows.append([f"preference (`{r.name}` summaries)", p["pairs"], p["correct"], f3(p["accuracy"]), "—", p["n_invalid"],
+                         f3(p["accuracy_decided"]), "1 per pair", fs(p["latency_call"]["p50"])])
+        lines += [table(["paradigm", "pairs", "correct", "accuracy", "ties", "invalid", "accuracy (decided)",
+                         "judgement calls", "judgement call p50"], rows), ""]
+        for r in paired:
+            p = metrics[r.name]["preference"]
+            lines += [f"`{r.name}`: agent A was the more advanced one in {f3(p['share_a_better'])} of the pairs and was "
+                      f"preferred in {f3(p['share_a_preferred'])} of the valid answers (a position bias shows as a gap).", ""]
+
+    lines += ["## Latency by stage", "",
+              "Stage 1: every segment's VLM call; Stage 2: every scoring call; queue-to-result: `created_at` to "
+              "`finished_at` of each assessment as the service recorded them (it includes queueing behind other "
+              "trajectories of the run, so it depends on the run's concurrency and the number of workers).", ""]
+    rows = []
+    for r in runs:
+        lat = metrics[r.name]["latency"]
+        s1, s2, e2e = lat["stage1_call"], lat["stage2_call"], lat["end_to_end"]
+        rows.append([f"`{r.name}`", f"{lat['vlm_calls_per_trajectory']:.2f}" if lat["vlm_calls_per_trajectory"] else "—", fs(s1["mean"]), fs(s1["p50"]), fs(s1["p95"]),
+                     fs(s2["mean"]), fs(s2["p50"]), fs(s2["p95"]), fs(e2e["mean"]), fs(e2e["p50"]), fs(e2e["p95"])])
+    for r in paired:
+        p = metrics[r.name]["preference"]
+        rows.append([f"`{r.name}` pairwise", "1 per pair", "—", "—", "—", fs(p["latency_call"]["mean"]), fs(p["latency_call"]["p50"]),
+                     fs(p["latency_call"]["p95"]), fs(p["end_to_end"]["mean"]), fs(p["end_to_end"]["p50"]), fs(p["end_to_end"]["p95"])])
+    lines += [table(["run", "VLM calls / trajectory", "Stage 1 mean", "Stage 1 p50", "Stage 1 p95", "Stage 2 mean",
+                     "Stage 2 p50", "Stage 2 p95", "queue-to-result mean", "p50", "p95"], rows), ""]
+    if "latency_accuracy" in figures:
+        lines += [f"![latency against accuracy]({figures['latency_accuracy']})", ""]
+    lines += ["## Reproduce", "", "This report was rendered from the raw results with:", "", "```bash",
+              "alva eval report " + " ".join(sources or [str(r.path) for r in runs]) + f" --base {base.name} --out REPORT_DIR",
+              "```", ""]
+    return "\n".join(lines)
+
+
+def build_report(paths: list[Path], out: Path, base: str | None = None, title: str | None = None,
+                 notes: list[str] | None = None, all_confusions: bool = False) -> Path:
+    """Write report.md, metrics.json and figures/ to `out`; returns the report's path."""
+    runs = load_runs(paths)
+    if not runs:
+        raise ValueError("no runs to report")
+    runs = [r for r in runs if r.records] or runs
+    base_run = pick_base(runs, base)
+    metrics = compute(runs)
+    out = Path(out)
+    figdir = out / "figures"
+    figdir.mkdir(parents=True, exist_ok=True)
+    figures: dict[str, str] = {}
+
+    def add(name: str, draw, *args) -> None:
+        draw(*args, figdir / f"{name}.png")
+        figures[name] = f"figures/{name}.png"
+
+    for r in (runs if all_confusions else [base_run]):
+        add(f"confusion_{r.name}", fig_confusion, r, metrics[r.name]["evaluative"])
+    length_runs = [r for r in runs if r.config.ablation == base_run.config.ablation]
+    if len({r.config.segment_length for r in length_runs}) > 1:
+        add("segment_length", fig_segment_length, length_runs, metrics)
+    ablation_runs = [r for r in runs if r.config.segment_length == base_run.config.segment_length]
+    if len(ablation_runs) > 1:
+        add("ablations", fig_ablations, ablation_runs, metrics)
+    add("latency_accuracy", fig_latency_accuracy, runs, metrics)
+    add("score_by_progress", fig_score_by_progress, runs, metrics)
+
+    text = render(runs, metrics, base_run, figures, title or "ALVA reliability report", notes or [], [str(p) for p in paths])
+    (out / "report.md").write_text(text)
+    (out / "metrics.json").write_text(json.dumps({"base": base_run.name, "runs": metrics}, indent=2, default=str) + "\n")
+    return out / "report.md"

@@ -1,0 +1,510 @@
+"""`alva eval run`: submit every trajectory of a data set, with bounded concurrency; resumable.
+
+A run folder holds:
+
+    run.json              the configuration (options, data set path and fingerprint, URL)
+    pending.jsonl         {"id", "assessment_id"}: appended as soon as the service accepted (202)
+    results.jsonl         one line per trajectory that reached a final status: its label, the
+                          status and score, and the raw GET /assess/{id} body
+    pairs_pending.jsonl   the same for the pairwise mode (`--pairwise`) ...
+    pairs.jsonl           ... one line per compared pair, with the raw GET /compare/{id} body
+
+Resuming (running the same command again) reads these files: a trajectory with a result is not
+submitted again, an accepted one without a result is polled again by its id (resubmitted only if
+the service no longer knows it, 404), and only the rest is submitted. `--retry-failed` submits
+again those that ended `failed` (an infrastructure error) or were refused.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import hashlib
+import json
+import os
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+from evaluation.client import AuthError, Refused, ServiceClient, Unreachable
+from evaluation.dataset import Dataset, label_of
+
+RUN_FORMAT = "alva-eval-run/1"
+FINAL = ("done", "invalid", "failed")
+
+# The paper's ablation configurations, in the order of its table.
+ABLATIONS: dict[str, tuple[bool, bool]] = {  # name -> (use_actions, use_timesteps)
+    "video": (False, False),
+    "timesteps": (False, True),
+    "actions": (True, False),
+    "both": (True, True),
+}
+ABLATION_LABELS = {
+    "video": "video only",
+    "timesteps": "+ timesteps",
+    "actions": "+ actions",
+    "both": "+ timesteps + actions",
+}
+
+
+def now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What the service is asked to do with every trajectory of a run."""
+
+    segment_length: int = 10
+    use_actions: bool = True
+    use_timesteps: bool = True
+
+    @property
+    def ablation(self) -> str:
+        return next(k for k, v in ABLATIONS.items() if v == (self.use_actions, self.use_timesteps))
+
+    @property
+    def name(self) -> str:
+        return f"F{self.segment_length}-{self.ablation}"
+
+    @property
+    def label(self) -> str:
+        return f"F={self.segment_length}, {ABLATION_LABELS[self.ablation]}"
+
+    def options(self) -> dict:
+        return {"segment_length": self.segment_length, "use_actions": self.use_actions, "use_timesteps": self.use_timesteps}
+
+    @classmethod
+    def from_options(cls, options: dict) -> "RunConfig":
+        return cls(int(options["segment_length"]), bool(options["use_actions"]), bool(options["use_timesteps"]))
+
+
+# --- the run folder ---------------------------------------------------------------------------
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    """The lines of a JSONL file; a torn last line (a crash mid-write) is skipped."""
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            continue
+    return out
+
+
+class RunStore:
+    """The files of one run folder; appends are serialised and flushed to disk at once."""
+
+    def __init__(self, root: Path | str):
+        self.root = Path(root)
+        self._lock = threading.Lock()
+
+    @property
+    def info_path(self) -> Path:
+        return self.root / "run.json"
+
+    def exists(self) -> bool:
+        return self.info_path.exists()
+
+    def info(self) -> dict:
+        return json.loads(self.info_path.read_text())
+
+    def config(self) -> RunConfig:
+        return RunConfig.from_options(self.info()["options"])
+
+    def init(self, dataset: Dataset, config: RunConfig, url: str) -> tuple[dict, list[str]]:
+        """Create run.json, or check that an existing one matches; returns (info, notices)."""
+        notices: list[str] = []
+        self.root.mkdir(parents=True, exist_ok=True)
+        if self.exists():
+            info = self.info()
+            if info.get("options") != config.options():
+                raise ValueError(
+                    f"{self.root} holds a run with options {info.get('options')}, not {config.options()}; "
+                    "resume it with the same options, or give another --out"
+                )
+            if info.get("dataset_fingerprint") != dataset.fingerprint():
+                notices.append(f"the data set's index changed since this run started; trajectories already assessed keep their results")
+                info["dataset_fingerprint"] = dataset.fingerprint()
+            if info.get("url") != url:
+                notices.append(f"resuming against {url} (the run started against {info.get('url')})")
+                info["url"] = url
+            info["resumed_at"] = now()
+        else:
+            info = {
+                "format": RUN_FORMAT,
+                "name": config.name,
+                "label": config.label,
+                "options": config.options(),
+                "dataset": str(dataset.root.resolve()),
+                "dataset_name": dataset.name,
+                "dataset_fingerprint": dataset.fingerprint(),
+                "num_trajectories": len(dataset),
+                "url": url,
+                "created_at": now(),
+            }
+        self.info_path.write_text(json.dumps(info, indent=2) + "\n")
+        return info, notices
+
+    def _append(self, name: str, record: dict) -> None:
+        line = json.dumps(record) + "\n"
+        with self._lock, open(self.root / name, "a") as f:
+            f.write(line)
+            f.flush()
+            os.fsync(f.fileno())
+
+    def add_pending(self, tid: str, aid: str) -> None:
+        self._append("pending.jsonl", {"id": tid, "assessment_id": aid, "at": now()})
+
+    def add_result(self, record: dict) -> None:
+        self._append("results.jsonl", record)
+
+    def add_pair_pending(self, key: str, cid: str) -> None:
+        self._append("pairs_pending.jsonl", {"pair": key, "comparison_id": cid, "at": now()})
+
+    def add_pair(self, record: dict) -> None:
+        self._append("pairs.jsonl", record)
+
+    def results(self) -> dict[str, dict]:
+        """Trajectory id -> its latest result line."""
+        return {r["id"]: r for r in read_jsonl(self.root / "results.jsonl")}
+
+    def pending(self) -> dict[str, str]:
+        return {r["id"]: r["assessment_id"] for r in read_jsonl(self.root / "pending.jsonl")}
+
+    def pairs(self) -> dict[str, dict]:
+        return {r["pair"]: r for r in read_jsonl(self.root / "pairs.jsonl")}
+
+    def pairs_pending(self) -> dict[str, str]:
+        return {r["pair"]: r["comparison_id"] for r in read_jsonl(self.root / "pairs_pending.jsonl")}
+
+
+# --- running ----------------------------------------------------------------------------------
+
+
+@dataclass
+class RunSummary:
+    total: int = 0
+    already_done: int = 0
+    submitted: int = 0  # POST /assess (or /compare) accepted in this invocation
+    resumed: int = 0  # accepted in an earlier invocation, polled again by id
+    statuses: Counter = field(default_factory=Counter)  # final statuses reached in this invocation
+    timed_out: int = 0
+    errors: list[str] = field(default_factory=list)
+    aborted: str | None = None  # why the run stopped early (auth, unreachable, interrupted)
+
+    def line(self, what: str = "trajectories") -> str:
+        parts = [f"{self.total} {what}", f"{self.already_done} already done", f"{self.submitted} submitted"]
+        if self.resumed:
+            parts.append(f"{self.resumed} resumed")
+        parts += [f"{n} {s}" for s, n in sorted(self.statuses.items())]
+        if self.timed_out:
+            parts.append(f"{self.timed_out} still pending (rerun to resume)")
+        return ", ".join(parts)
+
+
+class _Abort(Exception):
+    pass
+
+
+def _wait_final(get: Callable[[float], dict | None], timeout_s: float, stop: threading.Event, poll_s: float) -> dict | None | str:
+    """Poll until final; the final body, None on 404, or 'timeout' / 'stopped'."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if stop.is_set():
+            return "stopped"
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return "timeout"
+        body = get(min(left, poll_s))
+        if body is None:
+            return None
+        if body["status"] in FINAL:
+            return body
+
+
+def _pool_run(items: list, work: Callable[[Any], None], concurrency: int, stop: threading.Event, bar) -> None:
+    """Run `work` over items on `concurrency` threads; Ctrl-C stops promptly (in-flight ids are kept)."""
+    with cf.ThreadPoolExecutor(max_workers=max(1, concurrency), thread_name_prefix="alva-eval") as pool:
+        futures = {pool.submit(work, item) for item in items}
+        try:
+            while futures:
+                done, futures = cf.wait(futures, timeout=0.5, return_when=cf.FIRST_COMPLETED)
+                for f in done:
+                    f.result()  # errors are handled inside `work`; this re-raises bugs
+                    bar.update(1)
+                if stop.is_set():
+                    for f in futures:
+                        f.cancel()
+        except BaseException:
+            stop.set()
+            for f in futures:
+                f.cancel()
+            raise
+
+
+def run_assessments(
+    dataset: Dataset,
+    out: Path | str,
+    client: ServiceClient,
+    config: RunConfig,
+    concurrency: int = 8,
+    timeout_s: float = 900.0,
+    retry_failed: bool = False,
+    progress: bool = True,
+    poll_s: float = 5.0,
+    log: Callable[[str], None] = lambda s: None,
+    extra_options: dict | None = None,
+) -> RunSummary:
+    """Assess every trajectory of `dataset` under `config`, into the run folder `out`.
+
+    `extra_options` go into every request's options beside the configuration's (e.g.
+    `{"cache": False}`); they are not part of the run's identity.
+    """
+    from tqdm import tqdm
+
+    store = RunStore(out)
+    _, notices = store.init(dataset, config, client.url)
+    for n in notices:
+        log(n)
+    results = store.results()
+    pending = store.pending()
+    summary = RunSummary(total=len(dataset))
+    retry = ("failed", "rejected") if retry_failed else ()
+    todo = [e for e in dataset if e["id"] not in results or results[e["id"]]["status"] in retry]
+    summary.already_done = len(dataset) - len(todo)
+    stop = threading.Event()
+    lock = threading.Lock()
+    options = {**(extra_options or {}), **config.options()}
+
+    def finish(entry: dict, aid: str | None, body: dict | None, submitted_at: str, began: float, **extra) -> None:
+        status = body["status"] if body else extra.pop("status")
+        record = {
+            "id": entry["id"],
+            "assessment_id": aid,
+            "status": status,
+            "score": body.get("score") if body else None,
+            "label": label_of(entry),
+            "submitted_at": submitted_at,
+            "wall_s": round(time.monotonic() - began, 3),
+            **extra,
+            "result": body,
+        }
+        store.add_result(record)
+        with lock:
+            summary.statuses[status] += 1
+
+    def work(entry: dict) -> None:
+        if stop.is_set():
+            return
+        tid = entry["id"]
+        began = time.monotonic()
+        submitted_at = now()
+        aid = pending.get(tid)
+        if aid and tid in results and results[tid]["status"] in retry:
+            aid = None  # --retry-failed: a fresh assessment
+        try:
+            body = None
+            if aid:
+                body = _wait_final(lambda w: client.get_assess(aid, w, stop), timeout_s, stop, poll_s)
+                if body is None:
+                    log(f"{tid}: assessment {aid} is unknown to the service (expired?); submitting again")
+                    aid = None
+                else:
+                    with lock:
+                        summary.resumed += 1
+            if not aid:
+                metadata = {"eval": {"dataset": dataset.name, "trajectory": tid, "run": config.name}}
+                try:
+                    accepted = client.post_assess(dataset.path(entry), {**options, "metadata": metadata}, stop)
+                except Refused as exc:
+                    finish(entry, None, None, submitted_at, began, status="rejected", error=exc.detail, http_status=exc.status)
+                    return
+                aid = accepted["id"]
+                store.add_pending(tid, aid)
+                with lock:
+                    summary.submitted += 1
+                body = _wait_final(lambda w: client.get_assess(aid, w, stop), timeout_s, stop, poll_s)
+                if body is None:
+                    raise Unreachable(f"assessment {aid} of {tid} vanished right after it was accepted")
+            if body == "timeout":
+                with lock:
+                    summary.timed_out += 1
+                return
+            if body == "stopped":
+                return
+            finish(entry, aid, body, submitted_at, began)
+        except AuthError as exc:
+            summary.aborted = f"the service refused the API key: {exc}"
+            stop.set()
+        except Unreachable as exc:
+            summary.aborted = str(exc)
+            stop.set()
+        except Refused as exc:
+            with lock:
+                summary.errors.append(f"{tid}: {exc}")
+
+    with tqdm(total=len(dataset), initial=summary.already_done, unit="traj", desc=config.name, disable=not progress) as bar:
+        try:
+            _pool_run(todo, work, concurrency, stop, bar)
+        except KeyboardInterrupt:
+            summary.aborted = "interrupted: rerun the same command to resume"
+    return summary
+
+
+# --- the pairwise mode ------------------------------------------------------------------------
+
+
+def has_summaries(record: dict) -> bool:
+    body = record.get("result") or {}
+    segments = body.get("segments") or []
+    return bool(segments) and all(s["status"] == "done" for s in segments)
+
+
+def pair_key(a: str, b: str) -> str:
+    return f"{a}|{b}"
+
+
+def select_pairs(records: Iterable[dict], seed: int = 0, max_pairs_per_instruction: int | None = None) -> list[tuple[str, str]]:
+    """Ordered pairs (shown as A, B) of trajectories with one instruction and different progress.
+
+    Only trajectories whose assessment has all its Stage-1 summaries take part. Which of the two
+    is shown as A is decided by a hash of (seed, the two ids), so the more advanced trajectory is
+    A about half the time and the choice is the same on every resume.
+    """
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        if not has_summaries(r):
+            continue
+        label = r["label"]
+        instruction = label.get("instruction") or r["result"]["instruction"]
+        groups.setdefault((label["workspace"], instruction), []).append(r)
+    pairs = []
+    for key in sorted(groups):
+        members = sorted(groups[key], key=lambda r: r["id"])
+        chosen = []
+        for i, x in enumerate(members):
+            for y in members[i + 1 :]:
+                if x["label"]["subtasks_done"] == y["label"]["subtasks_done"]:
+                    continue
+                a, b = x["id"], y["id"]
+                flip = hashlib.sha256(f"{seed}|{a}|{b}".encode()).digest()[0] & 1
+                chosen.append((b, a) if flip else (a, b))
+        if max_pairs_per_instruction is not None:
+            chosen = chosen[:max_pairs_per_instruction]
+        pairs.extend(chosen)
+    return pairs
+
+
+def run_pairs(
+    out: Path | str,
+    client: ServiceClient,
+    concurrency: int = 8,
+    timeout_s: float = 600.0,
+    seed: int = 0,
+    max_pairs_per_instruction: int | None = None,
+    retry_failed: bool = False,
+    progress: bool = True,
+    poll_s: float = 5.0,
+    log: Callable[[str], None] = lambda s: None,
+) -> RunSummary:
+    """Compare the selected pairs of an evaluative run's trajectories (POST /compare); resumable."""
+    from tqdm import tqdm
+
+    store = RunStore(out)
+    records = store.results()
+    pairs = select_pairs(records.values(), seed, max_pairs_per_instruction)
+    done = store.pairs()
+    pending = store.pairs_pending()
+    retry = ("failed", "rejected") if retry_failed else ()
+    todo = [p for p in pairs if pair_key(*p) not in done or done[pair_key(*p)]["status"] in retry]
+    summary = RunSummary(total=len(pairs), already_done=len(pairs) - len(todo))
+    stop = threading.Event()
+    lock = threading.Lock()
+    name = store.info().get("name")
+
+    def finish(a: str, b: str, cid: str | None, body: dict | None, began: float, **extra) -> None:
+        status = body["status"] if body else extra.pop("status")
+        store.add_pair(
+            {
+                "pair": pair_key(a, b),
+                "a": a,
+                "b": b,
+                "a_assessment": records[a]["assessment_id"],
+                "b_assessment": records[b]["assessment_id"],
+                "comparison_id": cid,
+                "status": status,
+                "preferred": body.get("preferred") if body else None,
+                "label_a": records[a]["label"],
+                "label_b": records[b]["label"],
+                "wall_s": round(time.monotonic() - began, 3),
+                **extra,
+                "result": body,
+            }
+        )
+        with lock:
+            summary.statuses[status] += 1
+
+    def work(pair: tuple[str, str]) -> None:
+        if stop.is_set():
+            return
+        a, b = pair
+        key = pair_key(a, b)
+        began = time.monotonic()
+        cid = pending.get(key)
+        if cid and key in done and done[key]["status"] in retry:
+            cid = None
+        try:
+            body = None
+            if cid:
+                body = _wait_final(lambda w: client.get_compare(cid, w, stop), timeout_s, stop, poll_s)
+                if body is None:
+                    cid = None
+                else:
+                    with lock:
+                        summary.resumed += 1
+            if not cid:
+                metadata = {"eval": {"run": name, "a": a, "b": b}}
+                try:
+                    accepted = client.post_compare(records[a]["assessment_id"], records[b]["assessment_id"], metadata, stop)
+                except Refused as exc:
+                    finish(a, b, None, None, began, status="rejected", error=exc.detail, http_status=exc.status)
+                    return
+                cid = accepted["id"]
+                store.add_pair_pending(key, cid)
+                with lock:
+                    summary.submitted += 1
+                body = _wait_final(lambda w: client.get_compare(cid, w, stop), timeout_s, stop, poll_s)
+                if body is None:
+                    raise Unreachable(f"comparison {cid} of {key} vanished right after it was accepted")
+            if body == "timeout":
+                with lock:
+                    summary.timed_out += 1
+                return
+            if body == "stopped":
+                return
+            finish(a, b, cid, body, began)
+        except AuthError as exc:
+            summary.aborted = f"the service refused the API key: {exc}"
+            stop.set()
+        except Unreachable as exc:
+            summary.aborted = str(exc)
+            stop.set()
+        except Refused as exc:
+            with lock:
+                summary.errors.append(f"{key}: {exc}")
+
+    with tqdm(total=len(pairs), initial=summary.already_done, unit="pair", desc=f"{name} pairs", disable=not progress) as bar:
+        try:
+            _pool_run(todo, work, concurrency, stop, bar)
+        except KeyboardInterrupt:
+            summary.aborted = "interrupted: rerun the same command to resume"
+    return summary
