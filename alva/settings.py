@@ -70,6 +70,9 @@ class Settings(BaseSettings):
     vlm_max_tokens_stage1: int = Field(512, description="Token budget of one segment summary.")
     vlm_max_tokens_stage2: int = Field(16, description="Token budget of the Stage-2 answer.")
     vlm_temperature: float = Field(0.0, description="Sampling temperature (0: greedy).")
+    cache_ttl_s: int = Field(
+        24 * 3600, ge=0, description="How long a VLM answer is cached for identical inputs, in seconds (0: no cache)."
+    )
     vlm_max_concurrency: int = Field(
         0, ge=0, description="Most VLM requests in flight across all workers sharing this Redis (0: no cap)."
     )

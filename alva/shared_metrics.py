@@ -41,7 +41,10 @@ VLM_RETRIES = Metric("alva_vlm_retries", "counter", "VLM call attempts retried a
 LIMIT_WAIT = Metric(
     "alva_vlm_limit_wait_seconds", "histogram", "Time a VLM call waited for the shared concurrency or rate limit.", ("limit",)
 )
-ALL = (STAGE_DURATION, VLM_CALL_DURATION, VLM_ERRORS, VLM_RETRIES, LIMIT_WAIT)
+CACHE_LOOKUPS = Metric(
+    "alva_cache_lookups", "counter", "VLM answer cache lookups by stage and result (hit, miss, bypass).", ("stage", "result")
+)
+ALL = (STAGE_DURATION, VLM_CALL_DURATION, VLM_ERRORS, VLM_RETRIES, LIMIT_WAIT, CACHE_LOOKUPS)
 
 
 class SharedMetrics:

@@ -109,6 +109,7 @@ def assemble(assessment_hash: dict, segment_hashes: list[dict]) -> dict[str, Any
                 "status": s.get("status", "queued"),
                 "summary": s.get("summary"),
                 "latency_s": float(latency) if latency is not None else None,
+                "cached": s.get("cached") == "1" if s.get("status") == "done" else None,
                 "error": s.get("error"),
             }
         )

@@ -23,13 +23,15 @@ class SegmentOut(BaseModel):
     frame_end: int = Field(description="Last frame of the segment (inclusive); shared with the next segment.")
     status: Literal["queued", "running", "done", "failed"]
     summary: str | None = None
-    latency_s: float | None = Field(None, description="Seconds of the segment's VLM call.")
+    latency_s: float | None = Field(None, description="Seconds of the segment's VLM call (0 when cached).")
+    cached: bool | None = Field(None, description="The summary came from the answer cache (no VLM call).")
     error: str | None = None
 
 
 class Stage2Out(BaseModel):
     response: str = Field(description="The raw Stage-2 answer (kept as is when it is invalid).")
     latency_s: float
+    cached: bool = False
 
 
 class AssessmentOut(BaseModel):

@@ -37,6 +37,7 @@ class Options(BaseModel):
     )
     use_actions: bool = Field(True, description="List the executed actions in the Stage-1 prompt.")
     use_timesteps: bool = Field(True, description="Label every frame of the composite with its timestep.")
+    cache: bool = Field(True, description="Reuse cached VLM answers for identical inputs (false: ask the VLM afresh).")
     metadata: Any = Field(None, description="Any JSON; echoed back in the result.")
 
 
@@ -52,7 +53,7 @@ def _errors_text(err: ValidationError, prefix: str) -> str:
     parts = []
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"])
-        msg = "unknown option (allowed: segment_length, use_actions, use_timesteps, metadata)" if e[
+        msg = "unknown option (allowed: segment_length, use_actions, use_timesteps, cache, metadata)" if e[
             "type"
         ] == "extra_forbidden" else e["msg"]
         parts.append(f"{prefix}.{loc}: {msg}" if loc else f"{prefix}: {msg}")

@@ -52,7 +52,7 @@ def test_fifty_actions_done_with_what_the_vlm_was_sent(stack, fake_vlm):
     assert result["stage2"]["response"] == "3" and result["error"] is None
     assert result["provider"] == "openai" and result["model"] == "fake-vlm" and len(result["prompt_version"]) == 12
     assert result["metadata"] == {"episode": 7}
-    assert result["options"] == {"segment_length": 10, "use_actions": True, "use_timesteps": True}
+    assert result["options"] == {"segment_length": 10, "use_actions": True, "use_timesteps": True, "cache": True}
     assert result["finished_at"] >= result["created_at"]
 
     stage1 = sorted(fake_vlm.stage_calls(1), key=lambda c: int(re.search(r"timesteps (\d+)", c.prompt).group(1)))
@@ -124,7 +124,7 @@ def test_ablations_change_what_the_vlm_is_sent(stack, fake_vlm):
         bare_call = fake_vlm.stage_calls(1)[-1]
         full_img = client.get(f"/assess/{full['id']}/segments/0/image").content
         bare_img = client.get(f"/assess/{bare['id']}/segments/0/image").content
-    assert bare["options"] == {"segment_length": 10, "use_actions": False, "use_timesteps": False}
+    assert bare["options"] == {"segment_length": 10, "use_actions": False, "use_timesteps": False, "cache": True}
     assert "MoveAhead" in full_call.prompt and "MoveAhead" not in bare_call.prompt
     assert "labelled with its timestep" in full_call.prompt and "t=" not in bare_call.prompt
     a = cv2.imdecode(np.frombuffer(full_img, np.uint8), cv2.IMREAD_COLOR).astype(int)

@@ -22,6 +22,7 @@ from alva.logs import current_assessment
 from alva.settings import get_settings
 from alva.shared_metrics import STAGE_DURATION, VLM_CALL_DURATION, SharedMetrics
 from alva.store import Keys, utcnow
+from worker.cache import AnswerCache
 from worker.classes import JobHandedBack
 from worker.composite import build_composite, decode_frames, encode_image
 from worker.prompts import prompt_version, stage1_prompt, stage2_prompt
@@ -51,12 +52,24 @@ def _stage(redis: Redis, prefix: str, aid: str, stage: str):
         current_assessment.reset(token)
 
 
-def _timed_call(redis: Redis, prefix: str, vlm, stage: str, prompt: str, images: list[bytes], max_tokens: int) -> tuple[str, float]:
+def _answer(redis: Redis, prefix: str, vlm, stage: str, prompt: str, images: list[bytes], max_tokens: int,
+            use_cache: bool, cacheable=lambda answer: True) -> tuple[str, float, bool]:
+    """The VLM's answer, from the cache when an identical call was answered before: (answer, latency, cached)."""
+    settings = get_settings()
+    metrics = SharedMetrics(redis, prefix)
+    cache = AnswerCache(redis, prefix, settings.cache_ttl_s, metrics)
+    key = cache.key(stage, vlm, prompt, images, max_tokens, settings.vlm_temperature)
+    cached = cache.get(stage, key, use_cache)
+    if cached is not None:
+        return cached, 0.0, True
     began = time.perf_counter()
     try:
-        return vlm.complete(prompt, images, max_tokens), round(time.perf_counter() - began, 4)
+        answer = vlm.complete(prompt, images, max_tokens)
     finally:
-        SharedMetrics(redis, prefix).observe(VLM_CALL_DURATION, time.perf_counter() - began, provider=vlm.provider, stage=stage)
+        metrics.observe(VLM_CALL_DURATION, time.perf_counter() - began, provider=vlm.provider, stage=stage)
+    if cacheable(answer):
+        cache.put(key, answer)
+    return answer, round(time.perf_counter() - began, 4), False
 
 # Writes a final status once: a Stage-2 job run again (its worker died after finishing) changes nothing.
 FINALIZE = """
@@ -115,10 +128,14 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
         use_actions=options["use_actions"],
         use_timesteps=options["use_timesteps"],
     )
-    summary, latency = _timed_call(redis, keys.prefix, vlm, "stage1", prompt, [image], settings.vlm_max_tokens_stage1)
-    redis.hset(seg_key, mapping={"status": "done", "summary": summary, "latency_s": latency, "finished_at": utcnow()})
-    log.info("segment %d (frames %d-%d) summarised in %.2f s", index, start, end, latency)
-    return {"summary": summary, "latency_s": latency}
+    summary, latency, cached = _answer(
+        redis, keys.prefix, vlm, "stage1", prompt, [image], settings.vlm_max_tokens_stage1, options.get("cache", True)
+    )
+    redis.hset(seg_key, mapping={
+        "status": "done", "summary": summary, "latency_s": latency, "cached": int(cached), "finished_at": utcnow()
+    })
+    log.info("segment %d (frames %d-%d) summarised in %.2f s%s", index, start, end, latency, " (cached)" if cached else "")
+    return {"summary": summary, "latency_s": latency, "cached": cached}
 
 
 def score_assessment(assessment_id: str, stage1_job_ids: list[str]) -> dict:
@@ -149,8 +166,11 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
         return finalize(redis, keys, assessment_id, "failed", vlm=vlm, error="Stage 1 failed: " + "; ".join(failures))
 
     prompt = stage2_prompt(meta["instruction"], summaries)
-    response, latency = _timed_call(redis, keys.prefix, vlm, "stage2", prompt, [], settings.vlm_max_tokens_stage2)
-    stage2 = {"response": response, "latency_s": latency}
+    response, latency, cached = _answer(
+        redis, keys.prefix, vlm, "stage2", prompt, [], settings.vlm_max_tokens_stage2, meta["options"].get("cache", True),
+        cacheable=lambda answer: parse_score(answer) is not None,  # an invalid answer is never frozen
+    )
+    stage2 = {"response": response, "latency_s": latency, "cached": cached}
     score = parse_score(response)
     if score is None:
         return finalize(
