@@ -184,7 +184,7 @@ def sequential_reference(vlm_url: str, frames, actions, instruction) -> float:
     for s in segments:
         bgr = [np.ascontiguousarray(f[..., ::-1]) for f in frames[s.frame_start : s.frame_end + 1]]
         image = encode_image(build_composite(bgr, list(range(s.frame_start, s.frame_end + 1)), 1536), "jpeg")
-        prompt = stage1_prompt(instruction, actions[s.frame_start : s.frame_end], s.frame_start, s.frame_end, s.index, len(segments))
+        prompt = stage1_prompt(instruction, actions[s.frame_start : s.frame_end], s.frame_start, s.frame_end, s.index)
         summaries.append((s.frame_start, s.frame_end, vlm.complete(prompt, [image], 512)))
     vlm.complete(stage2_prompt(instruction, summaries), [], 16)
     return time.perf_counter() - began

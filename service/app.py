@@ -18,7 +18,7 @@ from service.deps import require_api_key
 from service.errors import AlvaError
 from service.limits import BodySizeLimit
 from service.metrics import HTTP_LATENCY, HTTP_REQUESTS, REGISTRY, QueueCollector
-from service.routes import assess, compare, health
+from service.routes import assess, compare, health, streams
 
 DESCRIPTION = """
 An asynchronous evaluation service: send a trajectory (frames, executed actions, instruction),
@@ -52,6 +52,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.dependency_overrides[get_settings] = lambda: settings
     app.include_router(health.router)
     app.include_router(assess.router, dependencies=[Depends(require_api_key)])
+    app.include_router(streams.router, dependencies=[Depends(require_api_key)])
     app.include_router(compare.router, dependencies=[Depends(require_api_key)])
 
     @app.exception_handler(AlvaError)

@@ -6,7 +6,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
-Status = Literal["queued", "running", "done", "invalid", "failed"]
+Status = Literal["open", "queued", "running", "done", "invalid", "failed"]
 
 
 class Accepted(BaseModel):
@@ -15,6 +15,14 @@ class Accepted(BaseModel):
     num_frames: int
     num_actions: int
     num_segments: int
+
+
+class StreamState(BaseModel):
+    id: str
+    status: Literal["open", "running"]
+    num_frames: int
+    num_actions: int
+    num_segments: int = Field(description="Segments known so far (all of them once closed).")
 
 
 class SegmentOut(BaseModel):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import uuid
+from contextlib import contextmanager
 
 from redis import Redis
 from redis.exceptions import RedisError
@@ -17,11 +18,11 @@ from rq.callbacks import Callback
 from rq.job import Dependency, Job, JobStatus
 from rq.serializers import JSONSerializer
 
-from alva.segments import split_segments
+from alva.segments import Segment, split_segments
 from alva.settings import Settings
 from alva.store import Keys, utcnow
 from service.errors import QueueUnavailable
-from service.trajectory import Trajectory, encode_frames
+from service.trajectory import Options, Trajectory, encode_frames
 
 # Jobs are named by import path, so the API never imports the workers' code (or torch).
 STAGE1_FUNC = "worker.jobs.summarise_segment"
@@ -30,27 +31,9 @@ STAGE1_FAILURE = "worker.jobs.on_segment_failure"
 STAGE2_FAILURE = "worker.jobs.on_stage2_failure"
 
 
-def create_assessment(redis: Redis, settings: Settings, trajectory: Trajectory) -> dict:
-    """Store a checked trajectory and enqueue its jobs; returns the 202 body."""
-    aid = uuid.uuid4().hex
-    keys = Keys(settings.key_prefix)
-    options = trajectory.options
-    segments = split_segments(len(trajectory.frames), options.segment_length)
-    height, width = trajectory.frames[0].shape[:2]
-    meta = {
-        "id": aid,
-        "instruction": trajectory.instruction,
-        "actions": trajectory.actions,
-        "num_frames": len(trajectory.frames),
-        "frame_size": [width, height],
-        "segments": [[s.frame_start, s.frame_end] for s in segments],
-        "options": options.model_dump(exclude={"metadata"}),
-        "metadata": options.metadata,
-        "created_at": utcnow(),
-    }
-    encoded = encode_frames(trajectory.frames, settings.frame_format)
+def _job_args(redis: Redis, settings: Settings) -> dict:
     ttl = settings.data_ttl_s
-    job_args = dict(
+    return dict(
         connection=redis,
         serializer=JSONSerializer,
         timeout=settings.job_timeout_s,
@@ -60,51 +43,103 @@ def create_assessment(redis: Redis, settings: Settings, trajectory: Trajectory) 
         # retry for any other error, so a VLM that keeps failing is not asked again.
         retry=Retry(max=settings.job_retries) if settings.job_retries else None,
     )
-    stage1 = Queue(keys.stage1_queue, connection=redis, serializer=JSONSerializer)
-    stage2 = Queue(keys.stage2_queue, connection=redis, serializer=JSONSerializer)
-    stage1_jobs = [
-        Job.create(
-            STAGE1_FUNC,
-            args=[aid, s.index],
-            id=keys.stage1_job_id(aid, s.index),
-            description=f"stage 1 of {aid}: segment {s.index} (frames {s.frame_start}-{s.frame_end})",
-            on_failure=Callback(STAGE1_FAILURE),
-            **job_args,
-        )
-        for s in segments
-    ]
-    stage1_ids = [job.id for job in stage1_jobs]
-    stage2_job = Job.create(
+
+
+def stage1_job(redis: Redis, settings: Settings, aid: str, segment: Segment) -> Job:
+    keys = Keys(settings.key_prefix)
+    return Job.create(
+        STAGE1_FUNC,
+        args=[aid, segment.index],
+        id=keys.stage1_job_id(aid, segment.index),
+        description=f"stage 1 of {aid}: segment {segment.index} (frames {segment.frame_start}-{segment.frame_end})",
+        on_failure=Callback(STAGE1_FAILURE),
+        **_job_args(redis, settings),
+    )
+
+
+def stage2_job(redis: Redis, settings: Settings, aid: str, num_segments: int) -> Job:
+    keys = Keys(settings.key_prefix)
+    stage1_ids = [keys.stage1_job_id(aid, k) for k in range(num_segments)]
+    return Job.create(
         STAGE2_FUNC,
         args=[aid, stage1_ids],
         id=keys.stage2_job_id(aid),
-        description=f"stage 2 of {aid}: score {len(segments)} summaries",
+        description=f"stage 2 of {aid}: score {num_segments} summaries",
         depends_on=Dependency(jobs=stage1_ids, allow_failure=True),
         on_failure=Callback(STAGE2_FAILURE),
-        origin=stage2.name,
-        **job_args,
+        origin=keys.stage2_queue,
+        **_job_args(redis, settings),
     )
+
+
+def queues(redis: Redis, settings: Settings) -> tuple[Queue, Queue]:
+    keys = Keys(settings.key_prefix)
+    return tuple(Queue(name, connection=redis, serializer=JSONSerializer) for name in (keys.stage1_queue, keys.stage2_queue))
+
+
+def defer_on_new_parents(pipe, job: Job, queue: Queue) -> None:
+    """Register `job` as deferred on parents created in this same transaction.
+
+    The parents cannot have run yet, which is what RQ's setup_dependencies would find out with
+    WATCH; doing it by hand keeps the whole write in one MULTI/EXEC.
+    """
+    job.set_status(JobStatus.DEFERRED, pipeline=pipe)
+    job.register_dependency(pipeline=pipe)
+    job.save(pipeline=pipe)
+    pipe.sadd(queue.redis_queues_keys, queue.key)
+
+
+@contextmanager
+def queue_errors():
+    """Redis unreachable: a 503 that says nothing was stored."""
     try:
-        with redis.pipeline(transaction=True) as pipe:
-            pipe.multi()
-            pipe.hset(keys.assessment(aid), mapping={"meta": json.dumps(meta), "status": "queued"})
-            pipe.rpush(keys.frames(aid), *encoded)
-            pipe.expire(keys.assessment(aid), ttl)
-            pipe.expire(keys.frames(aid), ttl)
-            # Stage 2 is registered as deferred on parents that cannot have run yet (they are
-            # created in this very transaction), which is what RQ's setup_dependencies would
-            # decide; doing it by hand keeps the whole assessment in one MULTI/EXEC.
-            stage2_job.set_status(JobStatus.DEFERRED, pipeline=pipe)
-            stage2_job.register_dependency(pipeline=pipe)
-            stage2_job.save(pipeline=pipe)
-            pipe.sadd(stage2.redis_queues_keys, stage2.key)
-            for job in stage1_jobs:
-                stage1.enqueue_job(job, pipeline=pipe)
-            pipe.execute()
+        yield
     except RedisError as exc:
         raise QueueUnavailable(
             f"the queue (Redis) cannot be reached ({exc.__class__.__name__}); nothing was stored, retry later"
         ) from None
+
+
+def new_meta(aid: str, instruction: str, options: Options, frame_size: list[int]) -> dict:
+    return {
+        "id": aid,
+        "instruction": instruction,
+        "actions": [],
+        "num_frames": 0,
+        "frame_size": frame_size,
+        "segments": [],
+        "options": options.model_dump(exclude={"metadata"}),
+        "metadata": options.metadata,
+        "created_at": utcnow(),
+    }
+
+
+def create_assessment(redis: Redis, settings: Settings, trajectory: Trajectory) -> dict:
+    """Store a checked trajectory and enqueue its jobs; returns the 202 body."""
+    aid = uuid.uuid4().hex
+    keys = Keys(settings.key_prefix)
+    segments = split_segments(len(trajectory.frames), trajectory.options.segment_length)
+    height, width = trajectory.frames[0].shape[:2]
+    meta = new_meta(aid, trajectory.instruction, trajectory.options, [width, height]) | {
+        "actions": trajectory.actions,
+        "num_frames": len(trajectory.frames),
+        "segments": [[s.frame_start, s.frame_end] for s in segments],
+    }
+    encoded = encode_frames(trajectory.frames, settings.frame_format)
+    ttl = settings.data_ttl_s
+    stage1, stage2 = queues(redis, settings)
+    stage1_jobs = [stage1_job(redis, settings, aid, s) for s in segments]
+    final_job = stage2_job(redis, settings, aid, len(segments))
+    with queue_errors(), redis.pipeline(transaction=True) as pipe:
+        pipe.multi()
+        pipe.hset(keys.assessment(aid), mapping={"meta": json.dumps(meta), "status": "queued"})
+        pipe.rpush(keys.frames(aid), *encoded)
+        pipe.expire(keys.assessment(aid), ttl)
+        pipe.expire(keys.frames(aid), ttl)
+        defer_on_new_parents(pipe, final_job, stage2)
+        for job in stage1_jobs:
+            stage1.enqueue_job(job, pipeline=pipe)
+        pipe.execute()
     return {
         "id": aid,
         "status": "queued",

@@ -107,8 +107,8 @@ def test_prompt_version_is_part_of_every_prompt_key(monkeypatch):
     # The templates are the prompt: editing one changes every prompt built from it, so every key.
     from worker import prompts
 
-    before = prompts.stage1_prompt("x", ["MoveAhead"], 0, 1, 0, 1)
+    before = prompts.stage1_prompt("x", ["MoveAhead"], 0, 1, 0)
     changed = dict(prompts.templates())
     changed["stage1_summary.txt"] = "Version 2. " + changed["stage1_summary.txt"]
     monkeypatch.setattr(prompts, "templates", lambda: changed)
-    assert prompts.stage1_prompt("x", ["MoveAhead"], 0, 1, 0, 1) != before
+    assert prompts.stage1_prompt("x", ["MoveAhead"], 0, 1, 0) != before

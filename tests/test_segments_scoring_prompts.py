@@ -42,17 +42,17 @@ def test_strict_score(response, score):
 
 
 def test_stage1_prompt_lists_actions_with_timesteps():
-    text = prompts.stage1_prompt("open the door", ["MoveAhead", "Toggle"], 9, 11, 1, 6)
+    text = prompts.stage1_prompt("open the door", ["MoveAhead", "Toggle"], 9, 11, 1)
     assert '"open the door"' in text
-    assert "timesteps 9 to 11" in text and "3 consecutive frames" in text and "segment 2 of 6" in text
+    assert "timesteps 9 to 11" in text and "3 consecutive frames" in text and "segment 2 of the episode" in text
     assert "- t=9 -> t=10: MoveAhead\n- t=10 -> t=11: Toggle" in text
     assert "labelled with its timestep" in text
 
 
 def test_stage1_ablations_drop_actions_and_timestep_labels():
-    no_actions = prompts.stage1_prompt("x", ["MoveAhead"], 0, 1, 0, 1, use_actions=False)
+    no_actions = prompts.stage1_prompt("x", ["MoveAhead"], 0, 1, 0, use_actions=False)
     assert "MoveAhead" not in no_actions and "actions executed" not in no_actions
-    no_steps = prompts.stage1_prompt("x", ["MoveAhead", "Pickup"], 0, 2, 0, 1, use_timesteps=False)
+    no_steps = prompts.stage1_prompt("x", ["MoveAhead", "Pickup"], 0, 2, 0, use_timesteps=False)
     assert "1. MoveAhead\n2. Pickup" in no_steps and "t=" not in no_steps and "labelled" not in no_steps
 
 

@@ -124,7 +124,6 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
         start,
         end,
         index,
-        len(meta["segments"]),
         use_actions=options["use_actions"],
         use_timesteps=options["use_timesteps"],
     )

@@ -28,7 +28,6 @@ def stage1_prompt(
     frame_start: int,
     frame_end: int,
     segment_index: int,
-    num_segments: int,
     use_actions: bool = True,
     use_timesteps: bool = True,
 ) -> str:
@@ -47,7 +46,6 @@ def stage1_prompt(
         frame_start=frame_start,
         frame_end=frame_end,
         segment_number=segment_index + 1,
-        num_segments=num_segments,
         timestep_note=", each labelled with its timestep t" if use_timesteps else "",
         actions_block=actions_block,
     )

@@ -23,7 +23,7 @@ router = APIRouter(tags=["assessments"])
 log = logging.getLogger("alva.api")
 ID_PATTERN = re.compile(r"^[0-9a-f]{32}$")
 
-_ERRORS = {
+ERRORS = {
     code: {"model": ErrorOut, "description": text}
     for code, text in {
         401: "Missing or wrong API key (when ALVA_API_KEY is set).",
@@ -89,7 +89,7 @@ POST_BODY = {
     "/assess",
     status_code=202,
     response_model=Accepted,
-    responses=_ERRORS,
+    responses=ERRORS,
     openapi_extra=POST_BODY,
     summary="Create an assessment of one trajectory (answers at once, before any VLM call)",
 )
@@ -131,7 +131,7 @@ async def _load(async_redis, keys, aid: str) -> dict | None:
     return assemble(record, segments)
 
 
-def _not_found(aid: str) -> NotFound:
+def not_found(aid: str) -> NotFound:
     return NotFound(f"no assessment with id {aid!r}: it never existed or has expired (ALVA_DATA_TTL_S)")
 
 
@@ -145,10 +145,10 @@ async def get_assessment(
 ) -> dict:
     """The assessment; with `?wait=S`, answered as soon as it is final or after S seconds."""
     if not ID_PATTERN.match(assessment_id):
-        raise _not_found(assessment_id)
+        raise not_found(assessment_id)
     result = await _load(async_redis, keys, assessment_id)
     if result is None:
-        raise _not_found(assessment_id)
+        raise not_found(assessment_id)
     deadline = time.monotonic() + min(wait, settings.max_wait_s)
     if result["status"] in FINAL_STATUSES or wait <= 0:
         return result
@@ -161,7 +161,7 @@ async def get_assessment(
                 break
             await pubsub.get_message(ignore_subscribe_messages=True, timeout=min(left, 1.0))
     if result is None:
-        raise _not_found(assessment_id)
+        raise not_found(assessment_id)
     return result
 
 
@@ -175,10 +175,10 @@ async def get_segment_image(
 ) -> Response:
     """The composite image of segment `index`, exactly as it was sent to the VLM."""
     if not ID_PATTERN.match(assessment_id):
-        raise _not_found(assessment_id)
+        raise not_found(assessment_id)
     meta = await async_redis.hget(keys.assessment(assessment_id), "meta")
     if meta is None:
-        raise _not_found(assessment_id)
+        raise not_found(assessment_id)
     num_segments = len(json.loads(meta)["segments"])
     if index >= num_segments:
         raise NotFound(f"segment {index}: this assessment has {num_segments} segments (0 to {num_segments - 1})")

@@ -1,0 +1,112 @@
+"""Streaming assessments: POST /assess/stream, POST /assess/{id}/steps, POST /assess/{id}/close."""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+
+from fastapi import APIRouter, Request, Response
+from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import UploadFile
+
+from service.deps import RedisDep, SettingsDep
+from service.errors import InvalidTrajectory, UnsupportedMediaType
+from service.routes.assess import ERRORS, ID_PATTERN, not_found
+from service.schemas import ErrorOut, StreamState
+from service.streams import append_steps, close_stream, open_stream
+from service.trajectory import PixelBudget, decode_image, load_json_field, parse_actions, parse_instruction, parse_options
+
+router = APIRouter(tags=["streaming"])
+STREAM_ERRORS = {
+    **ERRORS,
+    404: {"model": ErrorOut, "description": "Unknown id."},
+    409: {"model": ErrorOut, "description": "The stream is closed, was not opened as one, or changed during the request."},
+}
+
+
+async def _fields(request: Request) -> dict:
+    """The request's fields, from a JSON object or a multipart/url-encoded form (files kept as bytes)."""
+    content_type = request.headers.get("content-type", "").lower()
+    if content_type.startswith("application/json"):
+        try:
+            data = json.loads(await request.body() or b"{}")
+        except (ValueError, RecursionError):
+            raise InvalidTrajectory("body: not valid JSON; send a JSON object") from None
+        if not isinstance(data, dict):
+            raise InvalidTrajectory("body: expected a JSON object")
+        return data
+    if content_type.startswith(("multipart/form-data", "application/x-www-form-urlencoded")) or not content_type:
+        form = await request.form()
+        try:
+            data: dict = {}
+            for key, value in form.multi_items():
+                if isinstance(value, UploadFile):
+                    data.setdefault(key, []).append(await value.read())
+                else:
+                    data[key] = value
+            return data
+        finally:
+            await form.close()
+    raise UnsupportedMediaType(f"Content-Type {content_type} is not supported; send multipart/form-data or application/json")
+
+
+def _only(data: dict, allowed: set[str]) -> None:
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise InvalidTrajectory(f"unknown field(s) {unknown}; the fields are {sorted(allowed)}")
+
+
+@router.post("/assess/stream", status_code=201, response_model=StreamState, responses=STREAM_ERRORS,
+             summary="Open a streaming assessment at the start of an episode")
+async def post_stream(request: Request, response: Response, settings: SettingsDep, redis: RedisDep) -> dict:
+    """Body: `instruction` and optional `options` (as for POST /assess). Then append steps, then close."""
+    data = await _fields(request)
+    _only(data, {"instruction", "options"})
+    instruction = parse_instruction(data.get("instruction"), settings)
+    options = parse_options(data.get("options"), settings)
+    opened = await run_in_threadpool(open_stream, redis, settings, instruction, options)
+    response.headers["Location"] = f"/assess/{opened['id']}"
+    return opened
+
+
+def _decode_steps(data: dict, settings) -> tuple[list, list[str]]:
+    _only(data, {"frames", "actions"})
+    raw = data.get("frames") or []
+    if not isinstance(raw, list):
+        raise InvalidTrajectory("frames: expected file parts (multipart) or an array of base64 images (JSON)")
+    budget = PixelBudget(settings)
+    frames = []
+    for i, item in enumerate(raw):
+        if isinstance(item, str):
+            try:
+                item = base64.b64decode(item, validate=True)
+            except (binascii.Error, ValueError):
+                raise InvalidTrajectory(f"frames[{i}]: not valid base64") from None
+        frames.append(decode_image(item, f"frames[{i}]", budget))
+    if not frames:
+        raise InvalidTrajectory("frames: none given; each append brings at least one frame")
+    actions = data.get("actions")
+    if isinstance(actions, str):
+        actions = load_json_field(actions, "actions")
+    return frames, ([] if actions in (None, []) else parse_actions(actions))
+
+
+@router.post("/assess/{assessment_id}/steps", response_model=StreamState, responses=STREAM_ERRORS,
+             summary="Append frames and actions to an open stream")
+async def post_steps(assessment_id: str, request: Request, settings: SettingsDep, redis: RedisDep) -> dict:
+    """The first append brings I_0 (and may bring more: one frame more than actions); every later
+    one as many frames as actions, each action followed by the frame it led to. Segments whose
+    frames are all in are summarised at once."""
+    if not ID_PATTERN.match(assessment_id):
+        raise not_found(assessment_id)
+    frames, actions = await run_in_threadpool(_decode_steps, await _fields(request), settings)
+    return await run_in_threadpool(append_steps, redis, settings, assessment_id, frames, actions)
+
+
+@router.post("/assess/{assessment_id}/close", status_code=202, response_model=StreamState, responses=STREAM_ERRORS,
+             summary="Close a stream: its last segment and Stage 2 follow")
+async def post_close(assessment_id: str, settings: SettingsDep, redis: RedisDep) -> dict:
+    if not ID_PATTERN.match(assessment_id):
+        raise not_found(assessment_id)
+    return await run_in_threadpool(close_stream, redis, settings, assessment_id)
