@@ -84,6 +84,11 @@ class Settings(BaseSettings):
         1536, ge=64, description="Longest side of a segment's composite image, in pixels."
     )
     composite_format: Literal["jpeg", "png"] = Field("jpeg", description="Encoding of the composite.")
+    verify_frames: Literal["header", "decode"] = Field(
+        "header",
+        description="`header`: PNG/JPEG frames are checked from their header, size and end marker and stored as "
+        "sent; `decode`: every frame is decoded in full and re-encoded (slower, catches corruption inside a file).",
+    )
     frame_format: Literal["jpeg", "png"] = Field(
         "jpeg", description="Encoding of frames stored in Redis (JPEG quality 95, or lossless PNG)."
     )

@@ -74,12 +74,14 @@ def descendants(pid: int) -> list[int]:
 
 
 def trajectory(seed: int, actions: int = 50) -> tuple[np.ndarray, list[str], str]:
-    """The example episode, its length adjusted, with one pixel changed so no two share a cache entry."""
+    """The example episode, its length adjusted, every frame marked with the seed and its index, so
+    no two trajectories (and no two segments) share a cache entry unless they are meant to."""
     data = np.load(EXAMPLE)
     frames = data["frames"]
     reps = -(-(actions + 1) // len(frames))
     frames = np.concatenate([frames] * reps)[: actions + 1].copy()
-    frames[0, 0, 0] = [seed % 256, (seed // 256) % 256, 7]
+    for t in range(len(frames)):  # an 8x8 mark in the middle, away from the timestep label
+        frames[t, 108:116, 108:116] = [seed % 256, (seed // 256) % 256, t % 256]
     names = (list(data["actions"]) * reps)[:actions]
     return frames, [str(a) for a in names], str(data["instruction"])
 
@@ -275,14 +277,24 @@ def post_time(b: Bench) -> dict:
     files = [("frames", (f"{i:03d}.jpg", data, "image/jpeg")) for i, data in enumerate(jpegs(frames))]
     form = {"instruction": instruction, "actions": json.dumps(actions)}
     stack = b.stack(0, vlm, api_processes=b.args.api_processes)  # the API alone: what a POST costs it
+    # The multipart body is built once, so the load generator (on the same cores) costs little.
+    request = httpx.Client().build_request("POST", stack.url + "/assess", files=files, data=form)
+    body, headers = request.read(), {"content-type": request.headers["content-type"]}
     times: list[float] = []
     try:
+        with httpx.Client(base_url=stack.url, timeout=60) as client:
+            serial = []
+            for _ in range(20):
+                began = time.perf_counter()
+                client.post("/assess", content=body, headers=headers).raise_for_status()
+                serial.append(time.perf_counter() - began)
+
         def one(_):
             with httpx.Client(base_url=stack.url, timeout=60) as client:
                 mine = []
                 for _ in range(posts // clients):
                     began = time.perf_counter()
-                    r = client.post("/assess", files=files, data=form)
+                    r = client.post("/assess", content=body, headers=headers)
                     mine.append(time.perf_counter() - began)
                     assert r.status_code == 202, r.text
                 return mine
@@ -295,12 +307,91 @@ def post_time(b: Bench) -> dict:
     p50, p99 = percentile(times, 50) * 1000, percentile(times, 99) * 1000
     return {
         "name": "post", "clients": clients, "posts": len(times), "frames": len(frames), "api_processes": b.args.api_processes,
+        "serial_p50_ms": round(percentile(serial, 50) * 1000, 1),
+        # With every client always waiting on a POST, a request queues behind the others:
+        # p50 is bounded below by about clients x serial time / cores.
+        "queueing_bound_ms": round(clients * percentile(serial, 50) * 1000 / (os.cpu_count() or 1), 1),
         "p50_ms": round(p50, 1), "p99_ms": round(p99, 1), "limit_p50_ms": 25, "limit_p99_ms": 100,
         "met": p50 <= 25 and p99 <= 100,
     }
 
 
-WORKLOADS = {"latency": latency, "throughput": throughput, "post": post_time}
+def streaming(b: Bench) -> dict:
+    l1, l2, workers, step_s = 2.0, 0.2, 8, 0.05
+    vlm = b.fake_vlm(l1, l2)
+    stack = b.stack(workers, vlm)
+    rows = {}
+    try:
+        with httpx.Client(base_url=stack.url, timeout=60) as client:
+            for length in (50, 200):
+                times = []
+                for repeat in range(b.args.stream_repeats):
+                    frames, actions, instruction = trajectory(5000 + 10 * length + repeat, length)
+                    encoded = jpegs(frames)
+                    aid = client.post("/assess/stream", json={"instruction": instruction}).json()["id"]
+                    client.post(f"/assess/{aid}/steps", files=[("frames", ("0.jpg", encoded[0], "image/jpeg"))]).raise_for_status()
+                    for t, action in enumerate(actions):  # the episode runs: one step every step_s
+                        began = time.perf_counter()
+                        client.post(f"/assess/{aid}/steps", files=[("frames", (f"{t + 1}.jpg", encoded[t + 1], "image/jpeg"))],
+                                    data={"actions": json.dumps([action])}).raise_for_status()
+                        time.sleep(max(0.0, step_s - (time.perf_counter() - began)))
+                    began = time.perf_counter()
+                    client.post(f"/assess/{aid}/close").raise_for_status()
+                    result = wait_final(client, aid)
+                    times.append(time.perf_counter() - began)
+                    assert result["status"] == "done", result
+                rows[length] = times
+    finally:
+        stack.supervisor.stop()
+    limit = 1.2 * (l1 + l2)
+    p50 = {n: round(percentile(t, 50), 3) for n, t in rows.items()}
+    return {
+        "name": "streaming", "workers": workers, "l1_s": l1, "l2_s": l2, "step_s": step_s, "repeats": b.args.stream_repeats,
+        "close_to_result_p50_s": p50, "close_to_result_max_s": {n: round(max(t), 3) for n, t in rows.items()},
+        "limit_s": round(limit, 3), "met": all(v <= limit for v in p50.values()),
+    }
+
+
+def metric_sum(text: str, prefix: str) -> float:
+    return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines() if line.startswith(prefix))
+
+
+def cache(b: Bench) -> dict:
+    l1, l2, workers = 2.0, 0.2, 8
+    vlm = b.fake_vlm(l1, l2)
+    stack = b.stack(workers, vlm)
+    frames, actions, instruction = trajectory(77)
+    files = [("frames", (f"{i:03d}.jpg", data, "image/jpeg")) for i, data in enumerate(jpegs(frames))]
+    request = httpx.Client().build_request("POST", stack.url + "/assess", files=files, data={"instruction": instruction, "actions": json.dumps(actions)})
+    body, headers = request.read(), {"content-type": request.headers["content-type"]}
+    post_to_done, accepted_to_done = [], []
+    try:
+        with httpx.Client(base_url=stack.url, timeout=60) as client:
+            first = wait_final(client, client.post("/assess", content=body, headers=headers).json()["id"])
+            before = client.get("/metrics").text
+            for _ in range(b.args.repeats):
+                began = time.perf_counter()
+                aid = client.post("/assess", content=body, headers=headers).json()["id"]
+                accepted = time.perf_counter()
+                result = wait_final(client, aid)
+                done = time.perf_counter()
+                post_to_done.append(done - began)
+                accepted_to_done.append(done - accepted)
+                assert result["status"] == "done" and all(s["cached"] for s in result["segments"]) and result["stage2"]["cached"]
+                assert result["score"] == first["score"]
+            after = client.get("/metrics").text
+    finally:
+        stack.supervisor.stop()
+    calls = metric_sum(after, "alva_vlm_call_duration_seconds_count") - metric_sum(before, "alva_vlm_call_duration_seconds_count")
+    p50 = percentile(post_to_done, 50) * 1000
+    return {
+        "name": "cache", "workers": workers, "repeats": b.args.repeats, "vlm_calls_on_resubmit": calls,
+        "post_to_done_p50_ms": round(p50, 1), "accepted_to_done_p50_ms": round(percentile(accepted_to_done, 50) * 1000, 1),
+        "limit_ms": 50, "met": calls == 0 and p50 <= 50,
+    }
+
+
+WORKLOADS = {"latency": latency, "throughput": throughput, "post": post_time, "streaming": streaming, "cache": cache}
 
 
 def markdown(rows: list[dict]) -> str:
@@ -314,15 +405,21 @@ def markdown(rows: list[dict]) -> str:
             lines.append(f"| throughput | workers' resident memory | {r['workers_rss_mb']} MB | ≤ 3072 MB | {'yes' if r['workers_rss_mb'] <= 3072 else 'no'} |")
         elif r["name"] == "post":
             lines.append(f"| POST of {r['frames']} JPEG frames, {r['clients']} clients, {r['api_processes']} API process(es) | p50 / p99 | {r['p50_ms']} / {r['p99_ms']} ms | 25 / 100 ms | {'yes' if r['met'] else 'no'} |")
-        else:
-            lines.append(f"| {r['name']} | {r.get('figure', '')} | {r.get('measured', '')} | {r.get('limit', '')} | {'yes' if r['met'] else 'no'} |")
+            lines.append(f"| POST, one client at a time | p50 (service time) | {r['serial_p50_ms']} ms | (16 clients × this / {os.cpu_count()} cores = {r['queueing_bound_ms']} ms) | — |")
+        elif r["name"] == "streaming":
+            for n, v in r["close_to_result_p50_s"].items():
+                lines.append(f"| streaming, {n} actions (a step every {r['step_s']} s, W={r['workers']}) | close to result p50 | {v} s | ≤ {r['limit_s']} s | {'yes' if v <= r['limit_s'] else 'no'} |")
+        elif r["name"] == "cache":
+            lines.append(f"| cache: identical trajectory resubmitted | VLM calls | {r['vlm_calls_on_resubmit']:.0f} | 0 | {'yes' if r['vlm_calls_on_resubmit'] == 0 else 'no'} |")
+            lines.append(f"| cache | POST to done p50 (accepted to done) | {r['post_to_done_p50_ms']} ms ({r['accepted_to_done_p50_ms']} ms) | ≤ 50 ms | {'yes' if r['met'] else 'no'} |")
     return "\n".join(lines)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", nargs="+", choices=list(WORKLOADS), default=list(WORKLOADS))
-    parser.add_argument("--repeats", type=int, default=5, help="latency: sequential submissions")
+    parser.add_argument("--repeats", type=int, default=5, help="latency, cache: sequential submissions")
+    parser.add_argument("--stream-repeats", type=int, default=2, help="streaming: episodes per length")
     parser.add_argument("--trajectories", type=int, default=200, help="throughput: trajectories")
     parser.add_argument("--posts", type=int, default=320, help="post: POSTs in all")
     parser.add_argument("--api-processes", type=int, default=2, help="post: uvicorn processes")

@@ -16,12 +16,13 @@ from service.trajectory import (
     Trajectory,
     check_consistent,
     check_frame_count,
-    decode_image,
     decode_video,
+    encode_frames,
     load_npz,
     parse_actions,
     parse_instruction,
     parse_options,
+    read_image,
 )
 
 FRAME_SOURCES = ("frames", "video", "trajectory")
@@ -65,11 +66,12 @@ def from_form(form: FormData, settings: Settings) -> Trajectory:
     actions: Any = _text_field(form, "actions")
     if source == "frames":
         check_frame_count(len(parts), settings, "frames")
-        frames = [decode_image(_file_bytes(p, "frames"), f"frames[{i}]", budget) for i, p in enumerate(parts)]
+        frames = [read_image(_file_bytes(p, "frames"), f"frames[{i}]", budget, settings) for i, p in enumerate(parts)]
     elif source == "video":
-        frames = decode_video(_file_bytes(parts[0], "video"), settings, budget)
+        frames = encode_frames(decode_video(_file_bytes(parts[0], "video"), settings, budget), settings.frame_format)
     else:
-        frames, npz_actions, npz_instruction = load_npz(_file_bytes(parts[0], "trajectory"), settings)
+        arrays, npz_actions, npz_instruction = load_npz(_file_bytes(parts[0], "trajectory"), settings)
+        frames = encode_frames(arrays, settings.frame_format)
         # Form fields, when given, take precedence over what the archive holds.
         actions = npz_actions if actions is None else actions
         instruction = npz_instruction if instruction is None else instruction
@@ -99,7 +101,7 @@ def from_json(body: bytes, settings: Settings) -> Trajectory:
             raw = base64.b64decode(item.split(",", 1)[-1] if item.startswith("data:") else item, validate=True)
         except (binascii.Error, ValueError):
             raise InvalidTrajectory(f"frames[{i}]: not valid base64; encode the image file's bytes with base64") from None
-        frames.append(decode_image(raw, f"frames[{i}]", budget))
+        frames.append(read_image(raw, f"frames[{i}]", budget, settings))
     return _checked(data.get("instruction"), data.get("actions"), frames, data.get("options"), settings, "frames")
 
 

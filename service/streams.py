@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import uuid
 
-import numpy as np
 from redis import Redis
 from redis.exceptions import WatchError
 
@@ -25,7 +24,7 @@ from alva.settings import Settings
 from alva.store import Keys
 from service.errors import AlvaError, InvalidTrajectory, NotFound, PayloadTooLarge
 from service.submit import defer_on_new_parents, new_meta, queue_errors, queues, stage1_job, stage2_job
-from service.trajectory import Options, encode_frames
+from service.trajectory import Frame, Options
 
 OPEN = "open"
 
@@ -67,11 +66,11 @@ def _load_open(pipe, keys: Keys, aid: str) -> dict:
     return json.loads(record[b"meta"])
 
 
-def append_steps(redis: Redis, settings: Settings, aid: str, frames: list[np.ndarray], actions: list[str]) -> dict:
+def append_steps(redis: Redis, settings: Settings, aid: str, frames: list[Frame], actions: list[str]) -> dict:
     """Append frames and the actions between them: the first append brings I_0 (one frame more
     than actions), every later one as many frames as actions (u_t, then the frame it led to)."""
     keys = Keys(settings.key_prefix)
-    encoded = encode_frames(frames, settings.frame_format) if frames else []
+    encoded = [frame.encoded for frame in frames]
     with queue_errors(), redis.pipeline(transaction=True) as pipe:
         try:
             pipe.watch(keys.assessment(aid))
@@ -80,7 +79,9 @@ def append_steps(redis: Redis, settings: Settings, aid: str, frames: list[np.nda
             if len(frames) != len(actions) + (1 if first else 0):
                 need = "one frame more than actions (I_0 first)" if first else "as many frames as actions"
                 raise InvalidTrajectory(f"frames: {len(frames)} frames for {len(actions)} actions; this append needs {need}")
-            height, width = frames[0].shape[:2]
+            width, height = frames[0].width, frames[0].height
+            if any((f.width, f.height) != (width, height) for f in frames):
+                raise InvalidTrajectory("frames: the frames of this append differ in size; all frames must have one size")
             if not first and [width, height] != meta["frame_size"]:
                 w, h = meta["frame_size"]
                 raise InvalidTrajectory(f"frames[0]: {width}x{height} differs from the stream's {w}x{h}; all frames must have one size")

@@ -22,7 +22,7 @@ from alva.segments import Segment, split_segments
 from alva.settings import Settings
 from alva.store import Keys, utcnow
 from service.errors import QueueUnavailable
-from service.trajectory import Options, Trajectory, encode_frames
+from service.trajectory import Options, Trajectory
 
 # Jobs are named by import path, so the API never imports the workers' code (or torch).
 STAGE1_FUNC = "worker.jobs.summarise_segment"
@@ -119,13 +119,13 @@ def create_assessment(redis: Redis, settings: Settings, trajectory: Trajectory) 
     aid = uuid.uuid4().hex
     keys = Keys(settings.key_prefix)
     segments = split_segments(len(trajectory.frames), trajectory.options.segment_length)
-    height, width = trajectory.frames[0].shape[:2]
-    meta = new_meta(aid, trajectory.instruction, trajectory.options, [width, height]) | {
+    first = trajectory.frames[0]
+    meta = new_meta(aid, trajectory.instruction, trajectory.options, [first.width, first.height]) | {
         "actions": trajectory.actions,
         "num_frames": len(trajectory.frames),
         "segments": [[s.frame_start, s.frame_end] for s in segments],
     }
-    encoded = encode_frames(trajectory.frames, settings.frame_format)
+    encoded = [frame.encoded for frame in trajectory.frames]
     ttl = settings.data_ttl_s
     stage1, stage2 = queues(redis, settings)
     stage1_jobs = [stage1_job(redis, settings, aid, s) for s in segments]

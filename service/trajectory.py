@@ -41,11 +41,20 @@ class Options(BaseModel):
     metadata: Any = Field(None, description="Any JSON; echoed back in the result.")
 
 
+@dataclass(frozen=True)
+class Frame:
+    """One frame as it is stored in Redis: encoded JPEG or PNG bytes, and its size."""
+
+    encoded: bytes
+    width: int
+    height: int
+
+
 @dataclass
 class Trajectory:
     instruction: str
     actions: list[str]
-    frames: list[np.ndarray]  # RGB uint8 [H, W, 3], all the same size
+    frames: list[Frame]  # all the same size
     options: Options
 
 
@@ -138,8 +147,18 @@ def check_frame_count(n: int, settings: Settings, field: str) -> None:
         raise PayloadTooLarge(f"{field}: {n} frames, over the limit of {settings.max_frames}; split the trajectory")
 
 
-def decode_image(data: bytes, field: str, budget: PixelBudget) -> np.ndarray:
-    """One PNG or JPEG file to an RGB array; the size is checked from the header before decoding."""
+# What a complete file ends with: a truncated upload is caught without decoding it.
+END_MARKERS = {"JPEG": (b"\xff\xd9",), "PNG": (b"IEND\xaeB`\x82",)}
+PASSTHROUGH_MODES = {"RGB", "L"}
+
+
+def read_image(data: bytes, field: str, budget: PixelBudget, settings: Settings) -> Frame:
+    """One PNG or JPEG file, checked from its header (format, size, pixel limits, end marker).
+
+    With ALVA_VERIFY_FRAMES=header (the default) an RGB or grey frame that passes is stored as
+    sent: no decode, no re-encode, which is most of what a POST costs. Anything else, and every
+    frame with ALVA_VERIFY_FRAMES=decode, is decoded in full and re-encoded.
+    """
     if not data:
         raise InvalidTrajectory(f"{field}: empty file; send a PNG or JPEG image")
     try:
@@ -149,11 +168,16 @@ def decode_image(data: bytes, field: str, budget: PixelBudget) -> np.ndarray:
     if image.format not in IMAGE_FORMATS:
         raise UnsupportedMediaType(f"{field}: {image.format} images are not supported; send PNG or JPEG")
     budget.take(image.width, image.height, field)
+    if not data.rstrip(b"\x00").endswith(END_MARKERS[image.format]):
+        raise InvalidTrajectory(f"{field}: the image is truncated (no end marker); re-encode it")
+    if settings.verify_frames == "header" and image.mode in PASSTHROUGH_MODES:
+        return Frame(data, image.width, image.height)
     try:
         image.load()
-        return np.asarray(image.convert("RGB"))
+        rgb = np.asarray(image.convert("RGB"))
     except (OSError, SyntaxError, ValueError) as exc:
         raise InvalidTrajectory(f"{field}: the image is truncated or corrupt ({exc}); re-encode it") from None
+    return encode_frames([rgb], settings.frame_format)[0]
 
 
 def decode_video(data: bytes, settings: Settings, budget: PixelBudget) -> list[np.ndarray]:
@@ -228,30 +252,32 @@ def load_npz(data: bytes, settings: Settings) -> tuple[list[np.ndarray], list[st
     return list(frames), names, text
 
 
-def check_consistent(frames: list[np.ndarray], actions: list[str], field: str) -> None:
+def check_consistent(frames: list[Frame], actions: list[str], field: str) -> None:
     if len(frames) != len(actions) + 1:
         raise InvalidTrajectory(
             f"{field}: {len(frames)} frames for {len(actions)} actions; a trajectory of T actions "
             f"has T+1 frames (I_0 … I_T), so send {len(actions) + 1} frames or {len(frames) - 1} actions"
         )
-    first = frames[0].shape
+    first = frames[0]
     for i, frame in enumerate(frames):
-        if frame.size == 0:
+        if frame.width * frame.height == 0:
             raise InvalidTrajectory(f"{field}[{i}]: empty frame")
-        if frame.shape != first:
+        if (frame.width, frame.height) != (first.width, first.height):
             raise InvalidTrajectory(
-                f"{field}[{i}]: {frame.shape[1]}x{frame.shape[0]} differs from frame 0's "
-                f"{first[1]}x{first[0]}; all frames must have one size"
+                f"{field}[{i}]: {frame.width}x{frame.height} differs from frame 0's "
+                f"{first.width}x{first.height}; all frames must have one size"
             )
 
 
-def encode_frames(frames: list[np.ndarray], fmt: str) -> list[bytes]:
-    """RGB arrays to compact JPEG (quality 95) or PNG bytes, the form frames take in Redis."""
+def encode_frames(frames: list[np.ndarray], fmt: str) -> list[Frame]:
+    """RGB arrays to compact JPEG (quality 95) or PNG frames, the form frames take in Redis."""
     ext, params = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, 95]) if fmt == "jpeg" else (".png", [cv2.IMWRITE_PNG_COMPRESSION, 3])
     out = []
     for frame in frames:
+        if frame.size == 0:
+            raise InvalidTrajectory("frames: empty frame")
         ok, buf = cv2.imencode(ext, cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2BGR), params)
         if not ok:
             raise InvalidTrajectory("frames: a frame could not be re-encoded")
-        out.append(buf.tobytes())
+        out.append(Frame(buf.tobytes(), frame.shape[1], frame.shape[0]))
     return out

@@ -88,7 +88,7 @@ def test_truncated_png(client):
     good = png_bytes(make_frames(1)[0])
     files = frame_files(make_frames(1)) + [("frames", ("1.png", good[: len(good) // 2], "image/png"))]
     r = client.post("/assess", files=files, data={"instruction": "x", "actions": '["MoveAhead"]'})
-    refused(r, 422, "frames[1]", "truncated or corrupt")
+    refused(r, 422, "frames[1]", "truncated")
 
 
 def test_frames_of_different_sizes(client):

@@ -39,7 +39,9 @@ def test_stream_gives_the_same_result_as_one_shot(stack, fake_vlm):
     frames, actions = make_frames(51), action_names(50)
     options = {"cache": False}
     with stack.client() as client:
-        r = client.post("/assess", files={"trajectory": ("t.npz", npz_bytes(frames, actions))}, data={"options": json.dumps(options)})
+        files = [("frames", (f"{i}.png", png_bytes(f), "image/png")) for i, f in enumerate(frames)]  # the bytes streamed below
+        form = {"instruction": "pick up the ball", "actions": json.dumps(actions), "options": json.dumps(options)}
+        r = client.post("/assess", files=files, data=form)
         whole = final(client, r.json()["id"])
         whole_calls = {(c.prompt, c.images[0]) for c in fake_vlm.stage_calls(1)}
         whole_stage2 = fake_vlm.stage_calls(2)[0].prompt

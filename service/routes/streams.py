@@ -15,7 +15,7 @@ from service.errors import InvalidTrajectory, UnsupportedMediaType
 from service.routes.assess import ERRORS, ID_PATTERN, not_found
 from service.schemas import ErrorOut, StreamState
 from service.streams import append_steps, close_stream, open_stream
-from service.trajectory import PixelBudget, decode_image, load_json_field, parse_actions, parse_instruction, parse_options
+from service.trajectory import PixelBudget, load_json_field, parse_actions, parse_instruction, parse_options, read_image
 
 router = APIRouter(tags=["streaming"])
 STREAM_ERRORS = {
@@ -83,7 +83,7 @@ def _decode_steps(data: dict, settings) -> tuple[list, list[str]]:
                 item = base64.b64decode(item, validate=True)
             except (binascii.Error, ValueError):
                 raise InvalidTrajectory(f"frames[{i}]: not valid base64") from None
-        frames.append(decode_image(item, f"frames[{i}]", budget))
+        frames.append(read_image(item, f"frames[{i}]", budget, settings))
     if not frames:
         raise InvalidTrajectory("frames: none given; each append brings at least one frame")
     actions = data.get("actions")
