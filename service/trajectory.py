@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,6 +24,13 @@ from alva.settings import Settings
 from service.errors import InvalidTrajectory, PayloadTooLarge, UnsupportedMediaType
 
 MAX_ACTION_CHARS = 200
+# Most pixels one request may bring in, in all: 2**28 is 805 MB as RGB, where max_frames x
+# max_frame_pixels alone (100 GB with the defaults) would let 100 MB of black PNGs or a deflated
+# .npz exhaust any machine's memory. (A candidate for an ALVA_MAX_TOTAL_PIXELS setting.)
+MAX_TOTAL_PIXELS = 2**28
+# How deep `metadata` may nest: the response serializer refuses depth ~250, so deeper metadata
+# would make every GET of the assessment fail.
+MAX_METADATA_DEPTH = 32
 IMAGE_FORMATS = {"PNG", "JPEG"}
 # Pillow's own bomb guard is replaced by our explicit pixel limit, checked before decoding.
 Image.MAX_IMAGE_PIXELS = None
@@ -76,10 +85,36 @@ def load_json_field(value: str, field: str) -> Any:
         raise InvalidTrajectory(f"{field}: not valid JSON ({exc.__class__.__name__}); send a JSON value") from None
 
 
+def check_text(value: str, field: str) -> str:
+    """Refuses text that cannot be sent on as UTF-8 (a lone surrogate, e.g. JSON's "\\ud800")."""
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        raise InvalidTrajectory(f"{field}: not valid Unicode text (a lone surrogate); send UTF-8 text") from None
+    return value
+
+
+def check_metadata(value: Any, field: str = "options.metadata", depth: int = 0) -> None:
+    """Plain JSON that can be echoed back: bounded nesting, valid text, finite numbers."""
+    if depth > MAX_METADATA_DEPTH:
+        raise InvalidTrajectory(f"{field}: nested deeper than {MAX_METADATA_DEPTH} levels; flatten it")
+    if isinstance(value, str):
+        check_text(value, field)
+    elif isinstance(value, float) and not math.isfinite(value):
+        raise InvalidTrajectory(f"{field}: NaN and Infinity are not JSON; send a number or null")
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            check_text(key, field)
+            check_metadata(item, field, depth + 1)
+    elif isinstance(value, list):
+        for item in value:
+            check_metadata(item, field, depth + 1)
+
+
 def parse_instruction(value: Any, settings: Settings) -> str:
     if not isinstance(value, str) or not value.strip():
         raise InvalidTrajectory("instruction: missing or empty; send the task in natural language")
-    text = value.strip()
+    text = check_text(value.strip(), "instruction")
     if len(text) > settings.max_instruction_chars:
         raise InvalidTrajectory(
             f"instruction: {len(text)} characters, over the limit of {settings.max_instruction_chars}; shorten it"
@@ -99,6 +134,7 @@ def parse_actions(value: Any) -> list[str]:
             raise InvalidTrajectory(f"actions[{i}]: expected a non-empty string (an action name), {example}")
         if len(name) > MAX_ACTION_CHARS:
             raise InvalidTrajectory(f"actions[{i}]: over {MAX_ACTION_CHARS} characters; use the action's name")
+        check_text(name, f"actions[{i}]")
     return [name.strip() for name in value]
 
 
@@ -113,6 +149,7 @@ def parse_options(value: Any, settings: Settings) -> Options:
         options = Options.model_validate(value)
     except ValidationError as err:
         raise InvalidTrajectory(_errors_text(err, "options")) from None
+    check_metadata(options.metadata)
     if options.segment_length is None:
         options.segment_length = settings.default_segment_length
     if not 2 <= options.segment_length <= settings.max_segment_length:
@@ -128,7 +165,7 @@ class PixelBudget:
 
     def __init__(self, settings: Settings):
         self.settings = settings
-        self.left = settings.max_frames * settings.max_frame_pixels
+        self.left = min(settings.max_frames * settings.max_frame_pixels, MAX_TOTAL_PIXELS)
 
     def take(self, width: int, height: int, field: str) -> None:
         pixels = width * height
@@ -165,6 +202,8 @@ def read_image(data: bytes, field: str, budget: PixelBudget, settings: Settings)
         image = Image.open(io.BytesIO(data))
     except UnidentifiedImageError:
         raise InvalidTrajectory(f"{field}: not a decodable image; send a PNG or JPEG file") from None
+    except (OSError, SyntaxError, ValueError) as exc:  # e.g. a text chunk that inflates past Pillow's limit
+        raise InvalidTrajectory(f"{field}: the image is corrupt ({exc}); re-encode it") from None
     if image.format not in IMAGE_FORMATS:
         raise UnsupportedMediaType(f"{field}: {image.format} images are not supported; send PNG or JPEG")
     budget.take(image.width, image.height, field)
@@ -219,7 +258,7 @@ def load_npz(data: bytes, settings: Settings) -> tuple[list[np.ndarray], list[st
         sizes = {info.filename: info.file_size for info in archive.infolist()}
     except zipfile.BadZipFile:
         raise InvalidTrajectory(f"{field}: not a .npz archive; save it with numpy.savez or savez_compressed") from None
-    limit = settings.max_frames * settings.max_frame_pixels * 3 + 64 * 1024 * 1024
+    limit = min(settings.max_frames * settings.max_frame_pixels, MAX_TOTAL_PIXELS) * 3 + 64 * 1024 * 1024
     if sum(sizes.values()) > limit:
         raise PayloadTooLarge(f"{field}: the archive unpacks to over {limit} bytes; send fewer or smaller frames")
     try:
@@ -233,6 +272,11 @@ def load_npz(data: bytes, settings: Settings) -> tuple[list[np.ndarray], list[st
         raise InvalidTrajectory(
             f"{field}: {exc}; store strings as unicode arrays (np.array(names, dtype=str)), never objects"
         ) from None
+    except (zipfile.BadZipFile, zlib.error, OSError, EOFError) as exc:  # a bad CRC, corrupt deflate data
+        raise InvalidTrajectory(f"{field}: the archive is corrupt ({exc}); save it again") from None
+    for name, array in (("frames", frames), ("actions", actions), ("instruction", instruction)):
+        if array is not None and not isinstance(array, np.ndarray):  # a member that is no .npy (e.g. a pickle)
+            raise InvalidTrajectory(f"{field}.{name}: not a NumPy array (.npy) member; save it with numpy.savez")
     if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
         raise InvalidTrajectory(
             f"{field}.frames: expected uint8 [T+1, H, W, 3] RGB, got {frames.dtype} {list(frames.shape)}"
@@ -242,13 +286,19 @@ def load_npz(data: bytes, settings: Settings) -> tuple[list[np.ndarray], list[st
     check_frame_count(frames.shape[0], settings, f"{field}.frames")
     if actions.dtype.kind not in "US" or actions.ndim != 1:
         raise InvalidTrajectory(f"{field}.actions: expected a 1-D array of strings, got {actions.dtype} {list(actions.shape)}")
-    names = [a.decode() if isinstance(a, bytes) else str(a) for a in actions.tolist()]
+    try:
+        names = [a.decode() if isinstance(a, bytes) else str(a) for a in actions.tolist()]
+    except UnicodeDecodeError:
+        raise InvalidTrajectory(f"{field}.actions: bytes that are not UTF-8; store the names as str") from None
     text = None
     if instruction is not None:
         if instruction.dtype.kind not in "US" or instruction.size != 1:
             raise InvalidTrajectory(f"{field}.instruction: expected one string, got {instruction.dtype} {list(instruction.shape)}")
-        text = str(instruction.reshape(()).item())
-        text = text.decode() if isinstance(text, bytes) else text
+        item = instruction.reshape(()).item()
+        try:
+            text = item.decode() if isinstance(item, bytes) else str(item)
+        except UnicodeDecodeError:
+            raise InvalidTrajectory(f"{field}.instruction: bytes that are not UTF-8; store it as str") from None
     return list(frames), names, text
 
 

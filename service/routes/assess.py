@@ -9,6 +9,7 @@ import time
 
 from fastapi import APIRouter, Path, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException
 from starlette.formparsers import MultiPartException
 
 from alva.store import FINAL_STATUSES, assemble
@@ -98,10 +99,11 @@ async def post_assess(request: Request, response: Response, settings: SettingsDe
     if content_type.startswith("multipart/form-data"):
         try:
             form = await request.form(max_files=settings.max_frames + 1, max_fields=16, max_part_size=settings.max_upload_bytes)
-        except MultiPartException as exc:
-            if "Too many files" in str(exc):
+        except (MultiPartException, HTTPException) as exc:  # Starlette turns the parser's errors into a 400
+            message = exc.message if isinstance(exc, MultiPartException) else str(exc.detail)
+            if "Too many files" in message:
                 raise PayloadTooLarge(f"frames: more than {settings.max_frames} files; split the trajectory") from None
-            raise InvalidTrajectory(f"body: malformed multipart form ({exc.message})") from None
+            raise InvalidTrajectory(f"body: malformed multipart form ({message})") from None
         try:
             trajectory = await run_in_threadpool(from_form, form, settings)
         finally:

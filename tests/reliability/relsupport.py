@@ -73,7 +73,9 @@ def trajectory(num_frames: int = 12, instruction: str = "pick up the ball", seed
 
 
 def submit(client: httpx.Client, npz: bytes, options: dict | None = None) -> str:
-    data = {"options": json.dumps(options)} if options else {}
+    """POST a trajectory; the answer cache is bypassed unless `options` say otherwise, so that
+    every assessment really calls the (faulty) VLM."""
+    data = {"options": json.dumps({"cache": False} | (options or {}))}
     r = client.post("/assess", files={"trajectory": ("t.npz", npz)}, data=data)
     assert r.status_code == 202, r.text
     return r.json()["id"]
