@@ -38,6 +38,9 @@ from alva.processes import Supervisor  # noqa: E402
 from alva.redis_server import EmbeddedRedis, free_port  # noqa: E402
 
 EXAMPLE = ROOT / "examples" / "pickup_key_random.npz"  # 50 actions, 51 frames of 224x224: 6 segments
+# The fake VLM's summaries name only the frame range, so Stage-2 prompts repeat across
+# trajectories: every workload but `cache` turns the cache off to time real calls.
+NO_CACHE = {"cache": False}
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -223,7 +226,7 @@ def latency(b: Bench) -> dict:
             for i in range(repeats):
                 payload = npz(*trajectory(100 + i))
                 began = time.perf_counter()
-                result = wait_final(client, post_npz(client, payload)["id"])
+                result = wait_final(client, post_npz(client, payload, NO_CACHE)["id"])
                 times.append(time.perf_counter() - began)
                 assert result["status"] == "done", result
     finally:
@@ -248,7 +251,7 @@ def throughput(b: Bench) -> dict:
         with httpx.Client(base_url=stack.url, timeout=120) as client:
             began = time.perf_counter()
             with ThreadPoolExecutor(8) as pool:
-                ids = [a["id"] for a in pool.map(lambda p: post_npz(client, p), payloads)]
+                ids = [a["id"] for a in pool.map(lambda p: post_npz(client, p, NO_CACHE), payloads)]
             peak_rss = rss_mb([stack.workers_pid, *pids])
             results = [wait_final(client, aid, 900) for aid in ids]
             elapsed = time.perf_counter() - began
@@ -328,7 +331,7 @@ def streaming(b: Bench) -> dict:
                 for repeat in range(b.args.stream_repeats):
                     frames, actions, instruction = trajectory(5000 + 10 * length + repeat, length)
                     encoded = jpegs(frames)
-                    aid = client.post("/assess/stream", json={"instruction": instruction}).json()["id"]
+                    aid = client.post("/assess/stream", json={"instruction": instruction, "options": NO_CACHE}).json()["id"]
                     client.post(f"/assess/{aid}/steps", files=[("frames", ("0.jpg", encoded[0], "image/jpeg"))]).raise_for_status()
                     for t, action in enumerate(actions):  # the episode runs: one step every step_s
                         began = time.perf_counter()

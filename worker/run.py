@@ -10,6 +10,7 @@ import threading
 import uuid
 
 from redis import Redis
+from redis.exceptions import RedisError
 from rq import Queue
 from rq.worker import WorkerStatus
 from rq.serializers import JSONSerializer
@@ -78,13 +79,16 @@ def _run_threads(workers: list, redis: Redis, burst: bool, level: str) -> None:
             for worker in workers:
                 worker._stop_requested = True
             return
-        for worker in workers:
-            job = worker.get_current_job() if worker.get_state() == WorkerStatus.BUSY else None
-            if job is not None:
-                log.warning("cold shut down: handing job %s back to its queue", job.id)
-                job.started_job_registry.remove_executions(job)
-                Queue(job.origin, connection=redis, serializer=JSONSerializer).enqueue_job(job, at_front=True)
-            worker.register_death()
+        try:
+            for worker in workers:
+                job = worker.get_current_job() if worker.get_state() == WorkerStatus.BUSY else None
+                if job is not None:
+                    log.warning("cold shut down: handing job %s back to its queue", job.id)
+                    job.started_job_registry.remove_executions(job)
+                    Queue(job.origin, connection=redis, serializer=JSONSerializer).enqueue_job(job, at_front=True)
+                worker.register_death()
+        except RedisError as exc:  # Redis gone too: the jobs are found abandoned and re-run later
+            log.error("cold shut down without handing jobs back: %s", exc)
         os._exit(0)
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
