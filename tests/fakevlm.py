@@ -88,7 +88,7 @@ class FakeVLM:
     calls: list[Call] = field(default_factory=list)
     faults: deque = field(default_factory=deque)
     fail_share: float = 0.0  # after the scripted faults: this share of calls gets `share_fault`
-    share_fault: Fault = field(default_factory=lambda: Fault(status=503))
+    share_fault: Fault | list[Fault] = field(default_factory=lambda: Fault(status=503))  # a list: one at random
     seed: int = 0
     _rng: random.Random = field(default_factory=random.Random)
     _lock: threading.Lock = field(default_factory=threading.Lock)
@@ -128,7 +128,8 @@ class FakeVLM:
                     self.faults.remove(fault)
                     return fault
             if self.fail_share and self._rng.random() < self.fail_share:
-                return self.share_fault
+                kinds = self.share_fault if isinstance(self.share_fault, list) else [self.share_fault]
+                return self._rng.choice(kinds)
         return None
 
     def injected(self, stage: int | None = None) -> int:
