@@ -40,17 +40,49 @@ def run_worker(settings: Settings, burst: bool = False, threads: int = 1) -> Non
     else:
         worker_class = AlvaSimpleWorker if settings.worker_class == "simple" else AlvaForkWorker
     worker_class.heartbeat_s = settings.job_heartbeat_s
-    workers = [_make_worker(settings, redis, keys, worker_class) for _ in range(threads)]
-    for worker in workers:
-        redis.hset(keys.worker_vlms, worker.name, f"{vlm.provider}:{vlm.model}")
-    log.info("%d worker(s): provider %s, model %s", len(workers), vlm.provider, vlm.model)
-    try:
-        if threads == 1:
-            workers[0].work(burst=burst, logging_level=settings.log_level.upper(), with_scheduler=False)
-        else:
-            _run_threads(workers, redis, burst, settings.log_level.upper())
-    finally:
-        redis.hdel(keys.worker_vlms, *[w.name for w in workers])
+    label = f"{vlm.provider}:{vlm.model}"
+    log.info("%d worker(s): provider %s, model %s", threads, vlm.provider, vlm.model)
+    level = settings.log_level.upper()
+    if threads == 1:
+        stopping = threading.Event()
+
+        def run(worker):
+            worker.work(burst=burst, logging_level=level, with_scheduler=False)
+            if worker._stop_requested or worker._shutdown_requested_date or burst:
+                stopping.set()
+
+        _serve(lambda: _make_worker(settings, redis, keys, worker_class), run, redis, keys, label, stopping)
+    else:
+        _run_threads(lambda: _make_worker(settings, redis, keys, worker_class), threads, redis, keys, label, burst, level)
+
+
+def _serve(make, run, redis: Redis, keys: Keys, label: str, stopping: threading.Event, slot: dict | None = None) -> None:
+    """Run workers one after another until a stop: RQ's work loop quits on an unexpected error
+    (Redis going away mid-job), so a fresh worker takes over as soon as Redis answers again."""
+    while not stopping.is_set():
+        worker = make()
+        if slot is not None:
+            slot["worker"] = worker
+        try:
+            redis.hset(keys.worker_vlms, worker.name, label)
+            run(worker)
+        except RedisError as exc:
+            log.warning("worker %s lost Redis: %s", worker.name, exc)
+        finally:
+            try:
+                redis.hdel(keys.worker_vlms, worker.name)
+            except RedisError:
+                pass
+        if stopping.is_set():
+            return
+        log.warning("worker %s quit on an error; a new worker starts when Redis answers", worker.name)
+        while not stopping.is_set():
+            try:
+                if redis.ping():
+                    break
+            except RedisError:
+                pass
+            stopping.wait(1.0)
 
 
 def _make_worker(settings: Settings, redis: Redis, keys: Keys, worker_class):
@@ -66,41 +98,51 @@ def _make_worker(settings: Settings, redis: Redis, keys: Keys, worker_class):
     )
 
 
-def _run_threads(workers: list, redis: Redis, burst: bool, level: str) -> None:
+def _run_threads(make, threads: int, redis: Redis, keys: Keys, label: str, burst: bool, level: str) -> None:
     """Run workers in threads; the first SIGTERM/SIGINT lets each finish its job, the second hands
     the running jobs back to their queues and exits at once."""
+    stopping = threading.Event()
+    slots = [{} for _ in range(threads)]
     signals = 0
+
+    def current():
+        return [slot["worker"] for slot in slots if "worker" in slot]
 
     def on_signal(signum, frame):
         nonlocal signals
         signals += 1
+        stopping.set()
         if signals == 1:
-            log.info("warm shut down of %d worker threads: finishing running jobs", len(workers))
-            for worker in workers:
+            log.info("warm shut down of %d worker threads: finishing running jobs", threads)
+            for worker in current():
                 worker._stop_requested = True
             return
         try:
-            for worker in workers:
+            for worker in current():
                 job = worker.get_current_job() if worker.get_state() == WorkerStatus.BUSY else None
                 if job is not None:
                     log.warning("cold shut down: handing job %s back to its queue", job.id)
                     job.started_job_registry.remove_executions(job)
                     Queue(job.origin, connection=redis, serializer=JSONSerializer).enqueue_job(job, at_front=True)
                 worker.register_death()
+                redis.hdel(keys.worker_vlms, worker.name)
         except RedisError as exc:  # Redis gone too: the jobs are found abandoned and re-run later
             log.error("cold shut down without handing jobs back: %s", exc)
         os._exit(0)
 
+    def run(worker):
+        worker.work(burst=burst, logging_level=level, with_scheduler=False)
+        if burst:
+            stopping.set()
+
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    threads = [
-        threading.Thread(target=w.work, kwargs=dict(burst=burst, logging_level=level, with_scheduler=False), name=w.name)
-        for w in workers
-    ]
+    pool = [threading.Thread(target=_serve, args=(make, run, redis, keys, label, stopping, slot), name=f"worker-{i}")
+            for i, slot in enumerate(slots)]
     try:
-        for thread in threads:
+        for thread in pool:
             thread.start()
-        while any(t.is_alive() for t in threads):
-            for thread in threads:
+        while any(t.is_alive() for t in pool):
+            for thread in pool:
                 thread.join(0.2)  # short joins, so the main thread keeps handling signals
     finally:
         for s, handler in previous.items():

@@ -139,10 +139,6 @@ def test_every_acknowledged_assessment_ends_final_after_a_redis_restart(persiste
     print(f"worker processes restarted after the Redis restart: {restarts}")
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "worker bug: a worker whose job loses Redis mid-way quits ('found an unhandled exception, quitting...' in "
-    "rq's Worker.work), so after a Redis restart only a process supervisor (compose's restart policy) brings "
-    "work back; `alva up` and `alva worker -n N` have none. Fix proposed in docs/reliability.md"))
 def test_workers_ride_out_a_redis_restart_by_themselves(persistent_redis, fake_vlm, tmp_path):
     results, _, _ = restart_scenario(persistent_redis[0], persistent_redis, fake_vlm, tmp_path, restart_workers=False)
     assert {r["status"] for r in results.values()} == {"done"}
