@@ -79,6 +79,7 @@ def collect(
     max_attempts: int = typer.Option(40, "--max-attempts", min=1, help="Most roll-outs per task to fill the outcome classes."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, help="Episode step limit [default: the workspace's, 48]."),
     tile_size: int = typer.Option(32, "--tile-size", min=4, help="Pixels per grid tile; frames are 7 tiles square (32: 224x224)."),
+    name: Optional[str] = typer.Option(None, "--name", help="The data set's name in runs and reports [the folder's name]."),
     force: bool = typer.Option(False, "--force", help="Write into a folder that already holds a data set."),
     progress: Optional[bool] = Progress,
 ) -> None:
@@ -91,7 +92,8 @@ def collect(
         raise typer.Exit(EXIT_BAD)
     names = [w.strip() for w in workspaces.split(",") if w.strip()]
     try:
-        entries, warnings = do_collect(out, names, tasks, per_outcome, seed, max_attempts, max_steps, tile_size, _progress(progress))
+        entries, warnings = do_collect(out, names, tasks, per_outcome, seed, max_attempts, max_steps, tile_size, _progress(progress),
+                                       name=name)
     except ValueError as exc:
         _err(str(exc))
         raise typer.Exit(EXIT_BAD)
@@ -166,7 +168,11 @@ def _run_one(ds, out: Path, client, config, concurrency, timeout, retry_failed, 
     code = _finish([summary])
     if code not in (EXIT_OK, EXIT_PENDING) or not pairwise:
         return code
-    pairs = run_pairs(out, client, concurrency, timeout, seed, None, retry_failed, progress, poll_wait, log=_err)
+    try:
+        pairs = run_pairs(out, client, concurrency, timeout, seed, None, retry_failed, progress, poll_wait, log=_err)
+    except ValueError as exc:
+        _err(str(exc))
+        return EXIT_BAD
     typer.echo(f"{config.name} pairwise: {pairs.line('pairs')}")
     return max(code, _finish([pairs], "pairs"))
 
@@ -248,7 +254,7 @@ def sweep(
     out = out or Path("runs") / "eval" / ds.name
     out.mkdir(parents=True, exist_ok=True)
     (out / "sweep.json").write_text(json.dumps({
-        "dataset": str(ds.root.resolve()), "base": RunConfig(base_length).name,
+        "dataset": str(ds.root), "base": RunConfig(base_length).name,
         "runs": [c.name for c in configs], "updated_at": now(),
     }, indent=2) + "\n")
     client = _client(url, api_key, concurrency)

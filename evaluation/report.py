@@ -184,14 +184,15 @@ def fig_ablations(runs: list[Run], metrics: dict, path: Path) -> None:
 
 def fig_latency_accuracy(runs: list[Run], metrics: dict, path: Path) -> None:
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 3.8))
-    for r in runs:
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    markers = "osD^vP*X"
+    for i, r in enumerate(runs):
         m = metrics[r.name]
         x, y = m["latency"]["end_to_end"]["p50"], m["evaluative"]["overall"]["accuracy"]
         if x is None or y is None:
             continue
-        ax.scatter([x], [y], s=40)
-        ax.annotate(r.name, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
+        ax.scatter([x], [y], s=45, marker=markers[i % len(markers)], label=r.name)
+    ax.legend(fontsize=8, loc="lower right", ncol=2)
     ax.set_xlabel("queue-to-result latency per trajectory, p50 (s)")
     ax.set_ylabel("accuracy (binarised)")
     ax.set_ylim(-0.05, 1.05)
@@ -209,6 +210,8 @@ def fig_score_by_progress(runs: list[Run], metrics: dict, path: Path) -> None:
         by = metrics[r.name]["evaluative"]["overall"]["mean_score_by_subtasks"]
         ks = sorted(int(k) for k in by)
         ax.plot(ks, [by[k]["mean"] for k in ks], marker="o", label=r.name)
+    ks = sorted({int(k) for r in runs for k in metrics[r.name]["evaluative"]["overall"]["mean_score_by_subtasks"]})
+    ax.set_xticks(ks)
     ax.set_xlabel("ground-truth sub-tasks done")
     ax.set_ylabel("mean score")
     ax.set_ylim(-0.1, 3.1)
@@ -378,19 +381,22 @@ def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], t
     lines += ["## Latency by stage", "",
               "Stage 1: every segment's VLM call; Stage 2: every scoring call; queue-to-result: `created_at` to "
               "`finished_at` of each assessment as the service recorded them (it includes queueing behind other "
-              "trajectories of the run, so it depends on the run's concurrency and the number of workers).", ""]
+              "trajectories of the run, so it depends on the run's concurrency and the number of workers). Answers the "
+              "service took from its cache are no VLM calls: they are counted in the last column and left out.", ""]
     rows = []
     for r in runs:
         lat = metrics[r.name]["latency"]
         s1, s2, e2e = lat["stage1_call"], lat["stage2_call"], lat["end_to_end"]
         rows.append([f"`{r.name}`", f"{lat['vlm_calls_per_trajectory']:.2f}" if lat["vlm_calls_per_trajectory"] else "—", fs(s1["mean"]), fs(s1["p50"]), fs(s1["p95"]),
-                     fs(s2["mean"]), fs(s2["p50"]), fs(s2["p95"]), fs(e2e["mean"]), fs(e2e["p50"]), fs(e2e["p95"])])
+                     fs(s2["mean"]), fs(s2["p50"]), fs(s2["p95"]), fs(e2e["mean"]), fs(e2e["p50"]), fs(e2e["p95"]),
+                     lat["cached_answers"]])
     for r in paired:
         p = metrics[r.name]["preference"]
         rows.append([f"`{r.name}` pairwise", "1 per pair", "—", "—", "—", fs(p["latency_call"]["mean"]), fs(p["latency_call"]["p50"]),
-                     fs(p["latency_call"]["p95"]), fs(p["end_to_end"]["mean"]), fs(p["end_to_end"]["p50"]), fs(p["end_to_end"]["p95"])])
+                     fs(p["latency_call"]["p95"]), fs(p["end_to_end"]["mean"]), fs(p["end_to_end"]["p50"]), fs(p["end_to_end"]["p95"]),
+                     "—"])
     lines += [table(["run", "VLM calls / trajectory", "Stage 1 mean", "Stage 1 p50", "Stage 1 p95", "Stage 2 mean",
-                     "Stage 2 p50", "Stage 2 p95", "queue-to-result mean", "p50", "p95"], rows), ""]
+                     "Stage 2 p50", "Stage 2 p95", "queue-to-result mean", "p50", "p95", "cached answers"], rows), ""]
     if "latency_accuracy" in figures:
         lines += [f"![latency against accuracy]({figures['latency_accuracy']})", ""]
     lines += ["## Reproduce", "", "This report was rendered from the raw results with:", "", "```bash",

@@ -18,12 +18,14 @@ again those that ended `failed` (an infrastructure error) or were refused.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import fcntl
 import hashlib
 import json
 import os
 import threading
 import time
 from collections import Counter
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -144,7 +146,7 @@ class RunStore:
                 "name": config.name,
                 "label": config.label,
                 "options": config.options(),
-                "dataset": str(dataset.root.resolve()),
+                "dataset": str(dataset.root),
                 "dataset_name": dataset.name,
                 "dataset_fingerprint": dataset.fingerprint(),
                 "num_trajectories": len(dataset),
@@ -153,6 +155,20 @@ class RunStore:
             }
         self.info_path.write_text(json.dumps(info, indent=2) + "\n")
         return info, notices
+
+    @contextmanager
+    def locked(self):
+        """Held while a run writes here: a second `alva eval run` on the same folder is refused."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / ".lock", "w") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise ValueError(f"{self.root} is in use by another `alva eval` process; wait for it or stop it") from None
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
 
     def _append(self, name: str, record: dict) -> None:
         line = json.dumps(record) + "\n"
@@ -269,9 +285,16 @@ def run_assessments(
     `extra_options` go into every request's options beside the configuration's (e.g.
     `{"cache": False}`); they are not part of the run's identity.
     """
+    store = RunStore(out)
+    with store.locked():
+        return _run_assessments(store, dataset, client, config, concurrency, timeout_s, retry_failed, progress, poll_s,
+                                log, extra_options)
+
+
+def _run_assessments(store, dataset, client, config, concurrency, timeout_s, retry_failed, progress, poll_s, log,
+                     extra_options) -> RunSummary:
     from tqdm import tqdm
 
-    store = RunStore(out)
     _, notices = store.init(dataset, config, client.url)
     for n in notices:
         log(n)
@@ -417,9 +440,18 @@ def run_pairs(
     log: Callable[[str], None] = lambda s: None,
 ) -> RunSummary:
     """Compare the selected pairs of an evaluative run's trajectories (POST /compare); resumable."""
+    store = RunStore(out)
+    if not store.exists():
+        raise ValueError(f"{out}: no run here; the pairwise mode compares the trajectories of an evaluative run")
+    with store.locked():
+        return _run_pairs(store, client, concurrency, timeout_s, seed, max_pairs_per_instruction, retry_failed, progress,
+                          poll_s, log)
+
+
+def _run_pairs(store, client, concurrency, timeout_s, seed, max_pairs_per_instruction, retry_failed, progress, poll_s,
+               log) -> RunSummary:
     from tqdm import tqdm
 
-    store = RunStore(out)
     records = store.results()
     pairs = select_pairs(records.values(), seed, max_pairs_per_instruction)
     done = store.pairs()

@@ -66,3 +66,21 @@ def test_check_names_the_line_at_fault(tmp_path):
         index.write_text(json.dumps(good) + "\n" + json.dumps({**broken, "id": "b"}) + "\n")
         result = runner.invoke(app, ["check", str(root)])
         assert result.exit_code == 1 and "index.jsonl:2" in result.output and needle in result.output, result.output
+
+
+def test_one_run_folder_serves_one_process_at_a_time(tmp_path):
+    from eval_helpers import make_dataset
+    from evaluation.client import ServiceClient
+    from evaluation.runner import RunConfig, RunStore, run_assessments
+
+    root = make_dataset(tmp_path / "ds", [{"id": "a", "workspace": "W", "subtasks_done": 0}])
+    store = RunStore(tmp_path / "run")
+    client = ServiceClient("http://127.0.0.1:9", attempts=1)
+    with store.locked():
+        try:
+            run_assessments(load_dataset(root), tmp_path / "run", client, RunConfig(), progress=False)
+        except ValueError as exc:
+            assert "in use by another `alva eval` process" in str(exc)
+        else:
+            raise AssertionError("a second process was let in")
+    client.close()

@@ -90,7 +90,7 @@ def test_metrics_of_a_scripted_run_equal_the_hand_worked_values(scripted_run):
     # Each raw result is stored, with the label and the metadata echoed by the service.
     a0 = next(r for r in records if r["id"] == "a0")
     assert a0["label"]["success"] is True and a0["result"]["metadata"]["eval"]["trajectory"] == "a0"
-    assert a0["result"]["options"] == {"segment_length": 10, "use_actions": True, "use_timesteps": True}
+    assert a0["result"]["options"].items() >= {"segment_length": 10, "use_actions": True, "use_timesteps": True}.items()
 
 
 def _service_ids_by_trajectory(redis_url: str, prefix: str) -> dict[str, list[str]]:
@@ -166,7 +166,7 @@ def test_ablation_flags_change_what_the_vlm_is_sent_as_documented(eval_stack, fa
         calls = sorted(fake_vlm.stage_calls(1), key=lambda c: c.prompt)
         seen[config.name] = calls
         result = RunStore(tmp_path / config.name).results()["z"]["result"]
-        assert result["options"] == config.options()
+        assert result["options"].items() >= config.options().items()
         assert len(result["segments"]) == len(calls)
     client.close()
     # F frames per segment, sharing boundaries: 12 frames make 3 segments at F=6, 4 at F=4.
