@@ -19,7 +19,6 @@ The ground truth comes from BabyAI's own verifiers (`info["subtasks_done"]`, `in
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -206,6 +205,3 @@ def describe(entries: list[dict]) -> str:
         lines.append(f"{ws:<16} {row['success']:>8} {row['partial']:>8} {row['failure']:>8}")
     return "\n".join(lines)
 
-
-if __name__ == "__main__":  # pragma: no cover
-    print(json.dumps(PREFERRED, default=lambda c: c.name, indent=1))

@@ -97,8 +97,18 @@ def compare_pair(comparison_id: str) -> dict:
     return finalize(redis, keys, comparison_id, "done", vlm=vlm, response=response, latency_s=latency, preferred=preferred)
 
 
+# Writes a final status once: a job run again, or a late failure callback, changes nothing.
+FINALIZE = """
+local status = redis.call('HGET', KEYS[1], 'status')
+if status == 'done' or status == 'invalid' or status == 'failed' then return 0 end
+redis.call('HSET', KEYS[1], 'status', ARGV[1], 'result', ARGV[2])
+redis.call('PUBLISH', KEYS[2], ARGV[1])
+return 1
+"""
+
+
 def finalize(redis: Redis, keys: Keys, cid: str, status: str, vlm=None, **result) -> dict:
-    """Write the final status and result, and wake whoever waits on it."""
+    """Write the final status and result (once), and wake whoever waits on it."""
     try:
         version = prompt_version()
     except OSError:
@@ -114,10 +124,7 @@ def finalize(redis: Redis, keys: Keys, cid: str, status: str, vlm=None, **result
         "prompt_version": version,
         "finished_at": utcnow(),
     }
-    with redis.pipeline(transaction=True) as pipe:
-        pipe.hset(keys.comparison(cid), mapping={"status": status, "result": json.dumps(result)})
-        pipe.publish(keys.comparison_done_channel(cid), status)
-        pipe.execute()
+    redis.eval(FINALIZE, 2, keys.comparison(cid), keys.comparison_done_channel(cid), status, json.dumps(result))
     return {"status": status, **result}
 
 

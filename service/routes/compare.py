@@ -94,10 +94,12 @@ def _check_summaries(redis, keys: Keys, field: str, aid: str) -> dict:
     """The assessment's meta, once every segment has its summary; 404 / 409 otherwise."""
     if not ID_PATTERN.match(aid):
         raise NotFound(f"{field}: no assessment with id {aid!r} (ids are 32 hex digits, from POST /assess)")
-    raw = redis.hget(keys.assessment(aid), "meta")
+    raw, status = redis.hmget(keys.assessment(aid), "meta", "status")
     if raw is None:
         raise NotFound(f"{field}: no assessment with id {aid!r}: it never existed or has expired (ALVA_DATA_TTL_S)")
     meta = json.loads(raw)
+    if _text(status) == "open" or not meta["segments"]:
+        raise NotReady(f"{field}: assessment {aid} is an open stream; close it (POST /assess/{aid}/close) and retry once its segments are summarised")
     with redis.pipeline(transaction=False) as pipe:
         for k in range(len(meta["segments"])):
             pipe.hmget(keys.segment(aid, k), "status", "error")

@@ -13,7 +13,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import cv2
 import numpy as np
@@ -223,6 +222,11 @@ def test_compare_api(eval_stack, fake_vlm, tmp_path):
     assert result["status"] == "invalid" and result["preferred"] is None and result["response"] == "A or B"
     assert "exactly A or B" in result["error"]
 
+    fake_vlm.fail_next(1, status=400, stage=2)  # not transient: the job fails, the comparison ends failed
+    r = http.post("/compare", json={"a": a, "b": b})
+    result = http.get(f"/compare/{r.json()['id']}", params={"wait": 20}).json()
+    assert result["status"] == "failed" and result["preferred"] is None and "comparison failed" in result["error"], result
+
     errors = [
         ({"a": a, "b": "0" * 32}, 404, "b: no assessment"),
         ({"a": "nope", "b": b}, 404, "a: no assessment"),
@@ -239,6 +243,10 @@ def test_compare_api(eval_stack, fake_vlm, tmp_path):
     r = http.post("/compare", json={"a": a, "b": slow})
     assert r.status_code == 409 and "0 of 1 segment summaries" in r.json()["detail"], r.text
     assert http.get("/compare/" + "0" * 32).status_code == 404
+    stream = http.post("/assess/stream", json={"instruction": "go to the box"})  # open: no complete set of summaries
+    assert stream.status_code == 201, stream.text
+    r = http.post("/compare", json={"a": a, "b": stream.json()["id"]})
+    assert r.status_code == 409 and "open stream" in r.json()["detail"], r.text
     assert http.get(f"/assess/{slow}", params={"wait": 20}).json()["status"] in ("done", "invalid")  # leave nothing running
     http.close()
 
