@@ -12,6 +12,7 @@ import httpx
 import numpy as np
 import pytest
 
+from alva.processes import descendants
 from alva.redis_server import free_port
 from support import ROOT, action_names, make_frames, npz_bytes, wait_until
 
@@ -75,23 +76,6 @@ def test_worker_refuses_without_a_provider(redis_url):
     assert run.returncode == 2 and "ALVA_VLM_MODEL" in run.stderr
 
 
-def _descendants(pid: int) -> set[int]:
-    children: dict[int, list[int]] = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            children.setdefault(ppid, []).append(int(entry.name))
-    found, todo = set(), [pid]
-    while todo:
-        for child in children.get(todo.pop(), []):
-            found.add(child)
-            todo.append(child)
-    return found
-
-
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -126,7 +110,7 @@ def test_up_runs_everything_and_stops_cleanly(tmp_path):
         result = httpx.get(url + f"/assess/{r.json()['id']}", params={"wait": 30}, timeout=40).json()
         assert result["status"] == "done" and result["model"] == "mock" and result["segments"][0]["summary"].startswith("[mock]")
         assert (tmp_path / "data" / "redis").is_dir()  # the embedded Redis keeps its files there
-        family = _descendants(up.pid)
+        family = descendants(up.pid)
         assert len(family) >= 5  # redis, api, worker supervisor, 2 workers
         began = time.monotonic()
         up.send_signal(signal.SIGTERM)

@@ -84,6 +84,7 @@ class TrainConfig:
     segment_length: int | None = None  # None: the service's default
     use_actions: bool = True
     use_timesteps: bool = True
+    cache: bool = True  # the service's answer cache: false makes the VLM answer every episode afresh
 
     def iql(self) -> IQLConfig:
         names = {f.name for f in fields(IQLConfig)}

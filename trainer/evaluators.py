@@ -382,7 +382,7 @@ def make_evaluator(cfg) -> Evaluator:
     if cfg.evaluator == "alva":
         options = {k: v for k, v in {
             "segment_length": cfg.segment_length, "use_actions": cfg.use_actions,
-            "use_timesteps": cfg.use_timesteps,
+            "use_timesteps": cfg.use_timesteps, "cache": cfg.cache,
         }.items() if v is not None}
         return AlvaEvaluator(
             cfg.service_url, api_key=cfg.api_key, max_in_flight=cfg.max_in_flight, options=options,

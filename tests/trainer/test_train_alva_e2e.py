@@ -20,7 +20,8 @@ from trainer.loop import Trainer
 
 SMALL = ["num_envs=2", "demos_per_task=0", "learning_starts=10", "iteration_env_steps=16", "update_period=1",
          "batch_size=16", "eval_every_steps=1000", "progress=false", 'env_kwargs={"max_steps": 10}',
-         "max_in_flight=4", "poll_wait_s=1", "final_drain_s=60", "segment_length=6"]
+         "max_in_flight=4", "poll_wait_s=1", "final_drain_s=60", "segment_length=6",
+         "cache=false"]  # the fake VLM's summaries repeat, so cached answers would hide episodes from it
 
 
 def test_trainer_against_the_service_with_a_fake_vlm(alva_stack, fake_vlm, tmp_path):
