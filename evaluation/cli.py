@@ -57,6 +57,17 @@ def _load(dataset: Path):
         raise typer.Exit(EXIT_BAD)
 
 
+def _need(what: str):
+    """Import a module of an optional extra, or exit with how to install it."""
+    import importlib
+
+    try:
+        return importlib.import_module(what)
+    except ImportError:
+        _err(f"this command needs {what}: pip install 'alva[trainer]' (gymnasium, minigrid, matplotlib)")
+        raise typer.Exit(EXIT_BAD)
+
+
 def _split_ints(text: str, what: str) -> list[int]:
     try:
         values = [int(x) for x in text.replace(" ", "").split(",") if x]
@@ -84,6 +95,7 @@ def collect(
     progress: Optional[bool] = Progress,
 ) -> None:
     """Roll out controllers of graded skill on the BabyAI workspaces; write .npz files and their labels."""
+    _need("minigrid")
     from evaluation.collect import collect as do_collect
     from evaluation.collect import describe
 
@@ -269,6 +281,7 @@ def sweep(
     finally:
         client.close()
     if report:
+        _need("matplotlib")
         from evaluation.report import build_report
 
         path = build_report([out / c.name for c in configs], out / "report", base=RunConfig(base_length).name)
@@ -286,6 +299,7 @@ def report_cmd(
     all_confusions: bool = typer.Option(False, "--all-confusions", help="A confusion-matrix figure for every run, not only the base."),
 ) -> None:
     """Write the Markdown report (tables of the paper), PNG figures and metrics.json."""
+    _need("matplotlib")
     from evaluation.report import build_report
 
     try:
