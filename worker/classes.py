@@ -9,7 +9,11 @@
    a lost machine) is noticed within heartbeat TTL + maintenance interval (45 s by default), and
    RQ re-queues its job (`Retry(max=ALVA_JOB_RETRIES)` on every job) instead of the 11 minutes
    RQ's defaults would take for a 600 s job timeout.
-3. Hand-back on a forced stop. A second SIGTERM (cold shutdown) interrupts the running job with
+3. Ready dependents are never left waiting. RQ moves a dependent whose parents are all done to
+   a "ready" registry and enqueues it at once, but concedes under contention (two segments
+   finishing together) and leaves it to the next registry cleaning: Stage 2 then started up to a
+   maintenance interval late. Every worker drains the ready registries after each job.
+4. Hand-back on a forced stop. A second SIGTERM (cold shutdown) interrupts the running job with
    `JobHandedBack`; the job's failure callback leaves its retry in place, so RQ re-queues it for
    another worker instead of failing the assessment.
 """
@@ -19,6 +23,7 @@ from __future__ import annotations
 import threading
 from datetime import timedelta
 
+from redis.exceptions import RedisError
 from rq import SimpleWorker, Worker
 from rq.exceptions import StopRequested
 from rq.timeouts import TimerDeathPenalty
@@ -42,6 +47,21 @@ class AlvaWorkerMixin:
 
     def get_heartbeat_ttl(self, job, working_time: float = 0.0) -> int:
         return int(self.heartbeat_s * 3)
+
+    def handle_job_success(self, *args, **kwargs):
+        super().handle_job_success(*args, **kwargs)
+        self._drain_ready()
+
+    def handle_job_failure(self, *args, **kwargs):
+        super().handle_job_failure(*args, **kwargs)
+        self._drain_ready()
+
+    def _drain_ready(self) -> None:
+        for queue in self.queues:
+            try:
+                queue.ready_job_registry.cleanup()
+            except RedisError as exc:  # the next job's drain, or RQ's maintenance, retries
+                self.log.warning("could not drain the ready registry of %s: %s", queue.name, exc)
 
 
 class AlvaSimpleWorker(AlvaWorkerMixin, SimpleWorker):
