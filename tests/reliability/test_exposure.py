@@ -14,18 +14,15 @@ import json
 import os
 import socket
 import subprocess
-import sys
-import time
 import zlib
 from pathlib import Path
 
 import httpx
-import pytest
 from redis import Redis
 
 from alva.processes import Supervisor
 from alva.redis_server import free_port
-from relsupport import ALVA, auth, start_stack, submit, trajectory, wait_final, wait_ready
+from relsupport import ALVA, auth, submit, trajectory, wait_final, wait_ready
 from support import Stack, base_env, wait_until
 
 PICKLE_PROTOCOLS = tuple(bytes([0x80, n]) for n in range(2, 6))
