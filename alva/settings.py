@@ -102,6 +102,10 @@ class Settings(BaseSettings):
     max_frame_pixels: int = Field(
         4096 * 4096, description="Most pixels in one frame; a larger image is refused (413) before it is decoded."
     )
+    max_total_pixels: int = Field(
+        2**28,
+        description="Most pixels in all the frames of one request (805 MB as RGB): frames can't add up to a bomb.",
+    )
     max_instruction_chars: int = Field(2000, description="Longest instruction, in characters.")
     default_segment_length: int = Field(10, ge=2, description="Frames per segment F when a request gives none.")
     max_segment_length: int = Field(64, ge=2, description="Largest `segment_length` a request may ask for.")

@@ -24,10 +24,6 @@ from alva.settings import Settings
 from service.errors import InvalidTrajectory, PayloadTooLarge, UnsupportedMediaType
 
 MAX_ACTION_CHARS = 200
-# Most pixels one request may bring in, in all: 2**28 is 805 MB as RGB, where max_frames x
-# max_frame_pixels alone (100 GB with the defaults) would let 100 MB of black PNGs or a deflated
-# .npz exhaust any machine's memory. (A candidate for an ALVA_MAX_TOTAL_PIXELS setting.)
-MAX_TOTAL_PIXELS = 2**28
 # How deep `metadata` may nest: the response serializer refuses depth ~250, so deeper metadata
 # would make every GET of the assessment fail.
 MAX_METADATA_DEPTH = 32
@@ -165,7 +161,7 @@ class PixelBudget:
 
     def __init__(self, settings: Settings):
         self.settings = settings
-        self.left = min(settings.max_frames * settings.max_frame_pixels, MAX_TOTAL_PIXELS)
+        self.left = min(settings.max_frames * settings.max_frame_pixels, settings.max_total_pixels)
 
     def take(self, width: int, height: int, field: str) -> None:
         pixels = width * height
@@ -258,7 +254,7 @@ def load_npz(data: bytes, settings: Settings) -> tuple[list[np.ndarray], list[st
         sizes = {info.filename: info.file_size for info in archive.infolist()}
     except zipfile.BadZipFile:
         raise InvalidTrajectory(f"{field}: not a .npz archive; save it with numpy.savez or savez_compressed") from None
-    limit = min(settings.max_frames * settings.max_frame_pixels, MAX_TOTAL_PIXELS) * 3 + 64 * 1024 * 1024
+    limit = min(settings.max_frames * settings.max_frame_pixels, settings.max_total_pixels) * 3 + 64 * 1024 * 1024
     if sum(sizes.values()) > limit:
         raise PayloadTooLarge(f"{field}: the archive unpacks to over {limit} bytes; send fewer or smaller frames")
     try:

@@ -138,7 +138,7 @@ def test_hostile_images(client, name):
 
 def test_decompression_bomb_across_frames_is_refused_before_decoding(client):
     """20 black 4096 x 4096 PNGs: 1 MB on the wire, 1 GB as RGB. Each frame is under the
-    per-frame limit; the total pixel budget (service/trajectory.py MAX_TOTAL_PIXELS) stops it."""
+    per-frame limit; the total pixel budget (ALVA_MAX_TOTAL_PIXELS) stops it."""
     buf = io.BytesIO()
     Image.new("RGB", (4096, 4096)).save(buf, format="PNG")
     bomb = buf.getvalue()
