@@ -36,6 +36,16 @@ if redis.call('HGET', KEYS[1], 'status') == 'queued' then
 end
 """
 
+# Writes a final status once: a Stage-2 job run again (its worker died after finishing) changes nothing.
+FINALIZE = """
+local status = redis.call('HGET', KEYS[1], 'status')
+if status == 'done' or status == 'invalid' or status == 'failed' then return 0 end
+redis.call('HSET', KEYS[1], 'status', ARGV[1], 'result', ARGV[2])
+redis.call('HINCRBY', KEYS[2], ARGV[1], 1)
+redis.call('PUBLISH', KEYS[3], ARGV[1])
+return 1
+"""
+
 
 log = logging.getLogger("alva.worker")
 
@@ -70,16 +80,6 @@ def _answer(redis: Redis, prefix: str, vlm, stage: str, prompt: str, images: lis
     if cacheable(answer):
         cache.put(key, answer)
     return answer, round(time.perf_counter() - began, 4), False
-
-# Writes a final status once: a Stage-2 job run again (its worker died after finishing) changes nothing.
-FINALIZE = """
-local status = redis.call('HGET', KEYS[1], 'status')
-if status == 'done' or status == 'invalid' or status == 'failed' then return 0 end
-redis.call('HSET', KEYS[1], 'status', ARGV[1], 'result', ARGV[2])
-redis.call('HINCRBY', KEYS[2], ARGV[1], 1)
-redis.call('PUBLISH', KEYS[3], ARGV[1])
-return 1
-"""
 
 
 def _context() -> tuple[Redis, Keys, int]:
