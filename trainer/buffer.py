@@ -34,6 +34,7 @@ class Episode:
     subtasks_done: int | None = None
     demo: bool = False
     meta: dict = field(default_factory=dict)
+    stream: int | None = None  # the evaluator's streaming token, when it was streamed while it ran
 
     @property
     def length(self) -> int:

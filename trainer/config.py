@@ -85,6 +85,7 @@ class TrainConfig:
     use_actions: bool = True
     use_timesteps: bool = True
     cache: bool = True  # the service's answer cache: false makes the VLM answer every episode afresh
+    stream: bool = False  # stream each episode to the service while it runs (reward about one VLM call after the end)
 
     def iql(self) -> IQLConfig:
         names = {f.name for f in fields(IQLConfig)}

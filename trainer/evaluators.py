@@ -113,8 +113,27 @@ class _Item:
     next_try: float = 0.0
 
 
+@dataclass
+class _Stream:
+    """An episode streamed while it runs: steps are appended as they come, closed at submit."""
+
+    mission: str
+    steps: list  # (action name or None for I_0, RGB frame) not yet sent
+    id: str | None = None
+    episode: Episode | None = None  # set by submit(): close once every step is sent
+    failed: bool = False  # the service refused the stream: the episode goes as one upload
+    attempts: int = 0
+    next_try: float = 0.0
+
+
 class AlvaEvaluator:
-    """The ALVA service as the evaluator (HTTP only, see module docstring)."""
+    """The ALVA service as the evaluator (HTTP only, see module docstring).
+
+    With `stream=True`, each episode is opened as a streaming assessment when it starts and its
+    steps are appended while it runs (`POST /assess/stream`, `/steps`, `/close`), so Stage 1 is
+    mostly done when it ends and the reward comes about one VLM call after the last step. A
+    stream the service refuses falls back to the one-shot upload.
+    """
 
     name = "alva"
     needs_frames = True
@@ -122,8 +141,12 @@ class AlvaEvaluator:
     def __init__(self, url: str, api_key: str | None = None, max_in_flight: int = 8,
                  options: dict | None = None, poll_wait_s: float = 2.0, poll_interval_s: float = 0.2,
                  request_timeout_s: float = 60.0, backoff_s: float = 1.0, backoff_max_s: float = 30.0,
-                 transport=None):
+                 transport=None, stream: bool = False):
         import httpx
+
+        self.stream = stream
+        self._streams: dict[int, _Stream] = {}
+        self._next_token = 0
 
         self.url = url.rstrip("/")
         self.max_in_flight = max_in_flight
@@ -151,17 +174,39 @@ class AlvaEvaluator:
     def can_submit(self) -> bool:
         self._raise_fatal()
         with self._lock:
-            return len(self._to_post) + len(self._accepted) < self.max_in_flight
+            closing = sum(s.episode is not None for s in self._streams.values())
+            return len(self._to_post) + len(self._accepted) + closing < self.max_in_flight
 
     def submit(self, episode: Episode) -> str:
         self._raise_fatal()
         if episode.frames is None:
             raise ValueError("the alva evaluator needs the episode's RGB frames")
         with self._lock:  # encoded to .npz by the network thread, off the collector's path
-            self._to_post.append(_Item(episode, None, time.monotonic()))
+            stream = self._streams.get(episode.stream) if episode.stream is not None else None
+            if stream is not None and not stream.failed:
+                stream.episode = episode
+            else:
+                self._streams.pop(episode.stream, None)
+                self._to_post.append(_Item(episode, None, time.monotonic()))
             self._counts["submitted"] += 1
         self._wake.set()
         return str(episode.uid)
+
+    def stream_start(self, mission: str, frame) -> int | None:
+        """An episode starts (streaming only): returns the token its steps and Episode carry."""
+        if not self.stream:
+            return None
+        with self._lock:
+            token, self._next_token = self._next_token, self._next_token + 1
+            self._streams[token] = _Stream(mission, [(None, frame)])
+        self._wake.set()
+        return token
+
+    def stream_step(self, token: int | None, action: str, frame) -> None:
+        with self._lock:
+            stream = self._streams.get(token) if token is not None else None
+            if stream is not None:
+                stream.steps.append((action, frame))
 
     def poll(self) -> list[Result]:
         self._raise_fatal()
@@ -171,18 +216,24 @@ class AlvaEvaluator:
 
     def pending(self) -> int:
         with self._lock:
-            return len(self._to_post) + len(self._accepted) + len(self._results)
+            closing = sum(s.episode is not None for s in self._streams.values())
+            return len(self._to_post) + len(self._accepted) + len(self._results) + closing
 
     def stats(self) -> dict:
         with self._lock:
             return {
                 "posting": len(self._to_post), "accepted_pending": len(self._accepted),
                 "post_retries": self._counts["post_retries"], "poll_errors": self._counts["poll_errors"],
+                "streamed": self._counts["streamed"], "stream_fallbacks": self._counts["stream_fallbacks"],
             }
 
     def state(self) -> dict:
         """Unfinished work: accepted ids (kept polling after a resume) and unposted episodes."""
         with self._lock:
+            for token, stream in list(self._streams.items()):  # finished but not closed: upload whole on resume
+                if stream.episode is not None:
+                    self._streams.pop(token)
+                    self._to_post.append(_Item(stream.episode, None, time.monotonic()))
             for item in self._to_post:
                 self._encode(item)
             return {
@@ -223,7 +274,8 @@ class AlvaEvaluator:
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
-                busy = self._post_some()
+                busy = self._stream_some() if self.stream else False
+                busy |= self._post_some()
                 busy |= self._poll_some()
             except Exception as exc:  # noqa: BLE001 - the thread must outlive any surprise
                 log.exception("evaluator thread: %s", exc)
@@ -302,9 +354,75 @@ class AlvaEvaluator:
                 return True
         with self._lock:
             can_post = bool(self._to_post) and len(self._accepted) < self.max_in_flight
-        if can_post or self._stop.is_set():
+            streaming = any(s.steps or s.episode for s in self._streams.values())
+        if can_post or streaming or self._stop.is_set():  # a long poll would hold up the streams
             return False
         return self._get(ids[0], self.poll_wait_s) == "final"
+
+    def _stream_some(self) -> bool:
+        """One request for each stream with work to do: open, append its steps, or close."""
+        import cv2
+        import httpx
+
+        with self._lock:
+            now = time.monotonic()
+            todo = [(t, s) for t, s in self._streams.items() if now >= s.next_try and (s.steps or s.episode or s.failed)]
+        busy = False
+        for token, stream in todo:
+            try:
+                if stream.id is None:
+                    resp = self._client.post(f"{self.url}/assess/stream", json={"instruction": stream.mission, "options": self.options})
+                    ok = resp.status_code == 201
+                    if ok:
+                        stream.id = resp.json()["id"]
+                elif stream.steps:
+                    with self._lock:
+                        batch = stream.steps[:64]
+                    files = [("frames", (f"{i}.png", cv2.imencode(".png", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))[1].tobytes(), "image/png"))
+                             for i, (_, f) in enumerate(batch)]
+                    actions = [a for a, _ in batch if a is not None]
+                    resp = self._client.post(f"{self.url}/assess/{stream.id}/steps", files=files, data={"actions": json.dumps(actions)})
+                    ok = resp.status_code == 200
+                    if ok:
+                        with self._lock:
+                            del stream.steps[: len(batch)]
+                elif stream.episode is not None:
+                    resp = self._client.post(f"{self.url}/assess/{stream.id}/close")
+                    ok = resp.status_code == 202
+                    if ok:
+                        with self._lock:
+                            self._streams.pop(token, None)
+                            self._accepted[stream.id] = _Item(stream.episode, None, time.monotonic(), id=stream.id)
+                            self._counts["streamed"] += 1
+                else:
+                    continue
+            except httpx.HTTPError as exc:
+                resp, ok = None, False
+                log.warning("stream request failed (%s: %s); retrying", type(exc).__name__, exc)
+            busy |= ok
+            if ok:
+                stream.attempts = 0
+                continue
+            if resp is not None and resp.status_code in (401, 403):
+                self._fatal = f"the service refused the API key ({resp.status_code}): {_detail(resp)}"
+                return False
+            if resp is not None and 400 <= resp.status_code < 500 and resp.status_code != 429:
+                self._fall_back(token, stream, f"HTTP {resp.status_code}: {_detail(resp)}")
+                busy = True
+                continue
+            stream.attempts += 1
+            stream.next_try = time.monotonic() + self._backoff(stream.attempts, _retry_after(resp) if resp is not None else None)
+        return busy
+
+    def _fall_back(self, token: int, stream: _Stream, why: str) -> None:
+        """The service refused the stream: its episode goes as one upload when it is submitted."""
+        log.warning("stream refused (%s); the episode will be uploaded whole", why)
+        with self._lock:
+            stream.failed, stream.steps = True, []
+            if stream.episode is not None:
+                self._streams.pop(token, None)
+                self._to_post.append(_Item(stream.episode, None, time.monotonic()))
+            self._counts["stream_fallbacks"] += 1
 
     def _get(self, rid: str, wait: float) -> str:
         """One GET /assess/{rid}: 'final', 'pending' or 'error'."""
@@ -387,6 +505,6 @@ def make_evaluator(cfg) -> Evaluator:
         return AlvaEvaluator(
             cfg.service_url, api_key=cfg.api_key, max_in_flight=cfg.max_in_flight, options=options,
             poll_wait_s=cfg.poll_wait_s, request_timeout_s=cfg.request_timeout_s,
-            backoff_s=cfg.backoff_s, backoff_max_s=cfg.backoff_max_s,
+            backoff_s=cfg.backoff_s, backoff_max_s=cfg.backoff_max_s, stream=cfg.stream,
         )
     raise ValueError(f"unknown evaluator {cfg.evaluator!r} (oracle or alva)")

@@ -83,8 +83,9 @@ def success_of(info: dict, reward: float, terminated: bool) -> bool:
 class EpisodeRecorder:
     """One env's episode in progress: features, actions and (optionally) frames."""
 
-    def __init__(self, spec: FeatureSpec, keep_frames: bool):
+    def __init__(self, spec: FeatureSpec, keep_frames: bool, streamer=None):
         self.spec, self.keep_frames = spec, keep_frames
+        self.streamer, self.names, self.token = streamer, None, None  # streaming to the evaluator, if any
         self.feats: list[np.ndarray] = []
         self.dirs: list[int] = []
         self.actions: list[int] = []
@@ -97,6 +98,8 @@ class EpisodeRecorder:
         self.mission = str(obs["mission"])
         self.task = info.get("task")
         self._add(obs)
+        if self.streamer is not None:
+            self.token = self.streamer.stream_start(self.mission, self.frames[-1])
 
     def _add(self, obs: dict) -> None:
         f, d = step_features(obs, self.spec)
@@ -108,13 +111,15 @@ class EpisodeRecorder:
     def step(self, action: int, obs: dict) -> None:
         self.actions.append(int(action))
         self._add(obs)
+        if self.streamer is not None:
+            self.streamer.stream_step(self.token, self.names[int(action)], self.frames[-1])
 
     def finish(self, uid: int, names: list[str], info: dict, success: bool, demo: bool = False) -> Episode:
         return Episode(
             uid=uid, mission=self.mission, feats=np.stack(self.feats), direction=np.array(self.dirs, np.int8),
             actions=np.array(self.actions, np.int64), action_names=[names[a] for a in self.actions],
             task=self.task, frames=list(self.frames) if self.keep_frames else None, success=success,
-            subtasks_done=info.get("subtasks_done"), demo=demo,
+            subtasks_done=info.get("subtasks_done"), demo=demo, stream=self.token,
         )
 
 
@@ -361,7 +366,10 @@ class Trainer:
                        desc=f"{cfg.evaluator}:{cfg.workspace}")
         try:
             self.collect_demos()
-            recs = [EpisodeRecorder(self.spec, self.keep_frames) for _ in self.envs]
+            streamer = self.evaluator if getattr(self.evaluator, "stream", False) else None
+            recs = [EpisodeRecorder(self.spec, self.keep_frames, streamer) for _ in self.envs]
+            for rec in recs:
+                rec.names = self.action_names
             for i, (env, rec) in enumerate(zip(self.envs, recs)):
                 obs, info = env.reset(seed=cfg.seed * 100_003 + self.next_uid + i)
                 rec.start(obs, info)

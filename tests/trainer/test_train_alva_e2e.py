@@ -86,3 +86,23 @@ def test_wrong_api_key_exits_with_code_3(alva_stack, tmp_path):
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 3, res.output
     assert "API key" in res.output
+
+
+def test_streamed_episodes_are_summarised_while_they_run(alva_stack, fake_vlm, tmp_path):
+    stack = alva_stack(workers=2)
+    cfg = build_config(None, SMALL + ["stream=true", 'env_kwargs={"max_steps": 16}'], evaluator="alva",
+                       workspace="GoToPickup", total_env_steps=64, service_url=stack.url)
+    trainer = Trainer(cfg, run_dir=tmp_path / "stream-run")
+    try:
+        out = trainer.run()
+    finally:
+        trainer.close()
+    assert out["stored"] == trainer.episodes >= 4 and out["failed"] == 0
+    stats = trainer.evaluator.stats()
+    assert stats["streamed"] == trainer.episodes and stats["stream_fallbacks"] == 0
+    for e in range(trainer.buffer.num_episodes):
+        rewards = trainer.buffer.episode_rewards(e)
+        assert rewards[-1] == 3.0 and not rewards[:-1].any()
+    # every episode went through the streaming routes: one Stage-2 call each, composites in Stage 1
+    assert len(fake_vlm.stage_calls(2)) == trainer.episodes
+    assert all(c.images for c in fake_vlm.stage_calls(1))
