@@ -422,6 +422,10 @@ def main() -> None:
     finally:
         bench.close()
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    previous = args.out.with_suffix(".json")
+    if previous.exists() and set(args.only) != set(WORKLOADS):  # a partial run replaces its own rows only
+        kept = [r for r in json.loads(previous.read_text())["rows"] if r["name"] not in args.only]
+        rows = sorted(kept + rows, key=lambda r: list(WORKLOADS).index(r["name"]))
     report = {"date": time.strftime("%Y-%m-%d %H:%M"), "cpus": os.cpu_count(), "rows": rows}
     args.out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
     table = markdown(rows)

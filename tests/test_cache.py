@@ -90,13 +90,13 @@ class _VLM:
         self.provider, self.model = provider, model
 
 
-def test_cache_key_covers_provider_model_sampling_prompt_and_image():
+def test_cache_key_covers_provider_model_sampling_prompt_and_content():
     cache = AnswerCache(redis=None, prefix="p", ttl_s=60, metrics=None)
-    base = dict(stage="stage1", vlm=_VLM(), prompt="describe", images=[b"img"], max_tokens=512, temperature=0.0)
+    base = dict(stage="stage1", vlm=_VLM(), prompt="describe", content=[b"img"], max_tokens=512, temperature=0.0)
     key = cache.key(**base)
     variants = [
         dict(stage="stage2"), dict(vlm=_VLM(provider="hf")), dict(vlm=_VLM(model="m2")), dict(prompt="describe!"),
-        dict(images=[b"img2"]), dict(images=[b"im", b"g"]), dict(max_tokens=256), dict(temperature=0.5),
+        dict(content=[b"img2"]), dict(content=[b"im", b"g"]), dict(max_tokens=256), dict(temperature=0.5),
     ]
     keys = {cache.key(**(base | v)) for v in variants}
     assert key not in keys and len(keys) == len(variants)

@@ -2,8 +2,10 @@
 
 The key is a hash of everything that determines an answer: the stage, the provider, the model,
 the sampling settings, the whole prompt (instruction, actions, timesteps, segment position,
-ablation options and prompt templates all end up in it) and the exact image bytes (the composite,
-built from the segment's frames). So an identical trajectory costs no VLM call, and trajectories
+ablation options and prompt templates all end up in it) and the content behind the images: the
+segment's frame bytes and the composite's settings, from which the composite is built
+deterministically. A hit therefore skips building the composite too: the entry keeps it, for the
+segment's image route. So an identical trajectory costs no VLM call, and trajectories
 that share a segment share its call. Entries live `ALVA_CACHE_TTL_S`; a request can bypass the
 lookup (`options.cache=false`), and its fresh answer then replaces the entry.
 """
@@ -27,20 +29,24 @@ class AnswerCache:
     def enabled(self) -> bool:
         return self.ttl_s > 0
 
-    def key(self, stage: str, vlm, prompt: str, images: Sequence[bytes], max_tokens: int, temperature: float) -> str:
+    def key(self, stage: str, vlm, prompt: str, content: Sequence[bytes], max_tokens: int, temperature: float) -> str:
         digest = hashlib.sha256(json.dumps([stage, vlm.provider, vlm.model, max_tokens, temperature, prompt]).encode())
-        for image in images:
-            digest.update(len(image).to_bytes(8, "big") + image)
+        for part in content:
+            digest.update(len(part).to_bytes(8, "big") + part)
         return f"{self.prefix}:cache:{stage}:{digest.hexdigest()}"
 
-    def get(self, stage: str, key: str, use: bool) -> str | None:
+    def get(self, stage: str, key: str, use: bool) -> tuple[str | None, bytes | None]:
+        """(answer, image) of an entry; (None, None) on a miss or a bypass."""
         if not self.enabled or not use:
             self.metrics.inc(CACHE_LOOKUPS, stage=stage, result="bypass")
-            return None
-        found = self.redis.get(key)
-        self.metrics.inc(CACHE_LOOKUPS, stage=stage, result="hit" if found is not None else "miss")
-        return found.decode() if found is not None else None
+            return None, None
+        answer, image = self.redis.hmget(key, "answer", "image")
+        self.metrics.inc(CACHE_LOOKUPS, stage=stage, result="hit" if answer is not None else "miss")
+        return (answer.decode() if answer is not None else None), image
 
-    def put(self, key: str, answer: str) -> None:
+    def put(self, key: str, answer: str, image: bytes | None = None) -> None:
         if self.enabled:
-            self.redis.set(key, answer, ex=self.ttl_s)
+            with self.redis.pipeline(transaction=True) as pipe:
+                pipe.hset(key, mapping={"answer": answer, **({"image": image} if image is not None else {})})
+                pipe.expire(key, self.ttl_s)
+                pipe.execute()

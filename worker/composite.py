@@ -13,6 +13,8 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+# Bump when the drawing changes: the answer cache keys composites by their inputs and this.
+COMPOSITE_VERSION = 1
 GAP = 4  # pixels of white between tiles, so frames read as separate pictures
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 

@@ -24,7 +24,7 @@ from alva.shared_metrics import STAGE_DURATION, VLM_CALL_DURATION, SharedMetrics
 from alva.store import Keys, utcnow
 from worker.cache import AnswerCache
 from worker.classes import JobHandedBack
-from worker.composite import build_composite, decode_frames, encode_image
+from worker.composite import COMPOSITE_VERSION, build_composite, decode_frames, encode_image
 from worker.prompts import prompt_version, stage1_prompt, stage2_prompt
 from worker.scoring import parse_score
 from worker.vlm import get_vlm
@@ -62,24 +62,29 @@ def _stage(redis: Redis, prefix: str, aid: str, stage: str):
         current_assessment.reset(token)
 
 
-def _answer(redis: Redis, prefix: str, vlm, stage: str, prompt: str, images: list[bytes], max_tokens: int,
-            use_cache: bool, cacheable=lambda answer: True) -> tuple[str, float, bool]:
-    """The VLM's answer, from the cache when an identical call was answered before: (answer, latency, cached)."""
+def _answer(redis: Redis, prefix: str, vlm, stage: str, prompt: str, content: list[bytes], make_images,
+            max_tokens: int, use_cache: bool, cacheable=lambda answer: True) -> tuple[str, float, bool, bytes | None]:
+    """The VLM's answer, from the cache when an identical call was answered before.
+
+    `content` is what determines the images; `make_images()` builds them only on a miss.
+    Returns (answer, latency, cached, the first image sent).
+    """
     settings = get_settings()
     metrics = SharedMetrics(redis, prefix)
     cache = AnswerCache(redis, prefix, settings.cache_ttl_s, metrics)
-    key = cache.key(stage, vlm, prompt, images, max_tokens, settings.vlm_temperature)
-    cached = cache.get(stage, key, use_cache)
-    if cached is not None:
-        return cached, 0.0, True
+    key = cache.key(stage, vlm, prompt, content, max_tokens, settings.vlm_temperature)
+    cached, image = cache.get(stage, key, use_cache)
+    if cached is not None and (image is not None or stage != "stage1"):
+        return cached, 0.0, True, image
+    images = make_images()
     began = time.perf_counter()
     try:
         answer = vlm.complete(prompt, images, max_tokens)
     finally:
         metrics.observe(VLM_CALL_DURATION, time.perf_counter() - began, provider=vlm.provider, stage=stage)
     if cacheable(answer):
-        cache.put(key, answer)
-    return answer, round(time.perf_counter() - began, 4), False
+        cache.put(key, answer, images[0] if images else None)
+    return answer, round(time.perf_counter() - began, 4), False, images[0] if images else None
 
 
 def _context() -> tuple[Redis, Keys, int]:
@@ -109,14 +114,17 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
     vlm = get_vlm()
     seg_key = keys.segment(assessment_id, index)
     redis.eval(MARK_RUNNING, 1, keys.assessment(assessment_id), vlm.provider, vlm.model, prompt_version())
-    redis.hset(seg_key, mapping={"status": "running", "started_at": utcnow()})
+    redis.hset(seg_key, mapping={"status": "running", "started_at": utcnow(), "image_format": settings.composite_format})
     redis.expire(seg_key, ttl)
 
-    frames = decode_frames(redis.lrange(keys.frames(assessment_id), start, end))
+    encoded = redis.lrange(keys.frames(assessment_id), start, end)
     timesteps = list(range(start, end + 1)) if options["use_timesteps"] else None
-    image = encode_image(build_composite(frames, timesteps, settings.composite_max_side), settings.composite_format)
-    redis.set(keys.image(assessment_id, index), image, ex=ttl)
-    redis.hset(seg_key, "image_format", settings.composite_format)
+    layout = json.dumps([COMPOSITE_VERSION, settings.composite_max_side, settings.composite_format, timesteps]).encode()
+
+    def composite() -> list[bytes]:  # on a cache miss only; stored at once, for debugging a slow call
+        image = encode_image(build_composite(decode_frames(encoded), timesteps, settings.composite_max_side), settings.composite_format)
+        redis.set(keys.image(assessment_id, index), image, ex=ttl)
+        return [image]
 
     prompt = stage1_prompt(
         meta["instruction"],
@@ -127,11 +135,14 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
         use_actions=options["use_actions"],
         use_timesteps=options["use_timesteps"],
     )
-    summary, latency, cached = _answer(
-        redis, keys.prefix, vlm, "stage1", prompt, [image], settings.vlm_max_tokens_stage1, options.get("cache", True)
+    summary, latency, cached, image = _answer(
+        redis, keys.prefix, vlm, "stage1", prompt, [layout, *encoded], composite, settings.vlm_max_tokens_stage1,
+        options.get("cache", True),
     )
+    if cached:
+        redis.set(keys.image(assessment_id, index), image, ex=ttl)
     redis.hset(seg_key, mapping={
-        "status": "done", "summary": summary, "latency_s": latency, "cached": int(cached), "finished_at": utcnow()
+        "status": "done", "summary": summary, "latency_s": latency, "cached": int(cached), "finished_at": utcnow(),
     })
     log.info("segment %d (frames %d-%d) summarised in %.2f s%s", index, start, end, latency, " (cached)" if cached else "")
     return {"summary": summary, "latency_s": latency, "cached": cached}
@@ -165,8 +176,9 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
         return finalize(redis, keys, assessment_id, "failed", vlm=vlm, error="Stage 1 failed: " + "; ".join(failures))
 
     prompt = stage2_prompt(meta["instruction"], summaries)
-    response, latency, cached = _answer(
-        redis, keys.prefix, vlm, "stage2", prompt, [], settings.vlm_max_tokens_stage2, meta["options"].get("cache", True),
+    response, latency, cached, _ = _answer(
+        redis, keys.prefix, vlm, "stage2", prompt, [], lambda: [], settings.vlm_max_tokens_stage2,
+        meta["options"].get("cache", True),
         cacheable=lambda answer: parse_score(answer) is not None,  # an invalid answer is never frozen
     )
     stage2 = {"response": response, "latency_s": latency, "cached": cached}
