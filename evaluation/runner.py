@@ -52,6 +52,23 @@ ABLATION_LABELS = {
 }
 
 
+@contextmanager
+def _guarded(summary, stop: threading.Event, lock: threading.Lock, label: str):
+    """One submission's failures: a refused key or an unreachable service stops the run, a
+    refused request is noted and the run goes on."""
+    try:
+        yield
+    except AuthError as exc:
+        summary.aborted = f"the service refused the API key: {exc}"
+        stop.set()
+    except Unreachable as exc:
+        summary.aborted = str(exc)
+        stop.set()
+    except Refused as exc:
+        with lock:
+            summary.errors.append(f"{label}: {exc}")
+
+
 def now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
@@ -334,7 +351,7 @@ def _run_assessments(store, dataset, client, config, concurrency, timeout_s, ret
         aid = pending.get(tid)
         if aid and tid in results and results[tid]["status"] in retry:
             aid = None  # --retry-failed: a fresh assessment
-        try:
+        with _guarded(summary, stop, lock, tid):
             body = None
             if aid:
                 body = _wait_final(lambda w: client.get_assess(aid, w, stop), timeout_s, stop, poll_s)
@@ -365,15 +382,6 @@ def _run_assessments(store, dataset, client, config, concurrency, timeout_s, ret
             if body == "stopped":
                 return
             finish(entry, aid, body, submitted_at, began)
-        except AuthError as exc:
-            summary.aborted = f"the service refused the API key: {exc}"
-            stop.set()
-        except Unreachable as exc:
-            summary.aborted = str(exc)
-            stop.set()
-        except Refused as exc:
-            with lock:
-                summary.errors.append(f"{tid}: {exc}")
 
     with tqdm(total=len(dataset), initial=summary.already_done, unit="traj", desc=config.name, disable=not progress) as bar:
         try:
@@ -494,7 +502,7 @@ def _run_pairs(store, client, concurrency, timeout_s, seed, max_pairs_per_instru
         cid = pending.get(key)
         if cid and key in done and done[key]["status"] in retry:
             cid = None
-        try:
+        with _guarded(summary, stop, lock, key):
             body = None
             if cid:
                 body = _wait_final(lambda w: client.get_compare(cid, w, stop), timeout_s, stop, poll_s)
@@ -524,15 +532,6 @@ def _run_pairs(store, client, concurrency, timeout_s, seed, max_pairs_per_instru
             if body == "stopped":
                 return
             finish(a, b, cid, body, began)
-        except AuthError as exc:
-            summary.aborted = f"the service refused the API key: {exc}"
-            stop.set()
-        except Unreachable as exc:
-            summary.aborted = str(exc)
-            stop.set()
-        except Refused as exc:
-            with lock:
-                summary.errors.append(f"{key}: {exc}")
 
     with tqdm(total=len(pairs), initial=summary.already_done, unit="pair", desc=f"{name} pairs", disable=not progress) as bar:
         try:
