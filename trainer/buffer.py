@@ -24,7 +24,7 @@ from .features import FeatureSpec
 class Episode:
     uid: int
     mission: str
-    feats: np.ndarray  # uint8 [T+1, *spec.shape]
+    feats: np.ndarray  # [T+1, *spec.shape] of spec.dtype (uint8 grid/frame, float16 ResNet features)
     direction: np.ndarray  # int8 [T+1]
     actions: np.ndarray  # int64 [T]
     action_names: list[str]
@@ -105,7 +105,7 @@ class ReplayBuffer:
 
     def _reset_storage(self) -> None:
         # per observation
-        self.feats = _Grow(self.spec.shape, np.uint8)
+        self.feats = _Grow(self.spec.shape, self.spec.dtype)
         self.direction = _Grow((), np.int8)
         self.prev_action = _Grow((), np.int8)
         self.obs_start = _Grow((), np.int64)  # index of the episode's first observation
@@ -131,7 +131,7 @@ class ReplayBuffer:
             raise ValueError(f"episode {ep.uid}: {len(ep.feats)} observations for {T} actions")
         base = self.feats.n
         e = self.mission.n
-        self.feats.extend(ep.feats.astype(np.uint8))
+        self.feats.extend(ep.feats.astype(self.spec.dtype, copy=False))
         self.direction.extend(ep.direction.astype(np.int8))
         prev = np.concatenate([[self.num_actions], ep.actions]).astype(np.int8)
         self.prev_action.extend(prev)

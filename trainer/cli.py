@@ -17,7 +17,9 @@ import typer
 
 app = typer.Typer(
     help="Train a language-conditioned policy with IQL, the terminal reward coming from an evaluator "
-    "(`oracle`: the env's ground truth; `alva`: the assessment service over HTTP).",
+    "(`oracle`: the env's ground truth; `alva`: the assessment service over HTTP; `clip`, `r3m`, "
+    "`roboclip`: the paper's baselines). Every evaluator gets the same protocol: the same update "
+    "schedule, and demonstrations labelled by the evaluator itself.",
     no_args_is_help=False,
     add_completion=False,
 )
@@ -26,7 +28,22 @@ app = typer.Typer(
 @app.callback(invoke_without_command=True)
 def train(
     ctx: typer.Context,
-    evaluator: str = typer.Option(None, "--evaluator", "-e", help="oracle | alva [config: oracle]"),
+    evaluator: str = typer.Option(None, "--evaluator", "-e", help="oracle | alva | clip | r3m | roboclip [config: oracle]"),
+    preset: str = typer.Option(
+        None, "--preset",
+        help="quick: the short default budget | paper: Table A1 of the paper (500k env steps, 800k on KeyUnlock, "
+             "the stand-in for its hardest floor plan); docs/trainer.md lists what still differs [quick]"),
+    obs: str = typer.Option(
+        None, "--obs",
+        help="symbolic: the env's grid (default, not the paper's) | rgb: 224x224 frames through a frozen "
+             "ResNet-18 to 512x7x7 (the paper's; needs --encoder-weights) | cnn: a small CNN on downsampled frames"),
+    encoder_weights: Path = typer.Option(
+        None, "--encoder-weights", exists=True, dir_okay=False,
+        help="--obs rgb: a ResNet-18 state dict in torchvision's format (e.g. resnet18-f37072fd.pth), never downloaded"),
+    train_while_waiting: bool = typer.Option(
+        None, "--train-while-waiting/--no-train-while-waiting",
+        help="also take gradient steps while collection waits for rewards (not the paper's protocol: a slow "
+             "evaluator then gets more updates per env step) [off]"),
     workspace: str = typer.Option(
         None, "--workspace", "-w",
         help="PickupPutNext | OpenPickup | KeyUnlock | GoToPickup, or any gymnasium id [config: PickupPutNext]"),
@@ -56,7 +73,9 @@ def train(
 
     try:
         cfg = build_config(
-            str(config) if config else None, overrides or [], evaluator=evaluator, workspace=workspace,
+            str(config) if config else None, overrides or [], evaluator=evaluator, workspace=workspace, preset=preset,
+            obs=obs, encoder_weights=str(encoder_weights) if encoder_weights else None,
+            train_while_waiting=train_while_waiting,
             seed=seed, total_env_steps=steps, time_budget_s=time_budget, runs_dir=runs_dir, run_name=run_name,
             service_url=service_url, api_key=api_key, progress=progress,
         )

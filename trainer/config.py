@@ -1,7 +1,8 @@
 """The trainer's configuration: one flat dataclass, read from a TOML/JSON/YAML file and overrides.
 
-Precedence: defaults < config file < `--set key=value` overrides < the explicit command-line
-options (`--evaluator`, `--workspace`, `--seed`, ...). docs/trainer.md describes every field.
+Precedence: defaults < the preset (`--preset paper`) < config file < `--set key=value` overrides
+< the explicit command-line options (`--evaluator`, `--workspace`, `--seed`, ...).
+docs/trainer.md describes every field and each deviation from the paper.
 """
 
 from __future__ import annotations
@@ -16,80 +17,92 @@ from typing import Any
 
 from .iql import IQLConfig
 
+EVALUATORS = ("oracle", "alva", "clip", "r3m", "roboclip")  # make_evaluator (trainer/evaluators.py) builds each
+OBS_KINDS = ("symbolic", "rgb", "cnn")
+DEMO_REWARDS = ("evaluator", "max", "oracle")
+PRESETS = ("quick", "paper")
+
+# The paper trains 500k steps per floor plan, 800k for Bedroom, its hardest (the lowest oracle and
+# ALVA rates of its Table 2). KeyUnlock stands in for it: the lowest oracle rate of our benchmark
+# (bench/trainer: 70%, the others 80-95%) and the only workspace whose first sub-task (fetch the
+# key) only enables the second.
+PAPER_HARDEST_WORKSPACE = "KeyUnlock"
+PAPER_ENV_STEPS = 500_000
+PAPER_ENV_STEPS_HARDEST = 800_000
+
+
+def paper_env_steps(workspace: str) -> int:
+    """The paper's step budget (Table A1 "training steps") for a workspace."""
+    short = workspace.split("/")[-1].removesuffix("-v0")
+    return PAPER_ENV_STEPS_HARDEST if short == PAPER_HARDEST_WORKSPACE else PAPER_ENV_STEPS
+
 
 @dataclass
-class TrainConfig:
-    # --- the run -------------------------------------------------------------------------
-    evaluator: str = "oracle"  # oracle | alva
-    workspace: str = "PickupPutNext"  # a workspace name, or any registered gymnasium id
-    env_kwargs: dict = field(default_factory=dict)
-    seed: int = 0
-    runs_dir: str = "runs"
-    run_name: str | None = None  # default: {evaluator}-{workspace}-s{seed}
-    total_env_steps: int = 200_000
-    time_budget_s: float | None = None  # stop (and evaluate) once this much wall clock is spent
-    num_envs: int = 8
-    torch_threads: int = 1
-    progress: bool = True
+class TrainConfig(IQLConfig):
+    """Every setting of a run, one field each. The IQL hyperparameters come from IQLConfig.
 
-    # --- IQL (the paper's table) ---------------------------------------------------------
-    batch_size: int = 128
-    lr: float = 1e-4
-    weight_decay: float = 0.1
-    dropout: float = 0.1
-    gamma: float = 0.97
-    polyak: float = 0.005
-    update_period: int = 8  # gradient steps of Q/V and of π per training iteration
-    iteration_env_steps: int = 64  # environment steps collected per training iteration
-    adv_clip_min: float = 0.0
-    adv_clip_max: float = 100.0
-    beta: float = 5.0
-    expectile: float = 0.5
-    context_len: int = 8
-    step_dim: int = 64
-    hidden: int = 256
-    grad_clip: float = 10.0
+    `--preset quick` is these defaults; `--preset paper` sets `paper_preset()` over them.
+    """
+
+    # --- the run -------------------------------------------------------------------------
+    preset: str = "quick"  # quick (these defaults: a short budget) | paper (Table A1's budget, see paper_preset)
+    evaluator: str = "oracle"  # who gives the terminal reward: oracle | alva | clip | r3m | roboclip
+    workspace: str = "PickupPutNext"  # a workspace name, or any registered gymnasium id
+    env_kwargs: dict = field(default_factory=dict)  # constructor arguments of the env
+    seed: int = 0  # seeds torch, numpy and the envs
+    runs_dir: str = "runs"  # parent of the run folder
+    run_name: str | None = None  # the run folder's name; default {evaluator}-{workspace}-s{seed}
+    total_env_steps: int = 200_000  # stop after this many training env steps (paper: 500k, 800k hardest)
+    time_budget_s: float | None = None  # stop (and evaluate) once this much wall clock is spent
+    num_envs: int = 8  # envs stepped in lock-step, one batched policy call per step
+    torch_threads: int = 1  # torch.set_num_threads
+    progress: bool = True  # a tqdm bar on stderr
+
+    # --- the update schedule -------------------------------------------------------------
+    update_period: int = 8  # gradient steps of Q/V and of π per training iteration (Table A1)
+    iteration_env_steps: int = 64  # environment steps collected per training iteration (ours)
+    train_while_waiting: bool = False  # also take gradient steps while collection waits for rewards
+    # (not the paper's protocol: a slow evaluator would then get more updates per env step)
 
     # --- observations ----------------------------------------------------------------------
-    encoder: str = "auto"  # auto | grid | rgb
-    rgb_size: int = 56
-    mission_max_len: int = 24
-    hash_buckets: int = 256
+    obs: str = "symbolic"  # symbolic: the env's grid | rgb: frozen ResNet-18 features (paper) | cnn: small CNN on a downsampled frame
+    encoder_weights: str | None = None  # obs=rgb: a torchvision-format ResNet-18 state dict (.pth), required
+    rgb_size: int = 56  # obs=cnn: side of the downsampled frame
+    hash_buckets: int = 256  # extra token ids for mission words outside BabyAI's vocabulary
 
     # --- replay buffer and demonstrations ------------------------------------------------
-    buffer_capacity: int = 200_000
+    buffer_capacity: int = 200_000  # transitions kept (obs=rgb: 50 KB each)
     learning_starts: int = 1_000  # transitions in the buffer before the first update
-    demos_per_task: int = 10
+    demos_per_task: int = 10  # bot demonstrations per task put in the buffer before training
     demo_noise: float = 0.1  # probability of a random action in a bot demo (the bot recovers)
-    demo_reward: str = "oracle"  # oracle | max | evaluator
-    keep_demos: bool = True
+    demo_reward: str = "evaluator"  # evaluator: labelled by this run's evaluator (paper) | max: score_max | oracle: ground truth (oracle runs only)
+    keep_demos: bool = True  # eviction never drops demonstrations
     sample_temperature: float = 1.0  # exploration: sample from softmax(logits / T)
 
     # --- evaluation points ---------------------------------------------------------------
-    eval_every_steps: int = 10_000
-    eval_episodes_per_task: int = 1
-    eval_greedy: bool = True
-    checkpoint_every_steps: int = 50_000
+    eval_every_steps: int = 10_000  # env steps between evaluation points (also one at 0 and one at the end)
+    eval_episodes_per_task: int = 1  # greedy episodes per fixed task at each point
+    eval_greedy: bool = True  # argmax actions when evaluating
+    checkpoint_every_steps: int = 50_000  # env steps between checkpoints (also one at the end)
     final_drain_s: float = 60.0  # at the end, wait this long for pending rewards
 
     # --- the evaluators --------------------------------------------------------------------
-    score_max: float = 3.0
-    service_url: str = "http://127.0.0.1:8000"
-    api_key: str | None = None  # default: $ALVA_API_KEY
-    max_in_flight: int = 8
-    poll_wait_s: float = 2.0
-    request_timeout_s: float = 60.0
-    backoff_s: float = 1.0
-    backoff_max_s: float = 30.0
-    segment_length: int | None = None  # None: the service's default
-    use_actions: bool = True
-    use_timesteps: bool = True
-    cache: bool = True  # the service's answer cache: false makes the VLM answer every episode afresh
-    stream: bool = False  # stream each episode to the service while it runs (reward about one VLM call after the end)
+    score_max: float = 3.0  # the top of the score scale (oracle reward for success)
+    service_url: str = "http://127.0.0.1:8000"  # alva: the API base URL
+    api_key: str | None = None  # alva: bearer token; default $ALVA_API_KEY; never written to disk
+    max_in_flight: int = 8  # most episodes pending at the evaluator at once
+    poll_wait_s: float = 2.0  # alva: ?wait= of the long poll when nothing finished
+    request_timeout_s: float = 60.0  # alva: HTTP timeout (plus the wait)
+    backoff_s: float = 1.0  # alva: first retry wait
+    backoff_max_s: float = 30.0  # alva: longest retry wait
+    segment_length: int | None = None  # alva: frames per Stage-1 segment; None: the service's default
+    use_actions: bool = True  # alva: the action log goes to the VLM
+    use_timesteps: bool = True  # alva: timestep labels go to the VLM
+    cache: bool = True  # alva: the service's answer cache; false makes the VLM answer every episode afresh
+    stream: bool = False  # alva: stream each episode while it runs (reward about one VLM call after the end)
 
     def iql(self) -> IQLConfig:
-        names = {f.name for f in fields(IQLConfig)}
-        return IQLConfig(**{k: v for k, v in asdict(self).items() if k in names})
+        return IQLConfig(**{f.name: getattr(self, f.name) for f in fields(IQLConfig)})
 
     @property
     def name(self) -> str:
@@ -102,6 +115,20 @@ class TrainConfig:
         d = asdict(self)
         d["api_key"] = None  # never written to disk
         return d
+
+
+def paper_preset(workspace: str) -> dict:
+    """`--preset paper`: Table A1 of the paper, field by field (docs/trainer.md lists what differs).
+
+    The IQL values are also the defaults; they are set here again so that a paper run is the
+    paper's whatever the defaults become.
+    """
+    return {
+        "total_env_steps": paper_env_steps(workspace),  # "training steps: 800k for Bedroom, 500k otherwise"
+        "batch_size": 128, "lr": 1e-4, "dropout": 0.1, "weight_decay": 0.1, "gamma": 0.97, "polyak": 0.005,
+        "update_period": 8, "adv_clip_min": 0.0, "adv_clip_max": 100.0, "beta": 5.0, "expectile": 0.5,
+        "context_len": 8, "train_while_waiting": False, "demo_reward": "evaluator",
+    }
 
 
 def _coerce(raw: str, typ: Any) -> Any:
@@ -136,6 +163,7 @@ def read_file(path: str | os.PathLike) -> dict:
 
 
 def build_config(file: str | None = None, overrides: list[str] | None = None, **explicit) -> TrainConfig:
+    """Defaults < the preset < a config file < `--set` overrides < the explicit options."""
     known = {f.name: f for f in fields(TrainConfig)}
     values: dict[str, Any] = {}
     if file:
@@ -152,14 +180,35 @@ def build_config(file: str | None = None, overrides: list[str] | None = None, **
             raise ValueError(f"unknown config field {k!r} in override {item!r}")
         values[k] = _coerce(raw.strip(), known[k].type)
     values.update({k: v for k, v in explicit.items() if v is not None})
+    preset = values.get("preset", "quick")
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be quick or paper, not {preset!r}")
+    if preset == "paper":
+        values = {**paper_preset(values.get("workspace", TrainConfig.workspace)), **values}
     cfg = TrainConfig(**values)
     if cfg.api_key is None:
         cfg.api_key = os.environ.get("ALVA_API_KEY") or None
-    if cfg.evaluator not in ("oracle", "alva"):
-        raise ValueError(f"evaluator must be oracle or alva, not {cfg.evaluator!r}")
-    if cfg.demo_reward not in ("oracle", "max", "evaluator"):
-        raise ValueError(f"demo_reward must be oracle, max or evaluator, not {cfg.demo_reward!r}")
+    validate(cfg)
     return cfg
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Refuse settings that cannot run or would break the protocol; each message names the fix."""
+    if cfg.evaluator not in EVALUATORS:
+        raise ValueError(f"evaluator must be one of {', '.join(EVALUATORS)}, not {cfg.evaluator!r}")
+    if cfg.demo_reward not in DEMO_REWARDS:
+        raise ValueError(f"demo_reward must be one of {', '.join(DEMO_REWARDS)}, not {cfg.demo_reward!r}")
+    if cfg.demo_reward == "oracle" and cfg.evaluator != "oracle":
+        raise ValueError(f"demo_reward=oracle would give the {cfg.evaluator} run ground-truth labels: "
+                         "use demo_reward=evaluator (the paper's protocol) or max")
+    if cfg.obs not in OBS_KINDS:
+        raise ValueError(f"obs must be one of {', '.join(OBS_KINDS)}, not {cfg.obs!r}")
+    if cfg.obs == "rgb" and not cfg.encoder_weights:
+        raise ValueError("--obs rgb needs --encoder-weights PATH: a ResNet-18 state dict in torchvision's format "
+                         "(e.g. ImageNet's resnet18-f37072fd.pth). A random frozen encoder is not the paper's "
+                         "(a frozen ImageNet ResNet-18), so the run refuses to start without one")
+    if cfg.update_period < 0 or cfg.iteration_env_steps < 1:
+        raise ValueError("update_period must be >= 0 and iteration_env_steps >= 1")
 
 
 def config_from_dict(d: dict) -> TrainConfig:

@@ -3,6 +3,7 @@
 The interface is small so further baselines plug in beside these:
 
     ev.needs_frames          # does it read the RGB frames? (the collector renders them only then)
+    ev.needs_ground_truth    # optional, default False: only then do episodes carry the env's success
     ev.can_submit() -> bool  # room for one more episode (a bounded number in flight)
     ev.submit(episode) -> str            # a handle; never blocks on the network
     ev.poll() -> list[Result]            # finished ones: (episode, reward | None, status, detail)
@@ -69,6 +70,7 @@ class OracleEvaluator:
 
     name = "oracle"
     needs_frames = False
+    needs_ground_truth = True  # the only evaluator whose episodes keep `success` (trainer/loop.py)
 
     def __init__(self, score_max: float = 3.0):
         self.score_max = score_max

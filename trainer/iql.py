@@ -46,21 +46,26 @@ def polyak_update(target: nn.Module, source: nn.Module, rate: float) -> None:
 
 @dataclass
 class IQLConfig:
-    batch_size: int = 128
-    lr: float = 1e-4
-    weight_decay: float = 0.1
-    dropout: float = 0.1
-    gamma: float = 0.97
-    polyak: float = 0.005
-    beta: float = 5.0
-    expectile: float = 0.5
-    adv_clip_min: float = 0.0
-    adv_clip_max: float = 100.0
-    context_len: int = 8
-    mission_max_len: int = 24
-    step_dim: int = 64
-    hidden: int = 256
-    grad_clip: float = 10.0
+    """The learner's hyperparameters, declared here once (TrainConfig inherits them).
+
+    Defaults are the paper's Table A1 where it gives one; docs/trainer.md says how each is read.
+    """
+
+    batch_size: int = 128  # transitions per gradient step (Table A1)
+    lr: float = 1e-4  # AdamW learning rate of the critic and of π (Table A1)
+    weight_decay: float = 0.1  # AdamW's decoupled weight decay (Table A1)
+    dropout: float = 0.1  # after each hidden layer of the online nets; off when acting and in the target (Table A1)
+    gamma: float = 0.97  # discount in the TD target (Table A1)
+    polyak: float = 0.005  # ρ of the target critic, after every gradient step (Table A1)
+    beta: float = 5.0  # IQL inverse temperature: AWR weight exp(β A) (Table A1)
+    expectile: float = 0.5  # τ of V's expectile regression (Table A1)
+    adv_clip_min: float = 0.0  # clip of the AWR weight exp(β A), lower end (Table A1 "advantage clipping")
+    adv_clip_max: float = 100.0  # ... upper end
+    context_len: int = 8  # steps of history the nets see (Table A1 "maximum context length")
+    mission_max_len: int = 24  # mission tokens kept (ours)
+    step_dim: int = 64  # width of one step's encoding (ours; the paper does not give its widths)
+    hidden: int = 256  # width of the MLP after the context (ours)
+    grad_clip: float = 10.0  # global gradient-norm clip per network (ours, for stability)
 
 
 def first_steps(window: dict[str, torch.Tensor], length: int) -> dict[str, torch.Tensor]:
@@ -69,7 +74,12 @@ def first_steps(window: dict[str, torch.Tensor], length: int) -> dict[str, torch
 
 
 class IQLAgent(nn.Module):
-    """The critic (one Net: twin Q heads and a V head), its Polyak target, and the policy."""
+    """The critic (one Net: twin Q heads and a V head), its Polyak target, and the policy.
+
+    The target critic always runs in eval mode (no dropout): it only gives the regression target
+    Q'(s, a), and a target that dropped units at random would add noise to every V and π update.
+    `train()` keeps it so.
+    """
 
     def __init__(self, spec: FeatureSpec, num_actions: int, vocab_size: int, cfg: IQLConfig):
         super().__init__()
@@ -78,11 +88,16 @@ class IQLAgent(nn.Module):
         common = dict(context_len=cfg.context_len, mission_len=cfg.mission_max_len, step_dim=cfg.step_dim,
                       hidden=cfg.hidden, dropout=cfg.dropout)
         self.critic = Net(spec, num_actions, vocab_size, {"q1": num_actions, "q2": num_actions, "v": 1}, **common)
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False).eval()
         self.policy = Net(spec, num_actions, vocab_size, {"logits": num_actions}, **common)
         opt = dict(lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.opt_critic = torch.optim.AdamW(self.critic.parameters(), **opt)
         self.opt_policy = torch.optim.AdamW(self.policy.parameters(), **opt)
+
+    def train(self, mode: bool = True) -> "IQLAgent":
+        super().train(mode)
+        self.critic_target.eval()  # never dropout in the target
+        return self
 
     # -- acting -----------------------------------------------------------------------------
     @torch.no_grad()

@@ -9,8 +9,12 @@
         every `eval_every_steps`: greedy episodes on the fixed evaluation tasks -> metrics.csv
         every `checkpoint_every_steps`: checkpoint.pt (resumable)
 
-When the evaluator has `max_in_flight` episodes pending, collection pauses (the time counts as
-`reward_wait_s`) and the learner keeps updating on what is stored.
+One learning protocol whatever the evaluator: the updates are counted in env steps only, so
+an evaluator's latency never buys extra gradient steps. When it has `max_in_flight` episodes
+pending, collection pauses (the time counts as `reward_wait_s`) and nothing else happens
+(`train_while_waiting` changes that; it is off by default and not the paper's protocol).
+Demonstrations are labelled by the run's evaluator before training starts, and evaluators
+that do not declare `needs_ground_truth` get episodes without the env's success flag.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ import torch
 from .buffer import Episode, ReplayBuffer
 from .config import TrainConfig, config_from_dict
 from .evaluators import Evaluator, Result, make_evaluator
-from .features import FeatureSpec, MissionTokenizer, infer_spec, step_features
+from .features import Featurizer, FeatureSpec, MissionTokenizer, infer_spec, step_features
 from .iql import IQLAgent
 
 log = logging.getLogger("alva.trainer")
@@ -93,24 +97,25 @@ class EpisodeRecorder:
         self.mission = ""
         self.task = None
 
-    def start(self, obs: dict, info: dict) -> None:
+    def start(self, obs: dict, info: dict, feat: tuple[np.ndarray, int] | None = None) -> None:
+        """A new episode from its first observation; `feat` (features, heading) when computed in a batch."""
         self.feats, self.dirs, self.actions, self.frames = [], [], [], []
         self.mission = str(obs["mission"])
         self.task = info.get("task")
-        self._add(obs)
+        self._add(obs, feat)
         if self.streamer is not None:
             self.token = self.streamer.stream_start(self.mission, self.frames[-1])
 
-    def _add(self, obs: dict) -> None:
-        f, d = step_features(obs, self.spec)
+    def _add(self, obs: dict, feat: tuple[np.ndarray, int] | None) -> None:
+        f, d = feat if feat is not None else step_features(obs, self.spec)
         self.feats.append(f)
-        self.dirs.append(d)
+        self.dirs.append(int(d))
         if self.keep_frames:
             self.frames.append(np.asarray(obs["rgb"], dtype=np.uint8))
 
-    def step(self, action: int, obs: dict) -> None:
+    def step(self, action: int, obs: dict, feat: tuple[np.ndarray, int] | None = None) -> None:
         self.actions.append(int(action))
-        self._add(obs)
+        self._add(obs, feat)
         if self.streamer is not None:
             self.streamer.stream_step(self.token, self.names[int(action)], self.frames[-1])
 
@@ -127,7 +132,7 @@ def contexts(recs: list[EpisodeRecorder], L: int, num_actions: int, tokenizer: M
     """The acting batch: each recorder's last L steps (left-padded), as the buffer samples them."""
     B = len(recs)
     shape = recs[0].spec.shape
-    feats = np.zeros((B, L, *shape), np.uint8)
+    feats = np.zeros((B, L, *shape), recs[0].spec.dtype)
     direction = np.zeros((B, L), np.int64)
     prev = np.full((B, L), num_actions, np.int64)
     mask = np.zeros((B, L), bool)
@@ -172,9 +177,17 @@ class Trainer:
 
         self.evaluator = evaluator or make_evaluator(cfg)
         self.keep_frames = bool(self.evaluator.needs_frames)
-        self.envs = make_envs(cfg, cfg.num_envs, render_rgb=self.keep_frames)
+        self.ground_truth_to_evaluator = bool(getattr(self.evaluator, "needs_ground_truth", False))
+        self.policy_reads_frames = cfg.obs != "symbolic"
+        self.envs = make_envs(cfg, cfg.num_envs, render_rgb=self.keep_frames or self.policy_reads_frames)
         probe_obs, _ = self.envs[0].reset(seed=cfg.seed)
-        self.spec = infer_spec(probe_obs, cfg.encoder, cfg.rgb_size)
+        self.spec = infer_spec(probe_obs, cfg.obs, cfg.rgb_size)
+        self.frame_encoder = None
+        if self.spec.encoder == "resnet18":
+            from .resnet import FrozenResNet18
+
+            self.frame_encoder = FrozenResNet18.from_file(cfg.encoder_weights)
+        self.featurize = Featurizer(self.spec, self.frame_encoder)
         self.action_names = action_names_of(self.envs[0])
         self.num_actions = len(self.action_names)
         self.num_tasks = num_tasks_of(self.envs[0])
@@ -185,6 +198,9 @@ class Trainer:
 
         self.env_steps = 0
         self.updates = 0
+        self.since_update = 0  # env steps into the current training iteration
+        self.updates_while_waiting = 0  # only with train_while_waiting
+        self.demo_label_s = 0.0  # wall clock spent waiting for the demonstrations' labels
         self.episodes = 0
         self.next_uid = 0
         self.counts: Counter = Counter()
@@ -206,6 +222,12 @@ class Trainer:
 
     # -- demonstrations ----------------------------------------------------------------------
     def collect_demos(self) -> None:
+        """Bot demonstrations, labelled like every episode of the run (`demo_reward`).
+
+        `evaluator` (the paper's protocol): each demo goes to this run's evaluator, and training
+        starts once every label is back (`_await_demo_labels`); invalid or failed ones are
+        dropped and counted. `max`: each gets `score_max`, no evaluator asked.
+        """
         cfg = self.cfg
         if cfg.demos_per_task <= 0 or self.demos_done:
             self.demos_done = True
@@ -229,25 +251,47 @@ class Trainer:
                     continue
                 if not run["actions"]:
                     continue
-                rec.start(run["obs"][0], {"task": task})
-                for a, o in zip(run["actions"], run["obs"][1:]):
-                    rec.step(a, o)
+                feats, dirs = self.featurize(run["obs"])
+                rec.start(run["obs"][0], {"task": task}, (feats[0], dirs[0]))
+                for i, (a, o) in enumerate(zip(run["actions"], run["obs"][1:]), start=1):
+                    rec.step(a, o, (feats[i], dirs[i]))
                 info = run["info"]
-                ep = rec.finish(self._uid(), self.action_names, info, bool(info.get("success")), demo=True)
+                ep = self._finish(rec, info, bool(info.get("success")), demo=True)
                 ep.meta = {"demo": True, "task": task}
-                if cfg.demo_reward == "evaluator":
+                if cfg.demo_reward == "max":
+                    self._store(Result(ep, cfg.score_max, "done"))
+                else:  # "evaluator" (and "oracle", which validation allows only for the oracle evaluator)
                     self._submit_blocking(ep)
-                else:
-                    reward = cfg.score_max if (cfg.demo_reward == "max" or ep.success) else 0.0
-                    self._store(Result(ep, reward, "done"))
         self.demos_done = True
+
+    def _await_demo_labels(self) -> None:
+        """Before the first env step: wait until the evaluator returned every demonstration."""
+        t0 = time.monotonic()
+        last_log = t0
+        self._ingest()
+        while self.evaluator.pending():
+            if self.cfg.time_budget_s and self.elapsed() >= self.cfg.time_budget_s:
+                break
+            time.sleep(0.05)
+            self._ingest()
+            if time.monotonic() - last_log > 30:
+                last_log = time.monotonic()
+                log.warning("waiting for the evaluator to label the demonstrations: %d pending", self.evaluator.pending())
+        self.demo_label_s += time.monotonic() - t0
+
+    def _finish(self, rec: EpisodeRecorder, info: dict, success: bool, demo: bool = False) -> Episode:
+        """The finished Episode; the env's success flag stays off it unless the evaluator is the oracle."""
+        ep = rec.finish(self._uid(), self.action_names, info, success, demo=demo)
+        if not self.ground_truth_to_evaluator:
+            ep.success, ep.subtasks_done = None, None
+        return ep
 
     def _submit_blocking(self, ep: Episode) -> None:
         t0 = time.monotonic()
         while not self.evaluator.can_submit():
             self._ingest()
             time.sleep(0.05)
-        self.reward_wait_s += time.monotonic() - t0
+        self.demo_label_s += time.monotonic() - t0
         self.evaluator.submit(ep)
 
     def _uid(self) -> int:
@@ -285,25 +329,29 @@ class Trainer:
         n_tasks = self.num_tasks or 10
         jobs = [(t, k) for t in range(n_tasks) for k in range(cfg.eval_episodes_per_task)]
         if not hasattr(self, "_eval_envs"):
-            self._eval_envs = make_envs(cfg, len(jobs), render_rgb=False)
+            self._eval_envs = make_envs(cfg, len(jobs), render_rgb=self.policy_reads_frames)
         recs = [EpisodeRecorder(self.spec, False) for _ in jobs]
         done = [False] * len(jobs)
         success = [False] * len(jobs)
         subtasks = [0.0] * len(jobs)
+        starts = []
         for i, ((t, k), env) in enumerate(zip(jobs, self._eval_envs)):
             if self.num_tasks:
-                obs, info = env.reset(seed=cfg.seed * 1000 + k, options={"task": t})
+                starts.append(env.reset(seed=cfg.seed * 1000 + k, options={"task": t}))
             else:
-                obs, info = env.reset(seed=10_000 + i)
-            recs[i].start(obs, info)
+                starts.append(env.reset(seed=10_000 + i))
+        feats, dirs = self.featurize([obs for obs, _ in starts])
+        for i, (obs, info) in enumerate(starts):
+            recs[i].start(obs, info, (feats[i], dirs[i]))
         gen = torch.Generator().manual_seed(cfg.seed + 12345)
         while not all(done):
             live = [i for i in range(len(jobs)) if not done[i]]
             acts = self.agent.act(contexts([recs[i] for i in live], cfg.context_len, self.num_actions, self.tokenizer),
                                   greedy=cfg.eval_greedy, generator=gen).numpy()
-            for i, a in zip(live, acts):
-                obs, r, term, trunc, info = self._eval_envs[i].step(int(a))
-                recs[i].step(int(a), obs)
+            steps = [self._eval_envs[i].step(int(a)) for i, a in zip(live, acts)]
+            feats, dirs = self.featurize([st[0] for st in steps])
+            for j, (i, a, (obs, r, term, trunc, info)) in enumerate(zip(live, acts, steps)):
+                recs[i].step(int(a), obs, (feats[j], dirs[j]))
                 if term or trunc:
                     done[i] = True
                     success[i] = success_of(info, r, term)
@@ -366,52 +414,34 @@ class Trainer:
                        desc=f"{cfg.evaluator}:{cfg.workspace}")
         try:
             self.collect_demos()
+            if self.env_steps == 0:  # (also after a resume that stopped while they were labelled)
+                self._await_demo_labels()
             streamer = self.evaluator if getattr(self.evaluator, "stream", False) else None
             recs = [EpisodeRecorder(self.spec, self.keep_frames, streamer) for _ in self.envs]
             for rec in recs:
                 rec.names = self.action_names
-            for i, (env, rec) in enumerate(zip(self.envs, recs)):
-                obs, info = env.reset(seed=cfg.seed * 100_003 + self.next_uid + i)
-                rec.start(obs, info)
+            starts = [env.reset(seed=cfg.seed * 100_003 + self.next_uid + i) for i, env in enumerate(self.envs)]
+            feats, dirs = self.featurize([obs for obs, _ in starts])
+            for i, (rec, (obs, info)) in enumerate(zip(recs, starts)):
+                rec.start(obs, info, (feats[i], dirs[i]))
             if self.next_eval <= self.env_steps:
                 row = self._log_eval()
                 self.next_eval = self.env_steps + cfg.eval_every_steps
                 if bar:
                     bar.set_postfix(success=row["success_rate"])
-            since_update = 0
             row = None
             while self.env_steps < cfg.total_env_steps:
                 if cfg.time_budget_s and self.elapsed() >= cfg.time_budget_s:
                     break
                 self._ingest()
-                if not self.evaluator.can_submit():  # too many in flight: wait, keep learning
-                    t0 = time.monotonic()
-                    if self.buffer.num_transitions >= cfg.learning_starts:
-                        self._update(1)
-                    else:
-                        time.sleep(0.05)
-                    self.reward_wait_s += time.monotonic() - t0
+                if not self.evaluator.can_submit():  # too many in flight: collection waits
+                    self._wait_for_room()
                     continue
-                ctx = contexts(recs, cfg.context_len, self.num_actions, self.tokenizer)
-                acts = self.agent.act(ctx, temperature=cfg.sample_temperature, generator=self.torch_gen).numpy()
-                for env, rec, a in zip(self.envs, recs, acts):
-                    obs, r, term, trunc, info = env.step(int(a))
-                    rec.step(int(a), obs)
-                    self.env_steps += 1
-                    since_update += 1
-                    if term or trunc:
-                        ok = success_of(info, r, term)
-                        ep = rec.finish(self._uid(), self.action_names, info, ok)
-                        ep.meta = {"task": ep.task, "workspace": cfg.workspace, "env_steps": self.env_steps}
-                        self.episodes += 1
-                        self.recent_success.append(ok)
-                        self.evaluator.submit(ep)
-                        obs, info = env.reset()
-                        rec.start(obs, info)
+                self._collect_step(recs)
                 if bar:
                     bar.update(len(self.envs))
-                if since_update >= cfg.iteration_env_steps:
-                    since_update -= cfg.iteration_env_steps
+                if self.since_update >= cfg.iteration_env_steps:  # one training iteration
+                    self.since_update -= cfg.iteration_env_steps
                     self._update(cfg.update_period)
                 if self.env_steps >= self.next_eval:
                     row = self._log_eval()
@@ -428,11 +458,53 @@ class Trainer:
             self.save()
             return {"run_dir": str(self.run_dir), "best_success_rate": self.best_success,
                     "final_success_rate": self._last_row.get("success_rate"), "env_steps": self.env_steps,
-                    "updates": self.updates, "stored": self.counts["stored"], "invalid": self.counts["invalid"],
-                    "failed": self.counts["failed"], "rejected": self.counts["rejected"]}
+                    "updates": self.updates, "updates_while_waiting": self.updates_while_waiting,
+                    "stored": self.counts["stored"], "invalid": self.counts["invalid"],
+                    "failed": self.counts["failed"], "rejected": self.counts["rejected"],
+                    "reward_wait_s": round(self.reward_wait_s, 2), "demo_label_s": round(self.demo_label_s, 2)}
         finally:
             if bar:
                 bar.close()
+
+    def _collect_step(self, recs: list[EpisodeRecorder]) -> None:
+        """One step of every env with the policy; finished episodes go to the evaluator."""
+        cfg = self.cfg
+        ctx = contexts(recs, cfg.context_len, self.num_actions, self.tokenizer)
+        acts = self.agent.act(ctx, temperature=cfg.sample_temperature, generator=self.torch_gen).numpy()
+        steps = [env.step(int(a)) for env, a in zip(self.envs, acts)]
+        feats, dirs = self.featurize([st[0] for st in steps])
+        restarted = []
+        for i, (rec, a, (obs, r, term, trunc, info)) in enumerate(zip(recs, acts, steps)):
+            rec.step(int(a), obs, (feats[i], dirs[i]))
+            self.env_steps += 1
+            self.since_update += 1
+            if term or trunc:
+                ok = success_of(info, r, term)  # ground truth: for the metrics (and the oracle) only
+                ep = self._finish(rec, info, ok)
+                ep.meta = {"task": ep.task, "workspace": cfg.workspace, "env_steps": self.env_steps}
+                self.episodes += 1
+                self.recent_success.append(ok)
+                self.evaluator.submit(ep)
+                restarted.append((i, self.envs[i].reset()))
+        if restarted:
+            feats, dirs = self.featurize([obs for _, (obs, _) in restarted])
+            for j, (i, (obs, info)) in enumerate(restarted):
+                recs[i].start(obs, info, (feats[j], dirs[j]))
+
+    def _wait_for_room(self) -> None:
+        """`max_in_flight` episodes pending: collection stands still until a result comes back.
+
+        No gradient step is taken here (the update schedule is in env steps, the same for every
+        evaluator), unless `train_while_waiting` is set.
+        """
+        t0 = time.monotonic()
+        if self.cfg.train_while_waiting and self.buffer.num_transitions >= max(self.cfg.learning_starts, 1):
+            before = self.updates
+            self._update(1)
+            self.updates_while_waiting += self.updates - before
+        else:
+            time.sleep(0.02)
+        self.reward_wait_s += time.monotonic() - t0
 
     def _drain(self) -> None:
         """At the end: wait up to `final_drain_s` for pending rewards (the rest stay in the checkpoint)."""
@@ -456,11 +528,14 @@ class Trainer:
             "buffer": self.buffer.state(), "evaluator": self.evaluator.state(),
             "counters": {"env_steps": self.env_steps, "updates": self.updates, "episodes": self.episodes,
                          "next_uid": self.next_uid, "counts": dict(self.counts), "reward_wait_s": self.reward_wait_s,
+                         "since_update": self.since_update, "updates_while_waiting": self.updates_while_waiting,
+                         "demo_label_s": self.demo_label_s,
                          "elapsed": self.elapsed(), "next_eval": self.next_eval, "next_ckpt": self.next_ckpt,
                          "demos_done": self.demos_done, "best_success": self.best_success,
                          "recent_success": self.recent_success[-100:]},
             "rng": self.rng.bit_generator.state, "torch_gen": self.torch_gen.get_state(),
             "torch_rng": torch.get_rng_state(), "spec": self.spec.to_dict(),
+            "encoder_sha256": self.frame_encoder.weights_sha256 if self.frame_encoder is not None else None,
         }
         tmp = path.with_suffix(".tmp")
         torch.save(state, tmp)
@@ -469,6 +544,11 @@ class Trainer:
 
     def _load(self, path: Path) -> None:
         state = torch.load(path, weights_only=False)
+        saved_sha = state.get("encoder_sha256")
+        current_sha = self.frame_encoder.weights_sha256 if self.frame_encoder is not None else None
+        if saved_sha != current_sha:
+            raise ValueError(f"encoder_weights: {self.cfg.encoder_weights} (sha256 {current_sha}) is not the file "
+                             f"this run started with (sha256 {saved_sha}): give the same weights to --resume")
         self.agent.load_state_dict(state["agent"])
         self.agent.load_optim_state(state["optim"])
         self.buffer.load_state(state["buffer"])
@@ -481,6 +561,9 @@ class Trainer:
         self.next_eval, self.next_ckpt = c["next_eval"], c["next_ckpt"]
         self.demos_done, self.best_success = c["demos_done"], c["best_success"]
         self.recent_success = list(c["recent_success"])
+        self.since_update = c.get("since_update", 0)
+        self.updates_while_waiting = c.get("updates_while_waiting", 0)
+        self.demo_label_s = c.get("demo_label_s", 0.0)
         self.rng.bit_generator.state = state["rng"]
         self.torch_gen.set_state(state["torch_gen"])
         torch.set_rng_state(state["torch_rng"])

@@ -2,17 +2,21 @@
 
 A `Net` maps a context (the last L = `context_len` steps and the mission) to named heads:
 
-- each step: the symbolic egocentric grid as per-cell one-hot codes (object 11, colour 6,
-  state 3 for minigrid's 7x7x3 encoding) through one linear layer, or, for envs without a
-  grid, a 3-layer CNN on a downsampled RGB frame; plus embeddings of the heading and of the
-  previous action. Steps before the episode start are zeroed (left padding);
+- each step, by the spec's encoder:
+  - `grid` (obs symbolic): the egocentric grid as per-cell one-hot codes (object 11, colour 6,
+    state 3 for minigrid's 7x7x3 encoding) through one linear layer;
+  - `resnet18` (obs rgb, the paper's): the frozen ResNet-18's 512x7x7 feature map through a
+    trained head, a 1x1 convolution to 64 channels and a 3x3 stride-2 one to 32 (the paper
+    gives no head; this one keeps the spatial layout), flattened, one linear layer;
+  - `cnn` (obs cnn): a 3-layer CNN on a downsampled RGB frame;
+  plus embeddings of the heading and of the previous action. Steps before the episode start
+  are zeroed (left padding);
 - the mission: word embeddings at fixed positions (24 tokens), flattened, one linear layer;
 - the L step vectors, concatenated in order with the mission vector, go through an MLP with
   dropout, then the heads.
 
-All of this is cheap on one CPU thread (a training step of batch 128 takes ~15-25 ms), which is
-what the budget of the benchmark needs; docs/trainer.md explains the choice against the paper's
-frozen ResNet-18.
+With the grid this is cheap on one CPU thread (a training step of batch 128 takes ~15-25 ms);
+docs/trainer.md explains the grid default against the paper's frozen ResNet-18.
 
 The critic is one Net with heads `q1`, `q2` (twin Q heads) and `v`; the policy is a second Net
 with the head `logits`. `forward_pair` encodes a window of L+1 steps once and reads the
@@ -47,7 +51,17 @@ class StepEncoder(nn.Module):
             self.codes = sum(sizes)
             self.cells = h * w
             self.proj = nn.Linear(self.cells * self.codes, dim)
-        else:
+        elif spec.encoder == "resnet18":
+            c, h, w = spec.shape
+            self.cnn = nn.Sequential(
+                nn.Conv2d(c, 64, 1), nn.ReLU(),
+                nn.Conv2d(64, 32, 3, stride=2, padding=1), nn.ReLU(),
+                nn.Flatten(),
+            )
+            with torch.no_grad():
+                n = self.cnn(torch.zeros(1, c, h, w)).shape[1]
+            self.proj = nn.Linear(n, dim)
+        elif spec.encoder == "cnn":
             s = spec.shape[0]
             self.cnn = nn.Sequential(
                 nn.Conv2d(3, 16, 5, stride=2, padding=2), nn.ReLU(),
@@ -58,6 +72,8 @@ class StepEncoder(nn.Module):
             with torch.no_grad():
                 n = self.cnn(torch.zeros(1, 3, s, s)).shape[1]
             self.proj = nn.Linear(n, dim)
+        else:
+            raise ValueError(f"unknown step encoder {spec.encoder!r} (grid, resnet18 or cnn)")
         self.direction = nn.Embedding(4, dim) if spec.has_direction else None
         self.prev_action = nn.Embedding(num_actions + 1, dim)  # index num_actions: episode start
 
@@ -70,6 +86,8 @@ class StepEncoder(nn.Module):
             onehot = torch.zeros(B * W, self.cells, self.codes)
             onehot.scatter_(2, idx, 1.0)
             x = self.proj(onehot.view(B * W, -1))
+        elif self.spec.encoder == "resnet18":
+            x = self.proj(self.cnn(flat.float()))
         else:
             x = self.proj(self.cnn(flat.permute(0, 3, 1, 2).float().div_(255.0)))
         x = torch.relu(x).view(B, W, self.dim)

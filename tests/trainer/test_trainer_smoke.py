@@ -93,13 +93,13 @@ def test_generic_rgb_env_trains_with_the_cnn_encoder(tmp_path):
 
     if "test/RGBOnly-v0" not in gym.registry:
         gym.register("test/RGBOnly-v0", entry_point=RGBOnly)
-    cfg = build_config(None, ["num_envs=2", "demos_per_task=0", "learning_starts=20", "eval_every_steps=100",
+    cfg = build_config(None, ["obs=cnn", "num_envs=2", "demos_per_task=0", "learning_starts=20", "eval_every_steps=100",
                               "iteration_env_steps=16", "update_period=1", "batch_size=8", "progress=false",
                               "env_kwargs={\"max_steps\": 10}", "eval_episodes_per_task=1"],
                        workspace="test/RGBOnly-v0", total_env_steps=60)
     trainer = Trainer(cfg, run_dir=tmp_path / "rgb")
     try:
-        assert trainer.spec.encoder == "rgb" and trainer.spec.shape == (56, 56, 3)
+        assert trainer.spec.encoder == "cnn" and trainer.spec.shape == (56, 56, 3)
         out = trainer.run()
     finally:
         trainer.close()
