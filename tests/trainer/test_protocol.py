@@ -317,10 +317,11 @@ def test_obs_rgb_refuses_without_weights():
 def test_a_run_on_resnet18_features(tmp_path):
     path = tmp_path / "resnet18-random.pth"
     random_torchvision_weights(path)
-    cfg = build_config(None, ["num_envs=2", "demos_per_task=0", "learning_starts=8", "iteration_env_steps=8",
+    # 2-step episodes: every frame costs a ResNet-18 pass on this CPU (two evaluations of ten tasks too)
+    cfg = build_config(None, ["num_envs=2", "demos_per_task=0", "learning_starts=4", "iteration_env_steps=4",
                               "update_period=1", "batch_size=4", "eval_every_steps=100000", "progress=false",
-                              'env_kwargs={"max_steps": 4}', "buffer_capacity=1000"],
-                       workspace="GoToPickup", total_env_steps=24, obs="rgb", encoder_weights=str(path))
+                              'env_kwargs={"max_steps": 2}', "buffer_capacity=1000"],
+                       workspace="GoToPickup", total_env_steps=12, obs="rgb", encoder_weights=str(path))
     trainer = Trainer(cfg, run_dir=tmp_path / "rgb")
     try:
         assert trainer.spec.encoder == "resnet18" and trainer.spec.shape == (512, 7, 7)
