@@ -79,7 +79,7 @@ class FeatureSpec:
         return {"encoder": self.encoder, "shape": list(self.shape), "has_direction": self.has_direction}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "FeatureSpec":
+    def from_dict(cls, d: dict) -> FeatureSpec:
         return cls(d["encoder"], tuple(d["shape"]), bool(d["has_direction"]))
 
 

@@ -94,7 +94,7 @@ class IQLAgent(nn.Module):
         self.opt_critic = torch.optim.AdamW(self.critic.parameters(), **opt)
         self.opt_policy = torch.optim.AdamW(self.policy.parameters(), **opt)
 
-    def train(self, mode: bool = True) -> "IQLAgent":
+    def train(self, mode: bool = True) -> IQLAgent:
         super().train(mode)
         self.critic_target.eval()  # never dropout in the target
         return self

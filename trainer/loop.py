@@ -34,7 +34,7 @@ import torch
 from .buffer import Episode, ReplayBuffer
 from .config import TrainConfig, config_from_dict
 from .evaluators import Evaluator, Result, make_evaluator
-from .features import Featurizer, FeatureSpec, MissionTokenizer, infer_spec, step_features
+from .features import FeatureSpec, Featurizer, MissionTokenizer, infer_spec, step_features
 from .iql import IQLAgent
 
 log = logging.getLogger("alva.trainer")

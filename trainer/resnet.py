@@ -81,7 +81,7 @@ def load_torchvision_state(path: str | Path) -> dict[str, torch.Tensor]:
         raise FileNotFoundError(f"encoder_weights: {p} is not a file (a torchvision ResNet-18 state dict, .pth)")
     state = torch.load(p, map_location="cpu", weights_only=True)
     if not isinstance(state, dict):
-        raise ValueError(f"encoder_weights: {p} holds a {type(state).__name__}, not a state dict")
+        raise ValueError(f"encoder_weights: {p} holds a {type(state).__name__}, not a state dict")  # noqa: TRY004 - the CLI reports ValueErrors
     expected = set(ResNet18().state_dict())
     missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected)
     if missing or unexpected:
@@ -135,12 +135,12 @@ class FrozenResNet18(nn.Module):
         self.to(memory_format=torch.channels_last)  # ~10% faster convolutions on CPU
 
     @classmethod
-    def from_file(cls, path: str | Path, batch_size: int = 64) -> "FrozenResNet18":
+    def from_file(cls, path: str | Path, batch_size: int = 64) -> FrozenResNet18:
         enc = cls(load_torchvision_state(path), batch_size)
         enc.weights_sha256 = hashlib.sha256(Path(path).read_bytes()).hexdigest()
         return enc
 
-    def train(self, mode: bool = True) -> "FrozenResNet18":
+    def train(self, mode: bool = True) -> FrozenResNet18:
         return super().train(False)  # frozen: always inference
 
     @torch.inference_mode()

@@ -46,14 +46,19 @@ def run_with(ev, tmp_path, name, extra=(), **explicit):
 
 # -- the update schedule ------------------------------------------------------------------------
 class SlowOracle(OracleEvaluator):
-    """The oracle, answering `latency_s` after each submit, with at most `max_in_flight` pending."""
+    """The oracle made slow: each poll takes `poll_s`, and a result comes back only on the
+    `polls_before_ready`-th poll after its submit, with at most `max_in_flight` pending.
+
+    Latency counted in polls (not wall clock) makes the collector wait deterministically,
+    however loaded the machine is.
+    """
 
     name = "slow-oracle"
 
-    def __init__(self, latency_s: float = 0.3, max_in_flight: int = 1):
+    def __init__(self, polls_before_ready: int = 4, poll_s: float = 0.01, max_in_flight: int = 1):
         super().__init__()
-        self.latency_s, self.max_in_flight = latency_s, max_in_flight
-        self._submitted_at: dict[int, float] = {}
+        self.polls_before_ready, self.poll_s, self.max_in_flight = polls_before_ready, poll_s, max_in_flight
+        self._polls: dict[int, int] = {}  # uid -> polls since its submit
         self.training = False  # set by the first online (non-demo) episode
         self.refused_while_training = 0  # times collection found no room for an online episode
 
@@ -64,21 +69,23 @@ class SlowOracle(OracleEvaluator):
 
     def submit(self, episode: Episode) -> str:
         self.training |= not episode.demo
-        self._submitted_at[episode.uid] = time.monotonic()
+        self._polls[episode.uid] = 0
         return super().submit(episode)
 
     def poll(self) -> list[Result]:
-        now = time.monotonic()
-        ready = [r for r in self._done if now - self._submitted_at[r.episode.uid] >= self.latency_s]
+        time.sleep(self.poll_s)
+        for r in self._done:
+            self._polls[r.episode.uid] += 1
+        ready = [r for r in self._done if self._polls[r.episode.uid] >= self.polls_before_ready]
         self._done = [r for r in self._done if r not in ready]
         return ready
 
 
 def test_a_slow_evaluator_gets_the_same_updates_per_env_step_as_the_oracle(tmp_path):
-    fast, out_fast = run_with(OracleEvaluator(), tmp_path, "oracle")
+    _, out_fast = run_with(OracleEvaluator(), tmp_path, "oracle")
     slow, out_slow = run_with(SlowOracle(), tmp_path, "slow")
     assert out_fast["env_steps"] == out_slow["env_steps"] == 48
-    assert slow.evaluator.refused_while_training >= 2 and out_slow["reward_wait_s"] > 0.2  # collection waited
+    assert slow.evaluator.refused_while_training >= 3 and out_slow["reward_wait_s"] > 0  # collection waited
     expected = 48 // 8 * 2  # iterations x update_period: the demos fill the buffer past learning_starts
     assert out_fast["updates"] == out_slow["updates"] == expected
     assert out_slow["updates_while_waiting"] == 0
@@ -86,7 +93,7 @@ def test_a_slow_evaluator_gets_the_same_updates_per_env_step_as_the_oracle(tmp_p
         assert int(list(csv.DictReader(f))[-1]["updates"]) == expected
 
     # the opt-in mode does what its name says, and the count above would catch it
-    slow2, out2 = run_with(SlowOracle(), tmp_path, "slow-train", train_while_waiting=True)
+    _, out2 = run_with(SlowOracle(), tmp_path, "slow-train", train_while_waiting=True)
     assert out2["updates_while_waiting"] > 0
     assert out2["updates"] == expected + out2["updates_while_waiting"]
     assert json.loads((tmp_path / "slow-train" / "config.json").read_text())["train_while_waiting"] is True
@@ -134,7 +141,7 @@ class DistinctiveEvaluator:
 
 def test_demos_are_labelled_by_the_evaluator_under_test_and_ground_truth_stays_in_the_metrics(tmp_path):
     ev = DistinctiveEvaluator()
-    trainer, out = run_with(ev, tmp_path, "distinct", evaluator="alva")
+    trainer, _ = run_with(ev, tmp_path, "distinct", evaluator="alva")
     cfg = json.loads((tmp_path / "distinct" / "config.json").read_text())
     assert cfg["demo_reward"] == "evaluator"
     demos = [e for e in ev.seen if e.demo]
