@@ -166,6 +166,8 @@ class Trainer:
             saved = json.loads((self.run_dir / "config.json").read_text())
             keep = {"total_env_steps", "time_budget_s", "progress", "service_url", "api_key"}
             merged = {**saved, **{k: getattr(cfg, k) for k in keep}}
+            if cfg.encoder_weights:  # the weights may have moved; the checkpoint's sha256 checks them
+                merged["encoder_weights"] = cfg.encoder_weights
             self.cfg = cfg = config_from_dict(merged)
         elif (self.run_dir / "metrics.csv").exists():
             raise FileExistsError(f"{self.run_dir} holds a run already: pass --resume, or another --run-name")
