@@ -341,3 +341,28 @@ def test_a_run_on_resnet18_features(tmp_path):
     assert feats.dtype == np.float16 and feats.shape[1:] == (512, 7, 7) and np.abs(feats.astype(np.float32)).sum() > 0
     saved = json.loads((tmp_path / "rgb" / "config.json").read_text())
     assert saved["obs"] == "rgb" and saved["encoder_weights"] == str(path)
+
+
+def test_the_service_labels_the_demos_before_training_starts(alva_stack, fake_vlm, tmp_path):
+    """End to end: with `alva`, every demo is posted to the service and scored by the (fake) VLM."""
+    stack = alva_stack(workers=2)
+    fake_vlm.stage2_reply = "2"  # the bot's demos succeed: ground truth would have given them 3
+    cfg = build_config(None, ["num_envs=2", "demos_per_task=1", "learning_starts=10", "iteration_env_steps=8",
+                              "update_period=1", "batch_size=8", "eval_every_steps=100000", "progress=false",
+                              'env_kwargs={"max_steps": 8}', "max_in_flight=4", "poll_wait_s=1",
+                              "final_drain_s=60", "segment_length=6", "cache=false"],
+                       evaluator="alva", workspace="GoToPickup", total_env_steps=16, service_url=stack.url)
+    trainer = Trainer(cfg, run_dir=tmp_path / "alva-demos")
+    try:
+        out = trainer.run()
+    finally:
+        trainer.close()
+    buf = trainer.buffer
+    n_demos = int(buf.ep_demo.view().sum())
+    assert n_demos >= 8 and out["stored"] == buf.num_episodes == n_demos + trainer.episodes
+    assert set(buf.ep_reward.view().tolist()) == {2.0}  # the VLM's score, for the demos too
+    assert len(fake_vlm.stage_calls(2)) == n_demos + trainer.episodes
+    assert out["demo_label_s"] > 0
+    with (tmp_path / "alva-demos" / "metrics.csv").open() as f:
+        first = next(iter(csv.DictReader(f)))  # the evaluation point at env step 0, before any online episode
+    assert int(first["env_steps"]) == 0 and int(first["buffer_episodes"]) == n_demos and int(first["pending"]) == 0
