@@ -104,7 +104,16 @@ class Settings(BaseSettings):
     )
     max_total_pixels: int = Field(
         2**28,
-        description="Most pixels in all the frames of one request (805 MB as RGB): frames can't add up to a bomb.",
+        description="Most pixels in all the frames of one assessment (805 MB as RGB), counted over every append "
+        "of a stream too: frames can't add up to a bomb.",
+    )
+    stream_idle_s: int = Field(
+        600, ge=1, description="An open stream with no append for this long (10 min: a trainer appends every step, "
+        "so its client is gone) expires: it ends `failed` with the reason, its frames are deleted, and an append gets 410.",
+    )
+    max_open_streams: int = Field(
+        1000, ge=1, description="Most streams open at once under one key prefix; one more gets 429 with Retry-After "
+        "(the wait until the oldest idle one expires), so clients that never close cannot fill Redis.",
     )
     max_instruction_chars: int = Field(2000, description="Longest instruction, in characters.")
     default_segment_length: int = Field(10, ge=2, description="Frames per segment F when a request gives none.")

@@ -1,14 +1,19 @@
 """Where an assessment lives in Redis, shared by the API (which writes it) and the workers.
 
-Keys, all under `ALVA_KEY_PREFIX` (default `alva`) and all expiring after `ALVA_DATA_TTL_S`:
+Keys, all under `ALVA_KEY_PREFIX` (default `alva`); every key of one assessment or comparison
+expires after `ALVA_DATA_TTL_S` (the shared ones marked * below have no TTL and stay bounded):
 
 - `{p}:a:{id}`           hash: `meta` (JSON, fixed at creation), `status`, and once final `result` (JSON)
 - `{p}:a:{id}:frames`    list: the encoded frames I_0 … I_T (JPEG or PNG bytes)
 - `{p}:a:{id}:seg:{k}`   hash: segment k's `status`, `summary`, `latency_s`, `error`, `image_format`
 - `{p}:a:{id}:img:{k}`   string: segment k's composite image exactly as sent to the VLM
 - `{p}:done:{id}`        pub/sub channel: one message when the assessment reaches a final status
-- `{p}:stats:final`      hash: count of assessments by final status (exported on /metrics)
-- `{p}:vlm`              hash: worker name -> "provider:model" of the live workers (for /readyz)
+- `{p}:stats:final`      hash*: count of assessments by final status (exported on /metrics)
+- `{p}:vlm`              hash*: worker name -> "provider:model" of the live workers (for /readyz)
+- `{p}:streams:open`     sorted set*: id -> time of the last append of every open stream (at most
+                         `ALVA_MAX_OPEN_STREAMS` members; idle ones expire, see service/streams.py)
+- `{p}:idem:{kind}:{h}`  string: the response of the request that first sent `Idempotency-Key` h
+                         (sha256 of the header) to `kind` (assess, stream, compare)
 - `{p}:c:{id}`           hash: a pairwise comparison (POST /compare): `meta` (JSON), `status`, `result` (JSON)
 - `{p}:cdone:{id}`       pub/sub channel: one message when the comparison reaches a final status
 """
@@ -55,6 +60,13 @@ class Keys:
     @property
     def worker_vlms(self) -> str:
         return f"{self.prefix}:vlm"
+
+    @property
+    def open_streams(self) -> str:
+        return f"{self.prefix}:streams:open"
+
+    def idempotency(self, kind: str, key_hash: str) -> str:
+        return f"{self.prefix}:idem:{kind}:{key_hash}"
 
     # RQ queue names: Stage 2 is listed first by workers, so ready summaries are scored first.
     @property

@@ -118,6 +118,8 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
     redis.expire(seg_key, ttl)
 
     encoded = redis.lrange(keys.frames(assessment_id), start, end)
+    if not encoded:
+        raise LookupError(f"assessment {assessment_id}: its frames are gone (an expired stream, or expired data)")
     timesteps = list(range(start, end + 1)) if options["use_timesteps"] else None
     layout = json.dumps([COMPOSITE_VERSION, settings.composite_max_side, settings.composite_format, timesteps]).encode()
 
@@ -236,8 +238,9 @@ def on_segment_failure(job: Job, connection: Redis, exc_type, exc_value, traceba
     if _will_run_again(job, exc_type):
         log.warning("segment %d of %s: %s; it goes back to the queue", index, aid, _reason(exc_type, exc_value))
         connection.hset(keys.segment(aid, index), "status", "queued")
-        return
-    connection.hset(keys.segment(aid, index), mapping={"status": "failed", "error": _reason(exc_type, exc_value)})
+    else:
+        connection.hset(keys.segment(aid, index), mapping={"status": "failed", "error": _reason(exc_type, exc_value)})
+    connection.expire(keys.segment(aid, index), get_settings().data_ttl_s)  # it may not have existed before
 
 
 def on_stage2_failure(job: Job, connection: Redis, exc_type, exc_value, traceback) -> None:

@@ -18,7 +18,7 @@ from service.errors import InvalidTrajectory, NotFound, PayloadTooLarge, Unsuppo
 from service.intake import from_form, from_json
 from service.metrics import ASSESSMENTS_ACCEPTED
 from service.schemas import Accepted, AssessmentOut, ErrorOut
-from service.submit import create_assessment
+from service.submit import IDEMPOTENCY_HEADER, create_assessment
 
 router = APIRouter(tags=["assessments"])
 log = logging.getLogger("alva.api")
@@ -114,9 +114,11 @@ async def post_assess(request: Request, response: Response, settings: SettingsDe
         raise UnsupportedMediaType(
             f"Content-Type {content_type or '(none)'} is not supported; send multipart/form-data or application/json"
         )
-    accepted = await run_in_threadpool(create_assessment, redis, settings, trajectory)
-    ASSESSMENTS_ACCEPTED.inc()
-    log.info("accepted assessment %s: %d frames, %d segments", accepted["id"], accepted["num_frames"], accepted["num_segments"])
+    accepted, replayed = await run_in_threadpool(
+        create_assessment, redis, settings, trajectory, request.headers.get(IDEMPOTENCY_HEADER))
+    if not replayed:
+        ASSESSMENTS_ACCEPTED.inc()
+        log.info("accepted assessment %s: %d frames, %d segments", accepted["id"], accepted["num_frames"], accepted["num_segments"])
     response.headers["Location"] = f"/assess/{accepted['id']}"
     return accepted
 

@@ -14,9 +14,8 @@ import time
 import uuid
 from typing import Any, Literal
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Header, Query, Response
 from pydantic import BaseModel, ConfigDict, Field
-from redis.exceptions import RedisError
 from rq import Queue
 from rq.callbacks import Callback
 from rq.job import Job
@@ -24,8 +23,10 @@ from rq.serializers import JSONSerializer
 
 from alva.store import FINAL_STATUSES, Keys, utcnow
 from service.deps import AsyncRedisDep, KeysDep, RedisDep, SettingsDep
-from service.errors import AlvaError, InvalidTrajectory, NotFound, QueueUnavailable
+from service.errors import AlvaError, InvalidTrajectory, NotFound
 from service.schemas import ErrorOut
+from service.submit import IDEMPOTENCY_HEADER, Idempotency, create_once
+from service.trajectory import check_metadata
 
 router = APIRouter(tags=["comparisons"])
 ID_PATTERN = re.compile(r"^[0-9a-f]{32}$")
@@ -80,7 +81,8 @@ _POST_ERRORS = {
         401: "Missing or wrong API key (when ALVA_API_KEY is set).",
         404: "`a` or `b` names no assessment (never existed, or expired).",
         409: "An assessment's Stage-1 summaries are not all ready (retry later), or one of its segments failed (never).",
-        422: "Malformed body, `a` equal to `b`, or the two assessments have different instructions.",
+        422: "Malformed body or metadata, `a` equal to `b`, the two assessments have different instructions, or an "
+             "`Idempotency-Key` already used for another request.",
         503: "The queue (Redis) cannot be reached; nothing was stored.",
     }.items()
 }
@@ -127,7 +129,12 @@ def _check_summaries(redis, keys: Keys, field: str, aid: str) -> dict:
     responses=_POST_ERRORS,
     summary="Ask which of two assessed trajectories made more progress (answers at once)",
 )
-def post_compare(body: CompareIn, response: Response, redis: RedisDep, keys: KeysDep, settings: SettingsDep) -> dict:
+def post_compare(
+    body: CompareIn, response: Response, redis: RedisDep, keys: KeysDep, settings: SettingsDep,
+    idempotency_key: str | None = Header(None, alias=IDEMPOTENCY_HEADER, description="Retries with the same key create one comparison."),
+) -> dict:
+    check_metadata(body.metadata, "metadata")  # as POST /assess checks its own: echoed back on every GET
+    idempotency = Idempotency.of(idempotency_key, settings, "compare", body.a, body.b, json.dumps(body.metadata, sort_keys=True))
     if body.a == body.b:
         raise InvalidTrajectory("b: must differ from a; a comparison needs two different assessments")
     meta_a = _check_summaries(redis, keys, "a", body.a)
@@ -157,22 +164,20 @@ def post_compare(body: CompareIn, response: Response, redis: RedisDep, keys: Key
         connection=redis,
         serializer=JSONSerializer,
         timeout=settings.job_timeout_s,
+        ttl=ttl,
         result_ttl=ttl,
         failure_ttl=ttl,
     )
-    try:
-        with redis.pipeline(transaction=True) as pipe:
-            pipe.multi()
-            pipe.hset(keys.comparison(cid), mapping={"meta": json.dumps(meta), "status": "queued"})
-            pipe.expire(keys.comparison(cid), ttl)
-            queue.enqueue_job(job, pipeline=pipe)
-            pipe.execute()
-    except RedisError as exc:
-        raise QueueUnavailable(
-            f"the queue (Redis) cannot be reached ({exc.__class__.__name__}); nothing was stored, retry later"
-        ) from None
-    response.headers["Location"] = f"/compare/{cid}"
-    return {"id": cid, "status": "queued", "a": body.a, "b": body.b}
+
+    def write(pipe) -> dict:
+        pipe.hset(keys.comparison(cid), mapping={"meta": json.dumps(meta), "status": "queued"})
+        pipe.expire(keys.comparison(cid), ttl)
+        queue.enqueue_job(job, pipeline=pipe)
+        return {"id": cid, "status": "queued", "a": body.a, "b": body.b}
+
+    accepted, _ = create_once(redis, settings, idempotency, write)
+    response.headers["Location"] = f"/compare/{accepted['id']}"
+    return accepted
 
 
 def assemble_comparison(record: dict) -> dict:

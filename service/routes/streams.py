@@ -7,25 +7,39 @@ import binascii
 import json
 
 from fastapi import APIRouter, Request, Response
+from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
+from starlette.exceptions import HTTPException
+from starlette.formparsers import MultiPartException
 
 from service.deps import RedisDep, SettingsDep
-from service.errors import InvalidTrajectory, UnsupportedMediaType
+from service.errors import InvalidTrajectory, PayloadTooLarge, UnsupportedMediaType
 from service.routes.assess import ERRORS, ID_PATTERN, not_found
 from service.schemas import ErrorOut, StreamState
-from service.streams import append_steps, close_stream, open_stream
-from service.trajectory import PixelBudget, load_json_field, parse_actions, parse_instruction, parse_options, read_image
+from service.streams import TooManyStreams, append_steps, close_stream, open_stream
+from service.submit import IDEMPOTENCY_HEADER
+from service.trajectory import (
+    PixelBudget,
+    check_frame_count,
+    load_json_field,
+    parse_actions,
+    parse_instruction,
+    parse_options,
+    read_image,
+)
 
 router = APIRouter(tags=["streaming"])
 STREAM_ERRORS = {
     **ERRORS,
     404: {"model": ErrorOut, "description": "Unknown id."},
     409: {"model": ErrorOut, "description": "The stream is closed, was not opened as one, or changed during the request."},
+    410: {"model": ErrorOut, "description": "The stream expired: no append for ALVA_STREAM_IDLE_S; open a new one."},
+    429: {"model": ErrorOut, "description": "ALVA_MAX_OPEN_STREAMS streams are open; retry after `Retry-After` seconds."},
 }
 
 
-async def _fields(request: Request) -> dict:
+async def _fields(request: Request, settings) -> dict:
     """The request's fields, from a JSON object or a multipart/url-encoded form (files kept as bytes)."""
     content_type = request.headers.get("content-type", "").lower()
     if content_type.startswith("application/json"):
@@ -37,7 +51,14 @@ async def _fields(request: Request) -> dict:
             raise InvalidTrajectory("body: expected a JSON object")
         return data
     if content_type.startswith(("multipart/form-data", "application/x-www-form-urlencoded")) or not content_type:
-        form = await request.form()
+        try:  # a stream holds at most ALVA_MAX_FRAMES frames, so one append can bring no more
+            form = await request.form(max_files=settings.max_frames, max_fields=16, max_part_size=settings.max_upload_bytes)
+        except (MultiPartException, HTTPException) as exc:  # Starlette turns the parser's errors into a 400
+            message = exc.message if isinstance(exc, MultiPartException) else str(exc.detail)
+            if "Too many files" in message:
+                raise PayloadTooLarge(f"frames: more than {settings.max_frames} files in one append, over the limit "
+                                      "of frames in a stream (ALVA_MAX_FRAMES); send fewer frames per append") from None
+            raise InvalidTrajectory(f"body: malformed form ({message})") from None
         try:
             data: dict = {}
             for key, value in form.multi_items():
@@ -60,12 +81,19 @@ def _only(data: dict, allowed: set[str]) -> None:
 @router.post("/assess/stream", status_code=201, response_model=StreamState, responses=STREAM_ERRORS,
              summary="Open a streaming assessment at the start of an episode")
 async def post_stream(request: Request, response: Response, settings: SettingsDep, redis: RedisDep) -> dict:
-    """Body: `instruction` and optional `options` (as for POST /assess). Then append steps, then close."""
-    data = await _fields(request)
+    """Body: `instruction` and optional `options` (as for POST /assess). Then append steps, then close.
+
+    429 with `Retry-After` when ALVA_MAX_OPEN_STREAMS streams are open; a stream with no append
+    for ALVA_STREAM_IDLE_S expires (it ends `failed`, and appends get 410)."""
+    data = await _fields(request, settings)
     _only(data, {"instruction", "options"})
     instruction = parse_instruction(data.get("instruction"), settings)
     options = parse_options(data.get("options"), settings)
-    opened = await run_in_threadpool(open_stream, redis, settings, instruction, options)
+    try:
+        opened, _ = await run_in_threadpool(open_stream, redis, settings, instruction, options,
+                                            request.headers.get(IDEMPOTENCY_HEADER))
+    except TooManyStreams as exc:
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=exc.headers)
     response.headers["Location"] = f"/assess/{opened['id']}"
     return opened
 
@@ -75,6 +103,7 @@ def _decode_steps(data: dict, settings) -> tuple[list, list[str]]:
     raw = data.get("frames") or []
     if not isinstance(raw, list):
         raise InvalidTrajectory("frames: expected file parts (multipart) or an array of base64 images (JSON)")
+    check_frame_count(len(raw), settings, "frames")  # before any decoding
     budget = PixelBudget(settings)
     frames = []
     for i, item in enumerate(raw):
@@ -100,7 +129,7 @@ async def post_steps(assessment_id: str, request: Request, settings: SettingsDep
     frames are all in are summarised at once."""
     if not ID_PATTERN.match(assessment_id):
         raise not_found(assessment_id)
-    frames, actions = await run_in_threadpool(_decode_steps, await _fields(request), settings)
+    frames, actions = await run_in_threadpool(_decode_steps, await _fields(request, settings), settings)
     return await run_in_threadpool(append_steps, redis, settings, assessment_id, frames, actions)
 
 
