@@ -19,7 +19,8 @@ with 429 if ALVA_MAX_OPEN_STREAMS are still open, else creates the stream. A str
 ALVA_STREAM_IDLE_S ends `failed` with an error saying it expired, its frames deleted (its
 segments' summaries stay until the data TTL); an append or close to it answers 410. An append or
 a close first expires its own stream if it has been idle too long, so the rule holds even when
-no one opens a stream. Expiring changes the record, so an append racing with it fails its WATCH
+no one opens a stream, and each API process sweeps every ALVA_STREAM_IDLE_S / 4 (at most 30 s),
+so a GET of a stream nobody touches shows it expired soon after. Expiring changes the record, so an append racing with it fails its WATCH
 (409) and its retry sees the 410.
 """
 
@@ -135,6 +136,16 @@ def expire_idle(redis: Redis, settings: Settings, aid: str) -> int:
     """Expire `aid` if it has been idle past ALVA_STREAM_IDLE_S, and a batch of the oldest idle streams."""
     keys, args = _sweep_args(Keys(settings.key_prefix), settings, time.time())
     return redis.eval(EXPIRE_IDLE, len(keys), *keys, *args, aid)
+
+
+def sweep_idle(redis: Redis, settings: Settings) -> int:
+    """Expire the oldest streams idle past ALVA_STREAM_IDLE_S (at most SWEEP_BATCH)."""
+    return expire_idle(redis, settings, "")
+
+
+def sweep_interval_s(settings: Settings) -> float:
+    """How often the API sweeps: a quarter of the idle limit, at most 30 s."""
+    return min(30.0, settings.stream_idle_s / 4)
 
 
 def open_stream(redis: Redis, settings: Settings, instruction: str, options: Options,

@@ -2,22 +2,34 @@
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import binascii
 import json
+import logging
+from contextlib import asynccontextmanager, suppress
 
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
+from redis.exceptions import RedisError
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException
 from starlette.formparsers import MultiPartException
 
+from alva.settings import get_settings
 from service.deps import RedisDep, SettingsDep
 from service.errors import InvalidTrajectory, PayloadTooLarge, UnsupportedMediaType
 from service.routes.assess import ERRORS, ID_PATTERN, not_found
 from service.schemas import ErrorOut, StreamState
-from service.streams import TooManyStreams, append_steps, close_stream, open_stream
+from service.streams import (
+    TooManyStreams,
+    append_steps,
+    close_stream,
+    open_stream,
+    sweep_idle,
+    sweep_interval_s,
+)
 from service.submit import IDEMPOTENCY_HEADER
 from service.trajectory import (
     PixelBudget,
@@ -29,7 +41,32 @@ from service.trajectory import (
     read_image,
 )
 
-router = APIRouter(tags=["streaming"])
+log = logging.getLogger("alva.api")
+
+
+async def _sweep_forever(app) -> None:
+    settings = app.dependency_overrides.get(get_settings, get_settings)()
+    while True:
+        await asyncio.sleep(sweep_interval_s(settings))
+        try:
+            await run_in_threadpool(sweep_idle, app.state.redis, settings)
+        except RedisError as exc:  # the next sweep, or the next open, tries again
+            log.warning("could not sweep idle streams: %s", exc)
+
+
+@asynccontextmanager
+async def sweeper(app):
+    """While the API runs, it expires idle streams in the background (service/streams.py)."""
+    task = asyncio.create_task(_sweep_forever(app))
+    try:
+        yield
+    finally:
+        task.cancel()
+        with suppress(asyncio.CancelledError):
+            await task
+
+
+router = APIRouter(tags=["streaming"], lifespan=sweeper)
 STREAM_ERRORS = {
     **ERRORS,
     404: {"model": ErrorOut, "description": "Unknown id."},

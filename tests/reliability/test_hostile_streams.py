@@ -106,12 +106,15 @@ def test_streams_never_closed_are_capped(alva_stack, redis_url):
             r = client.post("/assess/stream", json={"instruction": INSTRUCTION})
             return r.status_code, r.headers.get("retry-after"), r.json()
 
+        began = time.monotonic()
         with ThreadPoolExecutor(8) as pool:
             answers = list(pool.map(try_open, range(2000)))
+        took = time.monotonic() - began
         opened = [body["id"] for code, _, body in answers if code == 201]
         refused = [(retry, body["detail"]) for code, retry, body in answers if code == 429]
         assert len(opened) == cap and len(refused) == 2000 - cap, {code for code, _, _ in answers}
-        assert all(retry is not None and 590 <= int(retry) <= 600 for retry, _ in refused)  # ALVA_STREAM_IDLE_S 600
+        # the wait until the oldest stream has been idle for ALVA_STREAM_IDLE_S (600 s)
+        assert all(retry is not None and 600 - took - 1 <= int(retry) <= 600 for retry, _ in refused), took
         assert "ALVA_MAX_OPEN_STREAMS" in refused[0][1]
         assert redis.zcard(keys.open_streams) == cap
         assert client.post(f"/assess/{opened[0]}/close").status_code == 422  # no frames: still open
@@ -123,8 +126,8 @@ def test_streams_never_closed_are_capped(alva_stack, redis_url):
 
 def test_idle_streams_expire(alva_stack, redis_url):
     """Streams idle for ALVA_STREAM_IDLE_S (2 s here) expire: final `failed` with the reason on
-    GET, frames deleted, 410 on an append or close, their places freed for new streams; a stream
-    that keeps appending lives on."""
+    GET (even for a stream no request touches again: the API sweeps), frames deleted, 410 on an
+    append or close, their places freed for new streams; a stream that keeps appending lives on."""
     idle_s, cap = 2, 4
     stack = alva_stack(workers=0, env={"ALVA_STREAM_IDLE_S": str(idle_s), "ALVA_MAX_OPEN_STREAMS": str(cap)})
     keys, redis = Keys(stack.prefix), Redis.from_url(redis_url)
@@ -147,6 +150,8 @@ def test_idle_streams_expire(alva_stack, redis_url):
         state = client.get(f"/assess/{idle}").json()
         assert state["status"] == "failed" and "stream expired" in state["error"] and state["finished_at"]
         assert state["score"] is None and not redis.exists(keys.frames(idle))
+        untouched = client.get(f"/assess/{opened[2]}").json()  # expired by the API's sweep (every 0.5 s here)
+        assert untouched["status"] == "failed" and "stream expired" in untouched["error"]
 
         fresh = _open(client)  # the open sweeps the idle ones: room again
         statuses = {aid: redis.hget(keys.assessment(aid), "status") for aid in opened}
