@@ -20,9 +20,9 @@ from concurrent.futures import ThreadPoolExecutor
 import pytest
 from PIL import Image
 from redis import Redis
+from support import action_names, make_frames, npz_bytes, png_bytes, wait_until
 
 from alva.store import Keys
-from support import action_names, make_frames, npz_bytes, png_bytes, wait_until
 
 INSTRUCTION = "pick up the ball"
 
