@@ -7,7 +7,7 @@ import logging
 import re
 import time
 
-from fastapi import APIRouter, Path, Query, Request, Response
+from fastapi import APIRouter, Header, Path, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
 from starlette.formparsers import MultiPartException
@@ -94,7 +94,10 @@ POST_BODY = {
     openapi_extra=POST_BODY,
     summary="Create an assessment of one trajectory (answers at once, before any VLM call)",
 )
-async def post_assess(request: Request, response: Response, settings: SettingsDep, redis: RedisDep) -> dict:
+async def post_assess(
+    request: Request, response: Response, settings: SettingsDep, redis: RedisDep,
+    idempotency_key: str | None = Header(None, alias=IDEMPOTENCY_HEADER, description="Retries with the same key create one assessment."),
+) -> dict:
     content_type = request.headers.get("content-type", "").lower()
     if content_type.startswith("multipart/form-data"):
         try:
@@ -115,7 +118,7 @@ async def post_assess(request: Request, response: Response, settings: SettingsDe
             f"Content-Type {content_type or '(none)'} is not supported; send multipart/form-data or application/json"
         )
     accepted, replayed = await run_in_threadpool(
-        create_assessment, redis, settings, trajectory, request.headers.get(IDEMPOTENCY_HEADER))
+        create_assessment, redis, settings, trajectory, idempotency_key)
     if not replayed:
         ASSESSMENTS_ACCEPTED.inc()
         log.info("accepted assessment %s: %d frames, %d segments", accepted["id"], accepted["num_frames"], accepted["num_segments"])

@@ -9,7 +9,7 @@ import json
 import logging
 from contextlib import asynccontextmanager, suppress
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Header, Request, Response
 from fastapi.responses import JSONResponse
 from redis.exceptions import RedisError
 from starlette.concurrency import run_in_threadpool
@@ -117,7 +117,10 @@ def _only(data: dict, allowed: set[str]) -> None:
 
 @router.post("/assess/stream", status_code=201, response_model=StreamState, responses=STREAM_ERRORS,
              summary="Open a streaming assessment at the start of an episode")
-async def post_stream(request: Request, response: Response, settings: SettingsDep, redis: RedisDep) -> dict:
+async def post_stream(
+    request: Request, response: Response, settings: SettingsDep, redis: RedisDep,
+    idempotency_key: str | None = Header(None, alias=IDEMPOTENCY_HEADER, description="Retries with the same key open one stream."),
+) -> dict:
     """Body: `instruction` and optional `options` (as for POST /assess). Then append steps, then close.
 
     429 with `Retry-After` when ALVA_MAX_OPEN_STREAMS streams are open; a stream with no append
@@ -127,8 +130,7 @@ async def post_stream(request: Request, response: Response, settings: SettingsDe
     instruction = parse_instruction(data.get("instruction"), settings)
     options = parse_options(data.get("options"), settings)
     try:
-        opened, _ = await run_in_threadpool(open_stream, redis, settings, instruction, options,
-                                            request.headers.get(IDEMPOTENCY_HEADER))
+        opened, _ = await run_in_threadpool(open_stream, redis, settings, instruction, options, idempotency_key)
     except TooManyStreams as exc:
         return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=exc.headers)
     response.headers["Location"] = f"/assess/{opened['id']}"
