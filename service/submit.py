@@ -100,11 +100,13 @@ def defer_on_new_parents(pipe, job: Job, queue: Queue) -> None:
     job.save(pipeline=pipe)
     pipe.sadd(queue.redis_queues_keys, queue.key)
     # RQ's SADDs leave these sets without a TTL; a parent that has already finished (a streamed
-    # segment) never deletes its set, so without this they outlived the assessment.
+    # segment) never deletes its set, so without this they outlived the assessment. The job's
+    # own hash gets its `ttl` here too, as RQ's enqueue would give it (a job never run expires).
     ttl = job.ttl or job.result_ttl
     for parent_id in job._dependency_ids:
         pipe.expire(Job.dependents_key_for(parent_id), ttl)
     pipe.expire(job.dependencies_key, ttl)
+    pipe.expire(job.key, ttl)
 
 
 @contextmanager

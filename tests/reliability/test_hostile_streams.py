@@ -161,6 +161,7 @@ def test_idle_streams_expire(alva_stack, redis_url):
         assert set(redis.zrange(keys.open_streams, 0, -1)) == {alive.encode(), fresh.encode()}
         assert client.post(f"/assess/{alive}/close").status_code == 202  # it is still a normal stream
         assert redis.zscore(keys.open_streams, alive) is None
+    assert _keys_without_ttl(redis, stack.prefix, [*opened, fresh]) == []  # queued jobs expire too
 
 
 # --- row 4: nothing an assessment writes outlives ALVA_DATA_TTL_S ---------------------------------
