@@ -6,8 +6,8 @@ Redis is unreachable, nothing is written; once EXEC succeeds, nothing accepted c
 
 Every key this writes expires after ALVA_DATA_TTL_S, RQ's own per-job keys included: the jobs
 carry it as their `ttl` (a job still queued then is dropped with its assessment), and the
-dependency sets RQ keeps for Stage 2 (`rq:job:<id>:dependents`, `rq:job:<id>:dependencies`) are
-given it here, since RQ creates them without one.
+deferred Stage-2 job's hash and the dependency sets RQ keeps for it (`rq:job:<id>:dependents`,
+`rq:job:<id>:dependencies`) are given it here, since RQ creates them without one.
 
 A request with an `Idempotency-Key` header is created once: the key's first response is stored,
 in the same transaction as the record, and returned again for a retry with the same key.
