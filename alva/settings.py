@@ -106,6 +106,20 @@ class Settings(BaseSettings):
         2**28,
         description="Most pixels in all the frames of one request (805 MB as RGB): frames can't add up to a bomb.",
     )
+    max_frame_bytes: int = Field(
+        16 * 1024 * 1024,
+        ge=1024,
+        description="Largest file of one PNG/JPEG frame, in bytes (413 above). 16 MiB holds a lossless 1920x1080 "
+        "frame of pure noise (6.2 MB) twice over, or a photographic 4096x4096 PNG; frames carry no metadata "
+        "(ancillary PNG chunks and JPEG APPn/COM segments are dropped before a frame is stored).",
+    )
+    max_decode_pixels: int = Field(
+        2**26,
+        ge=1,
+        description="Most pixels one API process decodes at once, across all concurrent uploads (503 with "
+        "Retry-After above): 2^26 is 200 MB as RGB, four 4096x4096 frames or 32 1080p frames. Videos and "
+        ".npz frames are decoded and re-encoded one frame at a time, so an upload holds one frame of it.",
+    )
     max_instruction_chars: int = Field(2000, description="Longest instruction, in characters.")
     default_segment_length: int = Field(10, ge=2, description="Frames per segment F when a request gives none.")
     max_segment_length: int = Field(64, ge=2, description="Largest `segment_length` a request may ask for.")

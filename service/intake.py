@@ -1,4 +1,8 @@
-"""The two request forms of POST /assess (multipart and JSON) turned into one checked Trajectory."""
+"""The two request forms of POST /assess (multipart and JSON) turned into one checked Trajectory.
+
+The cheap checks (fields, instruction, actions, options, counts, headers) come first: no frame is
+decoded for a request that they refuse.
+"""
 
 from __future__ import annotations
 
@@ -12,13 +16,14 @@ from starlette.datastructures import FormData, UploadFile
 from alva.settings import Settings
 from service.errors import InvalidTrajectory
 from service.trajectory import (
+    NpzUpload,
+    Options,
     PixelBudget,
     Trajectory,
     check_consistent,
+    check_count,
     check_frame_count,
     decode_video,
-    encode_frames,
-    load_npz,
     parse_actions,
     parse_instruction,
     parse_options,
@@ -61,21 +66,30 @@ def from_form(form: FormData, settings: Settings) -> Trajectory:
     parts = form.getlist(source)
     if source != "frames" and len(parts) > 1:
         raise InvalidTrajectory(f"{source}: {len(parts)} files given; send one")
-    budget = PixelBudget(settings)
-    instruction = _text_field(form, "instruction")
+    instruction: Any = _text_field(form, "instruction")
     actions: Any = _text_field(form, "actions")
-    if source == "frames":
-        check_frame_count(len(parts), settings, "frames")
-        frames = [read_image(_file_bytes(p, "frames"), f"frames[{i}]", budget, settings) for i, p in enumerate(parts)]
-    elif source == "video":
-        frames = encode_frames(decode_video(_file_bytes(parts[0], "video"), settings, budget), settings.frame_format)
-    else:
-        arrays, npz_actions, npz_instruction = load_npz(_file_bytes(parts[0], "trajectory"), settings)
-        frames = encode_frames(arrays, settings.frame_format)
+    options = _text_field(form, "options")
+    npz = None
+    if source == "trajectory":  # its headers are checked and its small text arrays read; no frame yet
+        npz = NpzUpload(_file_bytes(parts[0], "trajectory"), settings)
+        npz_actions, npz_instruction = npz.texts()
         # Form fields, when given, take precedence over what the archive holds.
         actions = npz_actions if actions is None else actions
         instruction = npz_instruction if instruction is None else instruction
-    return _checked(instruction, actions, frames, _text_field(form, "options"), settings, source)
+    # The cheap checks come before any frame is decoded.
+    text, names, opts = _fields(instruction, actions, options, settings)
+    budget = PixelBudget(settings)
+    if source == "frames":
+        check_frame_count(len(parts), settings, "frames")
+        check_count(len(parts), len(names), source)
+        frames = [read_image(_file_bytes(p, "frames"), f"frames[{i}]", budget, settings) for i, p in enumerate(parts)]
+    elif source == "video":
+        frames = decode_video(_file_bytes(parts[0], "video"), settings, budget)
+    else:
+        check_count(npz.num_frames, len(names), source)
+        frames = npz.frames()
+    check_consistent(frames, names, source)
+    return Trajectory(instruction=text, actions=names, frames=frames, options=opts)
 
 
 def from_json(body: bytes, settings: Settings) -> Trajectory:
@@ -92,6 +106,8 @@ def from_json(body: bytes, settings: Settings) -> Trajectory:
     if not isinstance(frames_b64, list) or not frames_b64:
         raise InvalidTrajectory("frames: expected a non-empty array of base64-encoded PNG or JPEG images")
     check_frame_count(len(frames_b64), settings, "frames")
+    text, names, opts = _fields(data.get("instruction"), data.get("actions"), data.get("options"), settings)
+    check_count(len(frames_b64), len(names), "frames")
     budget = PixelBudget(settings)
     frames = []
     for i, item in enumerate(frames_b64):
@@ -102,12 +118,9 @@ def from_json(body: bytes, settings: Settings) -> Trajectory:
         except (binascii.Error, ValueError):
             raise InvalidTrajectory(f"frames[{i}]: not valid base64; encode the image file's bytes with base64") from None
         frames.append(read_image(raw, f"frames[{i}]", budget, settings))
-    return _checked(data.get("instruction"), data.get("actions"), frames, data.get("options"), settings, "frames")
-
-
-def _checked(instruction: Any, actions: Any, frames: list, options: Any, settings: Settings, source: str) -> Trajectory:
-    text = parse_instruction(instruction, settings)
-    names = parse_actions(actions)
-    opts = parse_options(options, settings)
-    check_consistent(frames, names, source)
+    check_consistent(frames, names, "frames")
     return Trajectory(instruction=text, actions=names, frames=frames, options=opts)
+
+
+def _fields(instruction: Any, actions: Any, options: Any, settings: Settings) -> tuple[str, list[str], Options]:
+    return parse_instruction(instruction, settings), parse_actions(actions), parse_options(options, settings)

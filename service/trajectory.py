@@ -9,12 +9,12 @@ from __future__ import annotations
 import io
 import json
 import math
-import tempfile
 import zipfile
 import zlib
 from dataclasses import dataclass
 from typing import Any
 
+import av
 import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from alva.settings import Settings
 from service.errors import InvalidTrajectory, PayloadTooLarge, UnsupportedMediaType
+from service.media import ALLOWED_VIDEOS, DECODE_BUDGET, clean_jpeg, clean_png, open_video, video_container
 
 MAX_ACTION_CHARS = 200
 # How deep `metadata` may nest: the response serializer refuses depth ~250, so deeper metadata
@@ -161,7 +162,7 @@ class PixelBudget:
 
     def __init__(self, settings: Settings):
         self.settings = settings
-        self.left = min(settings.max_frames * settings.max_frame_pixels, settings.max_total_pixels)
+        self.left = _total_pixel_limit(settings)
 
     def take(self, width: int, height: int, field: str) -> None:
         pixels = width * height
@@ -180,20 +181,25 @@ def check_frame_count(n: int, settings: Settings, field: str) -> None:
         raise PayloadTooLarge(f"{field}: {n} frames, over the limit of {settings.max_frames}; split the trajectory")
 
 
-# What a complete file ends with: a truncated upload is caught without decoding it.
-END_MARKERS = {"JPEG": (b"\xff\xd9",), "PNG": (b"IEND\xaeB`\x82",)}
 PASSTHROUGH_MODES = {"RGB", "L"}
 
 
 def read_image(data: bytes, field: str, budget: PixelBudget, settings: Settings) -> Frame:
-    """One PNG or JPEG file, checked from its header (format, size, pixel limits, end marker).
+    """One PNG or JPEG file, checked from its header (format, bytes, size, pixel limits) and
+    its chunk or segment structure (complete up to its end marker).
 
-    With ALVA_VERIFY_FRAMES=header (the default) an RGB or grey frame that passes is stored as
-    sent: no decode, no re-encode, which is most of what a POST costs. Anything else, and every
-    frame with ALVA_VERIFY_FRAMES=decode, is decoded in full and re-encoded.
+    Ancillary chunks and segments (text, EXIF, private data) are dropped, so what is stored is
+    pixels only. With ALVA_VERIFY_FRAMES=header (the default) an RGB or grey frame that passes is
+    then stored without a decode or re-encode, which is most of what a POST costs. Anything else,
+    and every frame with ALVA_VERIFY_FRAMES=decode, is decoded in full and re-encoded.
     """
     if not data:
         raise InvalidTrajectory(f"{field}: empty file; send a PNG or JPEG image")
+    if len(data) > settings.max_frame_bytes:
+        raise PayloadTooLarge(
+            f"{field}: {len(data)} bytes, over the limit of {settings.max_frame_bytes} bytes per frame "
+            "(ALVA_MAX_FRAME_BYTES); send the frame without embedded metadata, or smaller"
+        )
     try:
         image = Image.open(io.BytesIO(data))
     except UnidentifiedImageError:
@@ -203,107 +209,230 @@ def read_image(data: bytes, field: str, budget: PixelBudget, settings: Settings)
     if image.format not in IMAGE_FORMATS:
         raise UnsupportedMediaType(f"{field}: {image.format} images are not supported; send PNG or JPEG")
     budget.take(image.width, image.height, field)
-    if not data.rstrip(b"\x00").endswith(END_MARKERS[image.format]):
-        raise InvalidTrajectory(f"{field}: the image is truncated (no end marker); re-encode it")
+    data = clean_png(data, field) if image.format == "PNG" else clean_jpeg(data, field)
     if settings.verify_frames == "header" and image.mode in PASSTHROUGH_MODES:
         return Frame(data, image.width, image.height)
-    try:
-        image.load()
-        rgb = np.asarray(image.convert("RGB"))
-    except (OSError, SyntaxError, ValueError) as exc:
-        raise InvalidTrajectory(f"{field}: the image is truncated or corrupt ({exc}); re-encode it") from None
-    return encode_frames([rgb], settings.frame_format)[0]
-
-
-def decode_video(data: bytes, settings: Settings, budget: PixelBudget) -> list[np.ndarray]:
-    """Every decoded frame of one video file is one I_t."""
-    if not data:
-        raise InvalidTrajectory("video: empty file; send an MP4, WebM, AVI or MKV video")
-    with tempfile.NamedTemporaryFile(suffix=".video") as tmp:
-        tmp.write(data)
-        tmp.flush()
-        capture = cv2.VideoCapture(tmp.name)
+    with DECODE_BUDGET.hold(image.width * image.height, settings.max_decode_pixels, field):
         try:
-            if not capture.isOpened():
-                raise InvalidTrajectory("video: not a decodable video; send an MP4, WebM, AVI or MKV file")
-            width = int(capture.get(cv2.CAP_PROP_FRAME_WIDTH))
-            height = int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
-            frames = []
+            image = Image.open(io.BytesIO(data))
+            image.load()
+            rgb = np.asarray(image.convert("RGB"))
+        except (OSError, SyntaxError, ValueError) as exc:
+            raise InvalidTrajectory(f"{field}: the image is truncated or corrupt ({exc}); re-encode it") from None
+        return encode_frames([rgb], settings.frame_format)[0]
+
+
+def decode_video(data: bytes, settings: Settings, budget: PixelBudget) -> list[Frame]:
+    """Every decoded frame of one video file is one I_t, re-encoded as it is decoded.
+
+    Decoded from memory, and only as the container its magic bytes announce (service.media):
+    never as a playlist, never opening anything but the uploaded bytes.
+    """
+    if not data:
+        raise InvalidTrajectory(f"video: empty file; send a video: {ALLOWED_VIDEOS}")
+    container = video_container(data)
+    frames: list[Frame] = []
+    with open_video(data, container) as handle:
+        if not handle.streams.video:
+            raise InvalidTrajectory(f"video: the {container} file has no video stream; send a video")
+        stream = handle.streams.video[0]
+        width, height = stream.codec_context.width, stream.codec_context.height
+        decoded_frames = handle.decode(stream)  # a generator: one frame decoded per next()
+        try:
             while True:
                 budget.take(width, height, f"video frame {len(frames)}")
-                ok, bgr = capture.read()
-                if not ok:
-                    break
-                frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+                with DECODE_BUDGET.hold(width * height, settings.max_decode_pixels, "video"):
+                    decoded = next(decoded_frames, None)
+                    if decoded is None:
+                        break
+                    if (decoded.width, decoded.height) != (width, height):
+                        raise InvalidTrajectory(
+                            f"video frame {len(frames)}: {decoded.width}x{decoded.height} differs from the "
+                            f"stream's {width}x{height}; all frames must have one size"
+                        )
+                    frames.extend(encode_frames([decoded.to_ndarray(format="rgb24")], settings.frame_format))
                 check_frame_count(len(frames), settings, "video")
-        finally:
-            capture.release()
+        except av.FFmpegError as exc:
+            raise InvalidTrajectory(f"video frame {len(frames)}: not decodable ({exc}); re-encode the video (e.g. H.264 in MP4)") from None
     if not frames:
         raise InvalidTrajectory("video: no frame could be decoded; re-encode the video (e.g. H.264 in MP4)")
     return frames
 
 
-def load_npz(data: bytes, settings: Settings) -> tuple[list[np.ndarray], list[str], str | None]:
+NPZ_MEMBERS = ("frames", "actions", "instruction")
+
+
+@dataclass(frozen=True)
+class NpyHeader:
+    """What a .npy member of an archive declares before its data."""
+
+    member: zipfile.ZipInfo
+    shape: tuple[int, ...]
+    fortran_order: bool
+    dtype: np.dtype
+    data_offset: int  # bytes of magic and header before the data
+
+    @property
+    def nbytes(self) -> int:
+        return math.prod(self.shape) * self.dtype.itemsize
+
+
+class NpzUpload:
     """A `.npz` with `frames` uint8 [T+1,H,W,3], `actions` [T] strings, optional `instruction`.
 
-    Never unpickles (allow_pickle=False), and checks declared sizes before loading anything.
+    Checked from its zip directory and its members' .npy headers (shape, dtype, byte count)
+    before any array is read, so no header can make the API allocate more than the limits allow.
+    Never unpickles. The small text arrays are read first (`texts`), so the request's fields are
+    checked before the frames, which `frames` then reads and re-encodes one at a time.
     """
+
     field = "trajectory"
-    try:
-        archive = zipfile.ZipFile(io.BytesIO(data))
-        sizes = {info.filename: info.file_size for info in archive.infolist()}
-    except zipfile.BadZipFile:
-        raise InvalidTrajectory(f"{field}: not a .npz archive; save it with numpy.savez or savez_compressed") from None
-    limit = min(settings.max_frames * settings.max_frame_pixels, settings.max_total_pixels) * 3 + 64 * 1024 * 1024
-    if sum(sizes.values()) > limit:
-        raise PayloadTooLarge(f"{field}: the archive unpacks to over {limit} bytes; send fewer or smaller frames")
-    try:
-        npz = np.load(io.BytesIO(data), allow_pickle=False)
-        if "frames" not in npz.files or "actions" not in npz.files:
-            raise InvalidTrajectory(f"{field}: needs arrays 'frames' and 'actions' (found {sorted(npz.files)})")
-        frames = npz["frames"]
-        actions = npz["actions"]
-        instruction = npz["instruction"] if "instruction" in npz.files else None
-    except ValueError as exc:
-        raise InvalidTrajectory(
-            f"{field}: {exc}; store strings as unicode arrays (np.array(names, dtype=str)), never objects"
-        ) from None
-    except (zipfile.BadZipFile, zlib.error, OSError, EOFError) as exc:  # a bad CRC, corrupt deflate data
-        raise InvalidTrajectory(f"{field}: the archive is corrupt ({exc}); save it again") from None
-    for name, array in (("frames", frames), ("actions", actions), ("instruction", instruction)):
-        if array is not None and not isinstance(array, np.ndarray):  # a member that is no .npy (e.g. a pickle)
-            raise InvalidTrajectory(f"{field}.{name}: not a NumPy array (.npy) member; save it with numpy.savez")
-    if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
-        raise InvalidTrajectory(
-            f"{field}.frames: expected uint8 [T+1, H, W, 3] RGB, got {frames.dtype} {list(frames.shape)}"
-        )
-    if frames.shape[1] * frames.shape[2] > settings.max_frame_pixels:
-        raise PayloadTooLarge(f"{field}.frames: {frames.shape[2]}x{frames.shape[1]} is over the per-frame pixel limit")
-    check_frame_count(frames.shape[0], settings, f"{field}.frames")
-    if actions.dtype.kind not in "US" or actions.ndim != 1:
-        raise InvalidTrajectory(f"{field}.actions: expected a 1-D array of strings, got {actions.dtype} {list(actions.shape)}")
-    try:
-        names = [a.decode() if isinstance(a, bytes) else str(a) for a in actions.tolist()]
-    except UnicodeDecodeError:
-        raise InvalidTrajectory(f"{field}.actions: bytes that are not UTF-8; store the names as str") from None
-    text = None
-    if instruction is not None:
-        if instruction.dtype.kind not in "US" or instruction.size != 1:
-            raise InvalidTrajectory(f"{field}.instruction: expected one string, got {instruction.dtype} {list(instruction.shape)}")
-        item = instruction.reshape(()).item()
+
+    def __init__(self, data: bytes, settings: Settings):
+        self.settings = settings
         try:
-            text = item.decode() if isinstance(item, bytes) else str(item)
+            self.archive = zipfile.ZipFile(io.BytesIO(data))
+            infos = self.archive.infolist()
+        except zipfile.BadZipFile:
+            raise InvalidTrajectory(f"{self.field}: not a .npz archive; save it with numpy.savez or savez_compressed") from None
+        limit = _total_pixel_limit(settings) * 3 + 64 * 1024 * 1024
+        if sum(info.file_size for info in infos) > limit:
+            raise PayloadTooLarge(f"{self.field}: the archive unpacks to over {limit} bytes; send fewer or smaller frames")
+        members = {info.filename.removesuffix(".npy"): info for info in infos}
+        if "frames" not in members or "actions" not in members:
+            raise InvalidTrajectory(f"{self.field}: needs arrays 'frames' and 'actions' (found {sorted(members)})")
+        self.headers = {name: self._header(name, members[name]) for name in NPZ_MEMBERS if name in members}
+        self._check_headers()
+
+    @property
+    def num_frames(self) -> int:
+        return self.headers["frames"].shape[0]
+
+    def _corrupt(self, name: str, exc: Exception) -> InvalidTrajectory:
+        return InvalidTrajectory(f"{self.field}.{name}: the archive is corrupt ({exc}); save it again")
+
+    def _header(self, name: str, member: zipfile.ZipInfo) -> NpyHeader:
+        where = f"{self.field}.{name}"
+        try:
+            with self.archive.open(member) as f:
+                try:
+                    version = np.lib.format.read_magic(f)
+                except ValueError:
+                    raise InvalidTrajectory(f"{where}: not a NumPy array (.npy) member; save it with numpy.savez") from None
+                if version == (1, 0):
+                    shape, fortran_order, dtype = np.lib.format.read_array_header_1_0(f)
+                elif version == (2, 0):
+                    shape, fortran_order, dtype = np.lib.format.read_array_header_2_0(f)
+                else:
+                    raise InvalidTrajectory(f"{where}: .npy format version {version} is not supported; save it with numpy.savez")
+                offset = f.tell()
+        except ValueError as exc:  # a malformed header
+            raise InvalidTrajectory(f"{where}: malformed .npy header ({exc}); save it with numpy.savez") from None
+        except (zipfile.BadZipFile, zlib.error, OSError, EOFError) as exc:
+            raise self._corrupt(name, exc) from None
+        if dtype.hasobject:
+            raise InvalidTrajectory(
+                f"{where}: an object array is never loaded (it would be unpickled); "
+                "store strings as unicode arrays (np.array(names, dtype=str)), never objects"
+            )
+        return NpyHeader(member, tuple(shape), fortran_order, dtype, offset)
+
+    def _check_headers(self) -> None:
+        settings, field = self.settings, self.field
+        frames = self.headers["frames"]
+        if frames.dtype != np.uint8 or len(frames.shape) != 4 or frames.shape[-1] != 3:
+            raise InvalidTrajectory(
+                f"{field}.frames: expected uint8 [T+1, H, W, 3] RGB, got {frames.dtype} {list(frames.shape)}"
+            )
+        count, height, width, _ = frames.shape
+        if height * width > settings.max_frame_pixels:
+            raise PayloadTooLarge(f"{field}.frames: {width}x{height} is over the per-frame pixel limit")
+        check_frame_count(count, settings, f"{field}.frames")
+        if count * height * width > _total_pixel_limit(settings):
+            raise PayloadTooLarge(f"{field}.frames: the trajectory's frames exceed the total pixel limit; send fewer or smaller frames")
+        actions = self.headers["actions"]
+        if actions.dtype.kind not in "US" or len(actions.shape) != 1:
+            raise InvalidTrajectory(f"{field}.actions: expected a 1-D array of strings, got {actions.dtype} {list(actions.shape)}")
+        check_frame_count(actions.shape[0], settings, f"{field}.actions")
+        if actions.dtype.itemsize > 4 * MAX_ACTION_CHARS:
+            raise InvalidTrajectory(f"{field}.actions: strings of {actions.dtype}; an action name has at most {MAX_ACTION_CHARS} characters")
+        instruction = self.headers.get("instruction")
+        if instruction is not None:
+            if instruction.dtype.kind not in "US" or math.prod(instruction.shape) != 1:
+                raise InvalidTrajectory(
+                    f"{field}.instruction: expected one string, got {instruction.dtype} {list(instruction.shape)}"
+                )
+            if instruction.dtype.itemsize > 4 * settings.max_instruction_chars:
+                raise InvalidTrajectory(
+                    f"{field}.instruction: a string of {instruction.dtype}, over the limit of "
+                    f"{settings.max_instruction_chars} characters; shorten it"
+                )
+        for name, header in self.headers.items():  # within the limits: do the members hold what they declare?
+            if header.member.file_size != header.data_offset + header.nbytes:
+                raise InvalidTrajectory(
+                    f"{field}.{name}: its .npy header declares {list(header.shape)} {header.dtype} ({header.nbytes} bytes), "
+                    f"the member holds {header.member.file_size - header.data_offset} bytes of data; save it again"
+                )
+
+    def _read(self, name: str) -> np.ndarray:
+        try:
+            with self.archive.open(self.headers[name].member) as f:
+                return np.lib.format.read_array(f, allow_pickle=False)
+        except (ValueError, zipfile.BadZipFile, zlib.error, OSError, EOFError) as exc:  # a bad CRC, corrupt deflate data
+            raise self._corrupt(name, exc) from None
+
+    def texts(self) -> tuple[list[str], str | None]:
+        """The archive's actions and its instruction (None when it holds none)."""
+        try:
+            names = [a.decode() if isinstance(a, bytes) else str(a) for a in self._read("actions").tolist()]
         except UnicodeDecodeError:
-            raise InvalidTrajectory(f"{field}.instruction: bytes that are not UTF-8; store it as str") from None
-    return list(frames), names, text
+            raise InvalidTrajectory(f"{self.field}.actions: bytes that are not UTF-8; store the names as str") from None
+        if "instruction" not in self.headers:
+            return names, None
+        item = self._read("instruction").reshape(()).item()
+        try:
+            return names, item.decode() if isinstance(item, bytes) else str(item)
+        except UnicodeDecodeError:
+            raise InvalidTrajectory(f"{self.field}.instruction: bytes that are not UTF-8; store it as str") from None
+
+    def frames(self) -> list[Frame]:
+        """The frames, read and re-encoded one at a time under the process's decode budget."""
+        header = self.headers["frames"]
+        count, height, width, _ = header.shape
+        limit, fmt = self.settings.max_decode_pixels, self.settings.frame_format
+        if header.fortran_order:  # column-major: a frame's bytes are not contiguous, so read it whole
+            with DECODE_BUDGET.hold(count * height * width, limit, f"{self.field}.frames"):
+                return encode_frames(list(self._read("frames")), fmt)
+        frame_bytes = height * width * 3
+        out: list[Frame] = []
+        try:
+            with self.archive.open(header.member) as f:
+                f.read(header.data_offset)
+                for t in range(count):
+                    with DECODE_BUDGET.hold(height * width, limit, f"{self.field}.frames[{t}]"):
+                        raw = f.read(frame_bytes)
+                        if len(raw) != frame_bytes:
+                            raise InvalidTrajectory(f"{self.field}.frames: the archive ends inside frame {t}; save it again")
+                        out.extend(encode_frames([np.frombuffer(raw, np.uint8).reshape(height, width, 3)], fmt))
+        except (zipfile.BadZipFile, zlib.error, OSError, EOFError) as exc:
+            raise self._corrupt("frames", exc) from None
+        return out
+
+
+def _total_pixel_limit(settings: Settings) -> int:
+    return min(settings.max_frames * settings.max_frame_pixels, settings.max_total_pixels)
+
+
+def check_count(num_frames: int, num_actions: int, field: str) -> None:
+    if num_frames != num_actions + 1:
+        raise InvalidTrajectory(
+            f"{field}: {num_frames} frames for {num_actions} actions; a trajectory of T actions "
+            f"has T+1 frames (I_0 … I_T), so send {num_actions + 1} frames or {num_frames - 1} actions"
+        )
 
 
 def check_consistent(frames: list[Frame], actions: list[str], field: str) -> None:
-    if len(frames) != len(actions) + 1:
-        raise InvalidTrajectory(
-            f"{field}: {len(frames)} frames for {len(actions)} actions; a trajectory of T actions "
-            f"has T+1 frames (I_0 … I_T), so send {len(actions) + 1} frames or {len(frames) - 1} actions"
-        )
+    check_count(len(frames), len(actions), field)
     first = frames[0]
     for i, frame in enumerate(frames):
         if frame.width * frame.height == 0:
