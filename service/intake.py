@@ -39,9 +39,14 @@ ONE_SOURCE = (
 )
 
 
-def _file_bytes(part: Any, field: str) -> bytes:
+def _file_part(part: Any, field: str) -> UploadFile:
     if not isinstance(part, UploadFile):
         raise InvalidTrajectory(f"{field}: expected a file part (curl -F {field}=@file), got a text field")
+    return part
+
+
+def _file_bytes(part: Any, field: str) -> bytes:
+    part = _file_part(part, field)
     part.file.seek(0)
     return part.file.read()
 
@@ -66,6 +71,8 @@ def from_form(form: FormData, settings: Settings) -> Trajectory:
     parts = form.getlist(source)
     if source != "frames" and len(parts) > 1:
         raise InvalidTrajectory(f"{source}: {len(parts)} files given; send one")
+    for part in parts:
+        _file_part(part, source)
     instruction: Any = _text_field(form, "instruction")
     actions: Any = _text_field(form, "actions")
     options = _text_field(form, "options")

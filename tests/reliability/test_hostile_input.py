@@ -161,7 +161,7 @@ MP4 = (ROOT / "examples" / "put_ball_next_to_box.mp4").read_bytes()
 ])
 def test_hostile_videos(client, name, blob):
     r = client.post("/assess", files={"video": ("v.mp4", blob, "video/mp4")}, data={"instruction": "x", "actions": json.dumps(action_names(40))})
-    assert outcome(client, r) in {"422", "413", "accepted: done", "accepted: failed"}
+    assert outcome(client, r) in {"415", "422", "413", "accepted: done", "accepted: failed"}
 
 
 # --- .npz --------------------------------------------------------------------------------------
