@@ -51,15 +51,24 @@ def _refuse_nested_open(url: str, flags: int, options: dict):
 
 
 @contextmanager
-def open_video(data: bytes, container: str) -> Iterator[av.container.InputContainer]:
-    """The video's bytes, opened from memory with the demuxer of `container` and nothing else."""
+def open_video(data: bytes, container: str, max_pixels: int) -> Iterator[av.container.InputContainer]:
+    """The video's bytes, opened from memory with the demuxer of `container` and nothing else.
+
+    Its decoders (the probing ones, and the video stream's) refuse frames of over twice
+    `max_pixels` (twice: they count the padding of aligned buffers; the exact limit is checked
+    on the stream's size before decoding).
+    """
     demuxer = VIDEO_CONTAINERS[container]
     options = {"format_whitelist": demuxer, "protocol_whitelist": "none", **DEMUXER_OPTIONS.get(demuxer, {})}
+    decoder_options = {"max_pixels": str(2 * max_pixels)}
     try:
-        handle = av.open(io.BytesIO(data), format=demuxer, container_options=options, io_open=_refuse_nested_open)
+        handle = av.open(io.BytesIO(data), format=demuxer, container_options=options, options=decoder_options,
+                         io_open=_refuse_nested_open)
     except (av.FFmpegError, PermissionError) as exc:
         raise InvalidTrajectory(f"video: not a decodable {container} file ({exc}); re-encode it (e.g. H.264 in MP4)") from None
     try:
+        for stream in handle.streams.video:
+            stream.codec_context.options = decoder_options
         yield handle
     finally:
         handle.close()

@@ -232,11 +232,16 @@ def decode_video(data: bytes, settings: Settings, budget: PixelBudget) -> list[F
         raise InvalidTrajectory(f"video: empty file; send a video: {ALLOWED_VIDEOS}")
     container = video_container(data)
     frames: list[Frame] = []
-    with open_video(data, container) as handle:
+    with open_video(data, container, settings.max_frame_pixels) as handle:
         if not handle.streams.video:
             raise InvalidTrajectory(f"video: the {container} file has no video stream; send a video")
         stream = handle.streams.video[0]
         width, height = stream.codec_context.width, stream.codec_context.height
+        if width * height == 0:  # probing found no size: none in the file, or one far over the limit
+            raise InvalidTrajectory(
+                f"video: its frame size could not be read, or is over the limit of {settings.max_frame_pixels} "
+                "pixels per frame (ALVA_MAX_FRAME_PIXELS); re-encode or downscale the video"
+            )
         decoded_frames = handle.decode(stream)  # a generator: one frame decoded per next()
         try:
             while True:
