@@ -388,6 +388,26 @@ def test_ancillary_chunks_are_not_stored_and_the_frames_decode(client, stack, re
         assert wait_final(client, aid, 60)["status"] == "done"
 
 
+def test_stream_appends_are_held_to_the_same_frame_rules(client, stack, redis_url):
+    """POST /assess/{id}/steps reads its frames as POST /assess does: the 50 MB chunk is a 413,
+    a 600 kB one is dropped before the frame is stored, and the stream ends `done`."""
+    r = client.post("/assess/stream", json={"instruction": "pick up the ball", "options": {"cache": False}})
+    assert r.status_code == 201, r.text
+    aid = r.json()["id"]
+    steps = f"/assess/{aid}/steps"
+    r = client.post(steps, files=[("frames", ("0.png", png_with_chunk(b"tEXt", 50_000_000), "image/png"))])
+    assert r.status_code == 413 and "ALVA_MAX_FRAME_BYTES" in r.json()["detail"], r.text
+    r = client.post(steps, files=[("frames", ("0.png", png_with_chunk(b"prVt", 600_000), "image/png"))])
+    assert r.status_code == 200, r.text
+    r = client.post(steps, files=[("frames", ("1.png", png_with_chunk(b"tEXt", 600_000, seed=1), "image/png"))],
+                    data={"actions": '["MoveAhead"]'})
+    assert r.status_code == 200 and r.json()["num_frames"] == 2, r.text
+    stored = Redis.from_url(redis_url).lrange(Keys(stack.prefix).frames(aid), 0, -1)
+    assert len(stored) == 2 and all(len(b) < 20_000 and b"tEXt" not in b and b"prVt" not in b for b in stored)
+    assert client.post(f"/assess/{aid}/close").status_code == 202
+    assert wait_final(client, aid, 60)["status"] == "done"
+
+
 def test_everything_accepted_here_ended_final(stack, redis_url):
     def all_final():
         records = statuses_in_redis(redis_url, stack.prefix)
