@@ -174,6 +174,51 @@ def test_playlists_are_refused_and_what_they_name_is_never_decoded(client, stack
     assert len(fake_vlm.requests) == calls_before
 
 
+def mp4_boxes(data: bytes):
+    at = 0
+    while at < len(data):
+        size, kind = struct.unpack_from(">I4s", data, at)
+        yield kind, data[at + 8 : at + size]
+        at += size
+
+
+def mp4_box(kind: bytes, payload: bytes) -> bytes:
+    return struct.pack(">I4s", 8 + len(payload), kind) + payload
+
+
+def mov_referencing(path: bytes) -> bytes:
+    """The sentinel's `ftyp` and `moov` without its `mdat`, its data reference made a Mac alias
+    record naming `path`: with FFmpeg's enable_drefs and use_absolute_path, its samples are read
+    from that file (whose offsets match, being the sentinel itself)."""
+    alias = bytes(10) + b"\x00" + bytes(27) + bytes(12) + b"\x00" + bytes(63) + bytes(16) + struct.pack(">hh", 0, 0) + bytes(16)
+    alias += struct.pack(">hH", 2, len(path)) + path + b"\x00" * (len(path) % 2) + struct.pack(">hH", -1, 0)
+    entry = mp4_box(b"alis", bytes(4) + alias)
+
+    def rewrite(data: bytes) -> bytes:
+        out = b""
+        for kind, payload in mp4_boxes(data):
+            if kind in (b"moov", b"trak", b"mdia", b"minf", b"dinf"):
+                payload = rewrite(payload)
+            elif kind == b"dref":
+                payload = payload[:4] + struct.pack(">I", 1) + entry
+            out += mp4_box(kind, payload)
+        return out
+
+    top = dict(mp4_boxes(SENTINEL))
+    return mp4_box(b"ftyp", top[b"ftyp"]) + rewrite(mp4_box(b"moov", top[b"moov"]))
+
+
+def test_mov_external_data_reference_is_never_followed(client, stack, redis_url, api_tmp):
+    evil = mov_referencing(str(api_tmp / "sentinel.mp4").encode())
+    # The attack is real: FFmpeg with external references on reads the sentinel's 21 frames.
+    with av.open(io.BytesIO(evil), format="mov", container_options={"enable_drefs": "1", "use_absolute_path": "1"}) as c:
+        assert len(list(c.decode(video=0))) == SENTINEL_FRAMES
+    before = statuses_in_redis(redis_url, stack.prefix)
+    r = post_video(client, evil, SENTINEL_FRAMES - 1, name="v.mov")
+    assert r.status_code == 422 and r.json()["detail"].startswith("video"), r.text
+    assert statuses_in_redis(redis_url, stack.prefix) == before
+
+
 # --- row 8: a .npy header that claims 279 GiB ---------------------------------------------------
 
 
