@@ -93,6 +93,7 @@ def from_form(form: FormData, settings: Settings) -> Trajectory:
     elif source == "video":
         frames = decode_video(_file_bytes(parts[0], "video"), settings, budget)
     else:
+        assert npz is not None
         check_count(npz.num_frames, len(names), source)
         frames = npz.frames()
     check_consistent(frames, names, source)

@@ -17,6 +17,7 @@ import struct
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import cast
 
 import av
 
@@ -62,8 +63,9 @@ def open_video(data: bytes, container: str, max_pixels: int) -> Iterator[av.cont
     options = {"format_whitelist": demuxer, "protocol_whitelist": "none", **DEMUXER_OPTIONS.get(demuxer, {})}
     decoder_options = {"max_pixels": str(2 * max_pixels)}
     try:
-        handle = av.open(io.BytesIO(data), format=demuxer, container_options=options, options=decoder_options,
-                         io_open=_refuse_nested_open)
+        handle = cast(av.container.InputContainer, av.open(
+            io.BytesIO(data), format=demuxer, container_options=options, options=decoder_options, io_open=_refuse_nested_open
+        ))
     except (av.FFmpegError, PermissionError) as exc:
         raise InvalidTrajectory(f"video: not a decodable {container} file ({exc}); re-encode it (e.g. H.264 in MP4)") from None
     try:
