@@ -100,11 +100,11 @@ def avi_bytes(frames: np.ndarray) -> bytes:
         return open(path, "rb").read()
 
 
-def mkv_bytes(frames: np.ndarray) -> bytes:
-    """MPEG-4 part 2 in Matroska, written with PyAV."""
+def mkv_bytes(frames: np.ndarray, container: str = "matroska", codec: str = "mpeg4") -> bytes:
+    """MPEG-4 part 2 in Matroska (or VP8 in WebM), written with PyAV."""
     buf = io.BytesIO()
-    with av.open(buf, "w", format="matroska") as out:
-        stream = out.add_stream("mpeg4", rate=5)
+    with av.open(buf, "w", format=container) as out:
+        stream = out.add_stream(codec, rate=5)
         stream.height, stream.width = frames.shape[1:3]
         stream.pix_fmt = "yuv420p"
         for frame in frames:
@@ -114,7 +114,7 @@ def mkv_bytes(frames: np.ndarray) -> bytes:
 
 
 def test_allowed_containers_decode_and_leave_no_temporary_file(client, api_tmp):
-    """MP4, AVI and Matroska are decoded (frame counts as sent) and end `done`; a video over
+    """MP4, AVI, Matroska and WebM are decoded (frame counts as sent) and end `done`; a video over
     Starlette's 1 MB in-memory spool is too. Nothing is left in the API's TMPDIR: decoding reads
     from memory (the old code wrote every upload to a named *.video file, left behind on SIGKILL)."""
     frames = make_frames(6, size=(48, 64))
@@ -122,6 +122,7 @@ def test_allowed_containers_decode_and_leave_no_temporary_file(client, api_tmp):
     big_avi = avi_bytes(noise)
     assert len(big_avi) > 1024 * 1024  # spooled to disk by Starlette's multipart parser
     cases = [("MP4", SENTINEL, SENTINEL_FRAMES), ("AVI", avi_bytes(frames), 6), ("Matroska", mkv_bytes(frames), 6),
+             ("WebM", mkv_bytes(frames, "webm", "libvpx"), 6),
              ("large AVI", big_avi, 30)]
     for name, blob, count in cases:
         r = post_video(client, blob, count - 1)
