@@ -99,10 +99,14 @@ def serve(
         raise typer.Exit(2)
     from alva.logs import configure_logging
 
+    from service.http_protocol import protocol_path
+
     configure_logging(settings.log_format, log_level, "api")
+    # `http=`: uvicorn's own protocol plus a deadline on request heads (ALVA_HEADER_TIMEOUT_S),
+    # which uvicorn lacks; bodies have theirs in the app (ALVA_BODY_TIMEOUT_S).
     uvicorn.run(
         "service.app:create_app", factory=True, host=host, port=port, log_config=None, log_level=log_level,
-        timeout_graceful_shutdown=10, workers=processes,
+        timeout_graceful_shutdown=10, workers=processes, http=protocol_path(),
     )
 
 

@@ -110,6 +110,28 @@ class Settings(BaseSettings):
     default_segment_length: int = Field(10, ge=2, description="Frames per segment F when a request gives none.")
     max_segment_length: int = Field(64, ge=2, description="Largest `segment_length` a request may ask for.")
     max_wait_s: float = Field(120.0, description="Longest `?wait=` a GET may hold the request.")
+    public_docs: bool = Field(
+        False,
+        description="Serve /docs, /redoc and /openapi.json without the key even when ALVA_API_KEY is set "
+        "(default false: with a key, only /healthz is open).",
+    )
+    header_timeout_s: float = Field(
+        10.0, gt=0, description="Seconds a connection has to deliver a complete request head (line and headers), from "
+        "its opening or the end of the previous response; then it is closed (408 if it had begun), so slow clients "
+        "cannot hold connections open.",
+    )
+    body_timeout_s: float = Field(
+        30.0, gt=0, description="Seconds a request body may take to arrive, plus one second per ALVA_BODY_MIN_RATE "
+        "bytes received; then 408 and the connection is closed (a body dribbled or shorter than its Content-Length).",
+    )
+    body_min_rate: int = Field(
+        10240, ge=1, description="Bytes per second a body must keep up after ALVA_BODY_TIMEOUT_S (default 10 KiB/s): "
+        "large uploads get the time their size needs, a dribbling client does not.",
+    )
+    redis_max_connections: int = Field(
+        64, ge=2, description="Connections of one API process's async Redis pool; requests beyond it wait for a free "
+        "connection (up to 10 s) instead of failing, so a burst of GETs never answers 503 while Redis is up.",
+    )
 
     # --- Operations ------------------------------------------------------------------------
     log_format: Literal["json", "text"] = Field(

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import time
 from contextlib import asynccontextmanager
 
 import redis.asyncio as aioredis
 from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse
 from redis import Redis
 from redis.exceptions import RedisError
 
@@ -16,9 +16,10 @@ from alva.settings import Settings, get_settings
 from alva.store import Keys
 from service.deps import require_api_key
 from service.errors import AlvaError
-from service.limits import BodySizeLimit
-from service.metrics import HTTP_LATENCY, HTTP_REQUESTS, REGISTRY, QueueCollector
+from service.limits import BodyLimits
+from service.metrics import REGISTRY, QueueCollector, RequestMetrics
 from service.routes import assess, compare, health, streams
+from service.waiters import CompletionWaiters
 
 DESCRIPTION = """
 An asynchronous evaluation service: send a trajectory (frames, executed actions, instruction),
@@ -37,19 +38,35 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         app.state.redis = Redis.from_url(settings.redis_url, socket_timeout=10, socket_connect_timeout=3)
-        app.state.async_redis = aioredis.from_url(settings.redis_url, socket_timeout=10, socket_connect_timeout=3)
+        # A blocking pool: a burst of requests beyond its size waits for a free connection
+        # instead of failing with MaxConnectionsError (a 503 with Redis healthy).
+        pool = aioredis.BlockingConnectionPool.from_url(
+            settings.redis_url, max_connections=settings.redis_max_connections, timeout=10,
+            socket_timeout=10, socket_connect_timeout=3,
+        )
+        app.state.async_redis = aioredis.Redis(connection_pool=pool)
         app.state.keys = keys
+        app.state.waiters = CompletionWaiters(app.state.async_redis, keys)
+        app.state.waiters.start()
         collector = QueueCollector(app.state.redis, keys)
         REGISTRY.register(collector)
         try:
             yield
         finally:
+            await app.state.waiters.stop()
             REGISTRY.unregister(collector)
             app.state.redis.close()
             await app.state.async_redis.aclose()
 
-    app = FastAPI(title="ALVA assessment service", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
+    # With a key, the docs are behind it too, unless ALVA_PUBLIC_DOCS opens them.
+    docs_open = settings.api_key is None or settings.public_docs
+    app = FastAPI(
+        title="ALVA assessment service", version="0.1.0", description=DESCRIPTION, lifespan=lifespan,
+        **({} if docs_open else {"openapi_url": None, "docs_url": None, "redoc_url": None}),
+    )
     app.dependency_overrides[get_settings] = lambda: settings
+    if not docs_open:
+        _docs_behind_key(app)
     app.include_router(health.router)
     app.include_router(assess.router, dependencies=[Depends(require_api_key)])
     app.include_router(streams.router, dependencies=[Depends(require_api_key)])
@@ -70,14 +87,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         parts = [f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()]
         return JSONResponse({"detail": "; ".join(parts)}, status_code=422)
 
-    @app.middleware("http")
-    async def count_requests(request: Request, call_next):
-        began = time.perf_counter()
-        response = await call_next(request)
-        route = getattr(request.scope.get("route"), "path", "unmatched")
-        HTTP_REQUESTS.labels(request.method, route, response.status_code).inc()
-        HTTP_LATENCY.labels(request.method, route).observe(time.perf_counter() - began)
-        return response
-
-    app.add_middleware(BodySizeLimit, max_bytes=settings.max_upload_bytes)
+    # Pure ASGI middlewares (the last added is the outermost): metrics see the bodies' 408 and 413.
+    app.add_middleware(BodyLimits, max_bytes=settings.max_upload_bytes, timeout_s=settings.body_timeout_s,
+                       min_rate=settings.body_min_rate)
+    app.add_middleware(RequestMetrics)
     return app
+
+
+def _docs_behind_key(app: FastAPI) -> None:
+    """/openapi.json, /docs and /redoc, each needing the key (a browser cannot send it: use
+    `curl -H "Authorization: Bearer ..." .../openapi.json`, or ALVA_PUBLIC_DOCS=true)."""
+    guarded = {"include_in_schema": False, "dependencies": [Depends(require_api_key)]}
+
+    @app.get("/openapi.json", **guarded)
+    async def openapi() -> JSONResponse:
+        return JSONResponse(app.openapi())
+
+    @app.get("/docs", **guarded)
+    async def docs() -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url="/openapi.json", title=f"{app.title} - Swagger UI")
+
+    @app.get("/redoc", **guarded)
+    async def redoc() -> HTMLResponse:
+        return get_redoc_html(openapi_url="/openapi.json", title=f"{app.title} - ReDoc")

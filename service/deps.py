@@ -12,6 +12,7 @@ from redis import Redis
 from alva.settings import Settings, get_settings
 from alva.store import Keys
 from service.errors import Unauthorized
+from service.waiters import CompletionWaiters
 
 
 def _redis(request: Request) -> Redis:
@@ -26,10 +27,15 @@ def _keys(request: Request) -> Keys:
     return request.app.state.keys
 
 
+def _waiters(request: Request) -> CompletionWaiters:
+    return request.app.state.waiters
+
+
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 RedisDep = Annotated[Redis, Depends(_redis)]
 AsyncRedisDep = Annotated[aioredis.Redis, Depends(_async_redis)]
 KeysDep = Annotated[Keys, Depends(_keys)]
+WaitersDep = Annotated[CompletionWaiters, Depends(_waiters)]
 
 
 def require_api_key(request: Request, settings: SettingsDep) -> None:

@@ -6,6 +6,8 @@ shared Redis when /metrics is scraped: queue depths, live workers, assessments b
 
 from __future__ import annotations
 
+import time
+
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from redis import Redis
@@ -25,6 +27,47 @@ HTTP_LATENCY = Histogram(
     "alva_http_request_duration_seconds", "HTTP request duration by route template.", ["method", "route"], registry=REGISTRY
 )
 ASSESSMENTS_ACCEPTED = Counter("alva_assessments_accepted", "Assessments accepted with 202.", registry=REGISTRY)
+
+# Label values are bounded, whatever clients send: any other method is "other", any path that
+# matches no route is "unmatched" (else a sweep of methods and paths grows a series per guess).
+KNOWN_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+OTHER_METHOD = "other"
+UNMATCHED_ROUTE = "unmatched"
+
+
+class RequestMetrics:
+    """Pure ASGI middleware counting requests and their durations by method, route template, status.
+
+    Pure ASGI (not `@app.middleware("http")`), so exceptions raised while the body is read reach
+    the handlers as themselves, not wrapped in an ExceptionGroup.
+    """
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        began = time.perf_counter()
+        status = 500  # an exception escaping the app becomes ServerErrorMiddleware's 500
+        answered = False
+
+        async def send_status(message):
+            nonlocal status, answered
+            if message["type"] == "http.response.start":
+                status, answered = message["status"], True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+            if not answered:
+                status = 499  # nginx's "client closed request": the app returned without answering
+        finally:
+            method = scope["method"] if scope["method"] in KNOWN_METHODS else OTHER_METHOD
+            # The router records the matched route (its template, never the raw path) in the scope.
+            label = getattr(scope.get("route"), "path", UNMATCHED_ROUTE)
+            HTTP_REQUESTS.labels(method, label, status).inc()
+            HTTP_LATENCY.labels(method, label).observe(time.perf_counter() - began)
 
 
 class QueueCollector:

@@ -5,20 +5,20 @@ from __future__ import annotations
 import json
 import logging
 import re
-import time
 
 from fastapi import APIRouter, Path, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
 from starlette.formparsers import MultiPartException
 
-from alva.store import FINAL_STATUSES, assemble
-from service.deps import AsyncRedisDep, KeysDep, RedisDep, SettingsDep
+from alva.store import assemble
+from service.deps import AsyncRedisDep, KeysDep, RedisDep, SettingsDep, WaitersDep
 from service.errors import InvalidTrajectory, NotFound, PayloadTooLarge, UnsupportedMediaType
 from service.intake import from_form, from_json
 from service.metrics import ASSESSMENTS_ACCEPTED
 from service.schemas import Accepted, AssessmentOut, ErrorOut
 from service.submit import create_assessment
+from service.waiters import long_poll
 
 router = APIRouter(tags=["assessments"])
 log = logging.getLogger("alva.api")
@@ -143,25 +143,15 @@ async def get_assessment(
     async_redis: AsyncRedisDep,
     keys: KeysDep,
     settings: SettingsDep,
+    waiters: WaitersDep,
     wait: float = Query(0, ge=0, description="Hold the request up to this many seconds until the assessment is final."),
 ) -> dict:
     """The assessment; with `?wait=S`, answered as soon as it is final or after S seconds."""
     if not ID_PATTERN.match(assessment_id):
         raise not_found(assessment_id)
-    result = await _load(async_redis, keys, assessment_id)
-    if result is None:
-        raise not_found(assessment_id)
-    deadline = time.monotonic() + min(wait, settings.max_wait_s)
-    if result["status"] in FINAL_STATUSES or wait <= 0:
-        return result
-    async with async_redis.pubsub() as pubsub:
-        await pubsub.subscribe(keys.done_channel(assessment_id))
-        # Re-read after subscribing, so a finish between the first read and now is not missed.
-        while (result := await _load(async_redis, keys, assessment_id)) and result["status"] not in FINAL_STATUSES:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                break
-            await pubsub.get_message(ignore_subscribe_messages=True, timeout=min(left, 1.0))
+    result = await long_poll(
+        waiters, keys.done_channel(assessment_id), lambda: _load(async_redis, keys, assessment_id), min(wait, settings.max_wait_s)
+    )
     if result is None:
         raise not_found(assessment_id)
     return result

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import re
-import time
 import uuid
 from typing import Any, Literal
 
@@ -22,10 +21,11 @@ from rq.callbacks import Callback
 from rq.job import Job
 from rq.serializers import JSONSerializer
 
-from alva.store import FINAL_STATUSES, Keys, utcnow
-from service.deps import AsyncRedisDep, KeysDep, RedisDep, SettingsDep
+from alva.store import Keys, utcnow
+from service.deps import AsyncRedisDep, KeysDep, RedisDep, SettingsDep, WaitersDep
 from service.errors import AlvaError, InvalidTrajectory, NotFound, QueueUnavailable
 from service.schemas import ErrorOut
+from service.waiters import long_poll
 
 router = APIRouter(tags=["comparisons"])
 ID_PATTERN = re.compile(r"^[0-9a-f]{32}$")
@@ -215,25 +215,16 @@ async def get_comparison(
     async_redis: AsyncRedisDep,
     keys: KeysDep,
     settings: SettingsDep,
+    waiters: WaitersDep,
     wait: float = Query(0, ge=0, description="Hold the request up to this many seconds until the comparison is final."),
 ) -> dict:
     """The comparison; with `?wait=S`, answered as soon as it is final or after S seconds."""
     if not ID_PATTERN.match(comparison_id):
         raise _not_found(comparison_id)
-    result = await _load(async_redis, keys, comparison_id)
-    if result is None:
-        raise _not_found(comparison_id)
-    if result["status"] in FINAL_STATUSES or wait <= 0:
-        return result
-    deadline = time.monotonic() + min(wait, settings.max_wait_s)
-    async with async_redis.pubsub() as pubsub:
-        await pubsub.subscribe(keys.comparison_done_channel(comparison_id))
-        # Re-read after subscribing, so a finish between the first read and now is not missed.
-        while (result := await _load(async_redis, keys, comparison_id)) and result["status"] not in FINAL_STATUSES:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                break
-            await pubsub.get_message(ignore_subscribe_messages=True, timeout=min(left, 1.0))
+    result = await long_poll(
+        waiters, keys.comparison_done_channel(comparison_id), lambda: _load(async_redis, keys, comparison_id),
+        min(wait, settings.max_wait_s),
+    )
     if result is None:
         raise _not_found(comparison_id)
     return result
