@@ -35,7 +35,8 @@ def fuzz_stack(redis_url, fake_vlm_server):
 def test_no_input_makes_a_5xx_or_a_hang(fuzz_stack):
     # The operations are read from the running API, so the loop is inside the test (schemathesis's
     # own pytest plugin does not work with this pytest); every failure is collected, then reported.
-    schema = schemathesis.openapi.from_url(f"{fuzz_stack.url}/openapi.json", wait_for_schema=10)
+    schema = schemathesis.openapi.from_url(f"{fuzz_stack.url}/openapi.json", wait_for_schema=10,
+                                           headers={"Authorization": f"Bearer {KEY}"})  # behind the key too
     failures, calls, operations = [], [], set()
     for result in schema.get_all_operations():
         operation = result.ok()
