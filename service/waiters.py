@@ -7,8 +7,9 @@ process pattern-subscribes to both channel families on one connection and wakes 
 the id it names (an in-process fan-out); a waiter holds no connection while it waits.
 
 No completion is missed: a waiter registers, then re-reads the record, then sleeps. While the
-subscription is down (Redis restarting) waiters re-read every second; when it is back, every
-waiter re-reads at once, since a message published meanwhile is gone.
+subscription is down (Redis restarting) waiters re-read every second, and a waiter rides out the
+outage until its own deadline (then 503); when the subscription is back, every waiter re-reads at
+once, since a message published meanwhile is gone.
 """
 
 from __future__ import annotations
@@ -101,7 +102,13 @@ class CompletionWaiters:
             while True:
                 event.clear()
                 # Read after registering, so a finish between an earlier read and now is not missed.
-                result = await load()
+                try:
+                    result = await load()
+                except RedisError:
+                    if time.monotonic() + RECHECK_UNSUBSCRIBED_S >= deadline:
+                        raise  # Redis down until the end of the wait: the route's 503
+                    await asyncio.sleep(RECHECK_UNSUBSCRIBED_S)  # ride out a Redis restart
+                    continue
                 left = deadline - time.monotonic()
                 if result is None or result["status"] in FINAL_STATUSES or left <= 0:
                     return result

@@ -25,9 +25,9 @@ import pytest
 from redis import Redis
 
 from alva.processes import Supervisor
-from alva.redis_server import free_port
-from relsupport import auth, start_api, trajectory, wait_ready
-from support import Stack, base_env, make_frames, png_bytes
+from alva.redis_server import EmbeddedRedis, free_port
+from relsupport import ALVA, auth, start_stack, submit, trajectory, wait_ready
+from support import Stack, base_env, make_frames, png_bytes, wait_until
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -83,6 +83,38 @@ def test_a_thousand_waiters_get_their_results_and_plain_gets_never_503(alva_stac
     assert {body["score"] for _, body in waited} == {3}
     assert {body["id"] for _, body in waited} == set(ids)
     assert subscribers == 0
+
+
+def test_waiters_ride_out_a_redis_restart_and_the_subscription_is_made_again(fake_vlm, tmp_path):
+    """A waiter held while Redis is SIGKILLed and restarted gets its result once a worker (started
+    after the restart) finishes the job: the API's one subscription was made again on the new server."""
+    servers = [EmbeddedRedis(tmp_path / "redis", persist=True).start()]
+    stack = None
+    try:
+        stack = start_stack(servers[0].url, fake_vlm, workers=0)
+        host, port = _host_port(stack)
+        with stack.client() as client:
+            aid = submit(client, trajectory(6))
+
+        async def run():
+            waiter = asyncio.create_task(_get(host, port, f"/assess/{aid}?wait=40"))
+            await asyncio.sleep(0.5)
+            servers[0].process.kill()
+            servers[0].process.wait(10)
+            await asyncio.sleep(1.5)
+            servers.append(EmbeddedRedis(servers[0].data_dir, port=servers[0].port, persist=True).start())
+            restarted = Redis.from_url(servers[-1].url)
+            await asyncio.to_thread(wait_until, lambda: restarted.pubsub_numpat() >= 2, 15, 0.1, "the re-subscription")
+            stack.supervisor.start("workers", ALVA + ["worker", "-n", "1"], stack.env)
+            return await waiter
+
+        status, body = asyncio.run(run())
+        assert status == 200 and body["status"] == "done" and body["id"] == aid, body
+    finally:
+        if stack is not None:
+            stack.supervisor.stop()
+        for server in servers:
+            server.stop()
 
 
 # --- row 7: chunked bodies over the limit -----------------------------------------------------
