@@ -95,7 +95,8 @@ class Settings(BaseSettings):
 
     # --- The API ---------------------------------------------------------------------------
     api_key: SecretStr | None = Field(
-        None, description="When set, every route but /healthz needs `Authorization: Bearer <key>`."
+        None, description="When set, every route but /healthz needs `Authorization: Bearer <key>` (/readyz, "
+        "/metrics and the docs too, unless ALVA_PUBLIC_DOCS opens the docs)."
     )
     max_upload_bytes: int = Field(256 * 1024 * 1024, description="Largest request body (413 above).")
     max_frames: int = Field(2001, ge=2, description="Most frames in one trajectory (413 above).")
