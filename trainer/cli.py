@@ -17,7 +17,8 @@ import typer
 
 app = typer.Typer(
     help="Train a language-conditioned policy with IQL, the terminal reward coming from an evaluator "
-    "(`oracle`: the env's ground truth; `alva`: the assessment service over HTTP).",
+    "(`oracle`: the env's ground truth; `alva`: the assessment service over HTTP; `clip`, `r3m`, `roboclip`: "
+    "the paper's baselines, a pretrained model's similarity).",
     no_args_is_help=False,
     add_completion=False,
 )
@@ -26,7 +27,11 @@ app = typer.Typer(
 @app.callback(invoke_without_command=True)
 def train(
     ctx: typer.Context,
-    evaluator: str = typer.Option(None, "--evaluator", "-e", help="oracle | alva [config: oracle]"),
+    evaluator: str = typer.Option(None, "--evaluator", "-e", help="oracle | alva | clip | r3m | roboclip [config: oracle]"),
+    evaluator_model: str = typer.Option(
+        None, "--evaluator-model",
+        help="the baseline's weights, a hub name or a local path: clip [openai/clip-vit-base-patch32], "
+             "roboclip [microsoft/xclip-base-patch32], r3m: R3M's ResNet-50 model.pt (required)"),
     workspace: str = typer.Option(
         None, "--workspace", "-w",
         help="PickupPutNext | OpenPickup | KeyUnlock | GoToPickup, or any gymnasium id [config: PickupPutNext]"),
@@ -57,7 +62,7 @@ def train(
     try:
         cfg = build_config(
             str(config) if config else None, overrides or [], evaluator=evaluator, workspace=workspace,
-            seed=seed, total_env_steps=steps, time_budget_s=time_budget, runs_dir=runs_dir, run_name=run_name,
+            seed=seed, evaluator_model=evaluator_model, total_env_steps=steps, time_budget_s=time_budget, runs_dir=runs_dir, run_name=run_name,
             service_url=service_url, api_key=api_key, progress=progress,
         )
     except (ValueError, OSError) as exc:

@@ -16,11 +16,14 @@ from typing import Any
 
 from .iql import IQLConfig
 
+EVALUATORS = ("oracle", "alva", "clip", "r3m", "roboclip")
+
 
 @dataclass
 class TrainConfig:
     # --- the run -------------------------------------------------------------------------
-    evaluator: str = "oracle"  # oracle | alva
+    evaluator: str = "oracle"  # oracle | alva | clip | r3m | roboclip
+    evaluator_model: str | None = None  # the baseline's weights: hub name or path (None: the default, trainer/baselines)
     workspace: str = "PickupPutNext"  # a workspace name, or any registered gymnasium id
     env_kwargs: dict = field(default_factory=dict)
     seed: int = 0
@@ -155,8 +158,8 @@ def build_config(file: str | None = None, overrides: list[str] | None = None, **
     cfg = TrainConfig(**values)
     if cfg.api_key is None:
         cfg.api_key = os.environ.get("ALVA_API_KEY") or None
-    if cfg.evaluator not in ("oracle", "alva"):
-        raise ValueError(f"evaluator must be oracle or alva, not {cfg.evaluator!r}")
+    if cfg.evaluator not in EVALUATORS:
+        raise ValueError(f"evaluator must be one of {', '.join(EVALUATORS)}, not {cfg.evaluator!r}")
     if cfg.demo_reward not in ("oracle", "max", "evaluator"):
         raise ValueError(f"demo_reward must be oracle, max or evaluator, not {cfg.demo_reward!r}")
     return cfg

@@ -19,6 +19,8 @@ trainer stores nothing and counts it).
   poll GET /assess/{id}?wait=S. A background thread does the network; a service that is down
   or slow (connection errors, timeouts, 429, 5xx) only delays rewards: the post is retried with
   back-off and accepted ids are kept and polled until they reach a final status.
+- `clip`, `r3m`, `roboclip`: the paper's baselines (trainer/baselines/), a pretrained model's
+  similarity between the episode and the instruction, computed in a background thread.
 """
 
 from __future__ import annotations
@@ -507,4 +509,8 @@ def make_evaluator(cfg) -> Evaluator:
             poll_wait_s=cfg.poll_wait_s, request_timeout_s=cfg.request_timeout_s,
             backoff_s=cfg.backoff_s, backoff_max_s=cfg.backoff_max_s, stream=cfg.stream,
         )
-    raise ValueError(f"unknown evaluator {cfg.evaluator!r} (oracle or alva)")
+    from .baselines import BASELINES, make_baseline
+
+    if cfg.evaluator in BASELINES:
+        return make_baseline(cfg)
+    raise ValueError(f"unknown evaluator {cfg.evaluator!r} (oracle, alva, {', '.join(BASELINES)})")
