@@ -76,7 +76,7 @@ def reference_roboclip(path, mission, frames):
     inputs = proc(text=[mission], videos=[video], return_tensors="pt", padding=True)
     with torch.no_grad():
         out = model(**inputs)
-    return float(out.logits_per_video[0, 0] / model.logit_scale.exp())
+    return float(out.logits_per_video[0, 0] / model.logit_scale.exp().detach())
 
 
 def to_transformers_resnet(state: dict) -> dict:
@@ -109,7 +109,8 @@ def reference_r3m(path, mission, frames):
     conv = {k.removeprefix("convnet."): v for k, v in state.items() if k.startswith("convnet.")}
     resnet = transformers_resnet(conv["conv1.weight"].shape[0], conv)
     x = torch.from_numpy(np.stack([frames[0], frames[-1]])).permute(0, 3, 1, 2).float() / 255
-    x = (x - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    mean, std = torch.tensor([0.485, 0.456, 0.406]), torch.tensor([0.229, 0.224, 0.225])
+    x = (x - mean.view(1, 3, 1, 1)) / std.view(1, 3, 1, 1)
     tok = AutoTokenizer.from_pretrained(path / "language")
     lang = AutoModel.from_pretrained(path / "language").eval()
     with torch.no_grad():
@@ -146,7 +147,8 @@ def test_resnet50_matches_an_independent_implementation():
 def test_reward_is_the_papers_similarity_finite_and_deterministic(tiny, name):
     ev = BaselineEvaluator(load_scorer(name, str(tiny[name])), max_in_flight=8)
     try:
-        eps = [episode(0, seed=0), episode(1, seed=0), episode(2, seed=5), episode(3, seed=0, mission="go to the grey key")]
+        eps = [episode(0, seed=0), episode(1, seed=0), episode(2, seed=5),
+               episode(3, seed=0, mission="go to the grey key")]
         expected = REFERENCES[name](tiny[name], MISSION, frames_of(0))
         got = rewards_of(ev, eps)
         assert all(np.isfinite(r) for r in got.values())
@@ -236,7 +238,8 @@ def test_model_errors_are_clear(tiny, tmp_path):
 
 LOOP = ["--set", "num_envs=4", "--set", "demos_per_task=1", "--set", "learning_starts=50",
         "--set", "eval_every_steps=1000", "--set", "iteration_env_steps=32", "--set", "update_period=2",
-        "--set", "batch_size=16", "--set", "env_kwargs={\"max_steps\": 24}", "--no-progress"]
+        "--set", "batch_size=16", "--set", "env_kwargs={\"max_steps\": 24}", "--set", "demo_reward=evaluator",
+        "--no-progress"]
 
 
 @pytest.mark.parametrize("name", BASELINES)
@@ -253,15 +256,16 @@ def test_full_loop_trains_on_the_baselines_similarity(tiny, tmp_path, name):
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["evaluator"] == name and cfg["evaluator_model"] == str(tiny[name])
 
-    # the stored terminal rewards of the online episodes are the model's similarities, not 0/3 labels
+    # the stored terminal rewards, of the demos too, are the model's similarities, not 0/3 labels
     trainer = Trainer(cfg_from(run), run_dir=run, resume=True)
     try:
         n = trainer.buffer.ep_reward.n
-        online = trainer.buffer.ep_reward.data[:n][~trainer.buffer.ep_demo.data[:n]]
+        rewards, demo = trainer.buffer.ep_reward.data[:n], trainer.buffer.ep_demo.data[:n]
     finally:
         trainer.close()
-    assert len(online) >= 300 // 24 and np.isfinite(online).all()
-    assert not set(np.round(online, 6)) <= {0.0, 3.0} and len(set(np.round(online, 6))) > 1
+    assert demo.sum() >= 5 and (~demo).sum() >= 300 // 24 and np.isfinite(rewards).all()
+    for part in (rewards[demo], rewards[~demo]):
+        assert not set(np.round(part, 6)) <= {0.0, 3.0} and len(set(np.round(part, 6))) > 1
 
 
 def cfg_from(run):

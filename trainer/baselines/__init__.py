@@ -130,7 +130,7 @@ class BaselineEvaluator:
             try:
                 rewards: list = self.scorer.score([j.episode.mission for j in batch], [j.frames for j in batch])
                 problem = None
-            except Exception as exc:  # noqa: BLE001 - a model error fails this batch, not the run
+            except Exception as exc:
                 log.exception("%s evaluator: the model failed on a batch of %d", self.name, len(batch))
                 rewards, problem = [None] * len(batch), f"{type(exc).__name__}: {exc}"
             now = time.monotonic()

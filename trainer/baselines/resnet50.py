@@ -51,7 +51,7 @@ class ResNet50(nn.Module):
         self.bn1 = nn.BatchNorm2d(width)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
-        inplanes = width
+        inplanes, stages = width, []
         for i, blocks in enumerate(DEPTHS):
             planes = width * 2**i
             stride = 1 if i == 0 else 2
@@ -60,7 +60,8 @@ class ResNet50(nn.Module):
             layer = [Bottleneck(inplanes, planes, stride, downsample)]
             inplanes = planes * EXPANSION
             layer += [Bottleneck(inplanes, planes) for _ in range(blocks - 1)]
-            setattr(self, f"layer{i + 1}", nn.Sequential(*layer))
+            stages.append(nn.Sequential(*layer))
+        self.layer1, self.layer2, self.layer3, self.layer4 = stages
         self.avgpool = nn.AdaptiveAvgPool2d((1, 1))
         self.fc = nn.Identity()  # R3M: convnet.fc = Identity()
         self.out_dim = inplanes

@@ -4,7 +4,7 @@
 |---|---|---|---|
 | `clip` | CLIP (`openai/clip-vit-base-patch32`) | the final frame I_T | cos(image(I_T), text(l)) |
 | `r3m` | R3M ResNet-50 + its language reward head (a `model.pt`) | I_0 and I_T | R3M's R(e_0, e_T, l) |
-| `roboclip` | X-CLIP (`microsoft/xclip-base-patch32`) for RoboCLIP's S3D | `num_frames` spread over the whole episode | cos(video(τ), text(l)) |
+| `roboclip` | X-CLIP (`microsoft/xclip-base-patch32`) for S3D | `num_frames` over τ | cos(video(τ), text(l)) |
 
 Each scorer loads real weights through the real loading code (transformers `from_pretrained`
 for CLIP and X-CLIP, `torch.load` of R3M's checkpoint), by hub name or local path. All run on
@@ -68,7 +68,23 @@ class _TextCache:
         return torch.stack([self.cache[m] for m in missions])
 
 
-class ClipScorer:
+class Scorer:
+    """What the evaluator needs of a model: which frames it reads, and a batch of rewards."""
+
+    name = ""
+    source = ""  # the hub name or path it was loaded from
+    tiny_random = False  # loaded from write_tiny_models' output: its rewards are noise
+
+    def frame_indices(self, n: int) -> list[int]:
+        """Of an episode's n frames (I_0 .. I_T), the ones `score` reads, in order."""
+        raise NotImplementedError
+
+    def score(self, missions: list[str], clips: list[list[np.ndarray]]) -> list[float]:
+        """One similarity per (instruction, picked frames)."""
+        raise NotImplementedError
+
+
+class ClipScorer(Scorer):
     """CLIP: the cosine similarity between the final frame I_T and the instruction (Section 4.2)."""
 
     name = "clip"
@@ -79,7 +95,7 @@ class ClipScorer:
         try:
             self.processor = AutoProcessor.from_pretrained(source)
             self.model = CLIPModel.from_pretrained(source).eval()
-        except Exception as exc:  # noqa: BLE001 - any loading failure is the user's path or name
+        except Exception as exc:
             raise _load_error("clip", source, exc, "a CLIP hub name (e.g. openai/clip-vit-base-patch32) "
                               "or a folder saved with save_pretrained (model and processor)") from exc
         self.max_len = self.model.config.text_config.max_position_embeddings
@@ -89,7 +105,8 @@ class ClipScorer:
         return [n - 1]
 
     def _embed_text(self, texts: list[str]) -> torch.Tensor:
-        tok = self.processor.tokenizer(texts, padding=True, truncation=True, max_length=self.max_len, return_tensors="pt")
+        tok = self.processor.tokenizer(texts, padding=True, truncation=True, max_length=self.max_len,
+                                       return_tensors="pt")
         return F.normalize(_pooled(self.model.get_text_features(**tok)), dim=-1)
 
     def score(self, missions: list[str], clips: list[list[np.ndarray]]) -> list[float]:
@@ -99,7 +116,7 @@ class ClipScorer:
             return (image * self.text(missions)).sum(-1).tolist()
 
 
-class XClipScorer:
+class XClipScorer(Scorer):
     """RoboCLIP with X-CLIP: the video-text cosine between the whole trajectory and the instruction.
 
     The video is `num_frames` frames (the model's; 8 for xclip-base-patch32) taken uniformly over
@@ -116,7 +133,7 @@ class XClipScorer:
         try:
             self.processor = AutoProcessor.from_pretrained(source)
             self.model = XCLIPModel.from_pretrained(source).eval()
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             raise _load_error("roboclip", source, exc, "an X-CLIP hub name (e.g. microsoft/xclip-base-patch32) "
                               "or a folder saved with save_pretrained (model and processor)") from exc
         self.num_frames = int(self.model.config.vision_config.num_frames)
@@ -155,7 +172,7 @@ def read_r3m_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
     if isinstance(state, dict) and isinstance(state.get("r3m"), dict):
         state = state["r3m"]
     if not isinstance(state, dict):
-        raise ValueError(f"{path}: not a state dict (R3M's model.pt holds {{'r3m': state_dict}})")
+        raise TypeError(f"{path}: not a state dict (R3M's model.pt holds {{'r3m': state_dict}})")
     return {k.removeprefix("module."): v for k, v in state.items()}
 
 
@@ -163,7 +180,7 @@ IMAGENET_MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 IMAGENET_STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
 
 
-class R3MScorer:
+class R3MScorer(Scorer):
     """R3M: its language reward R(e_0, e_T, l) between the first and last observation and the task.
 
     `source` is R3M's checkpoint file (`~/.r3m/r3m_50/model.pt`, as `r3m.load_r3m("resnet50")`
@@ -188,16 +205,18 @@ class R3MScorer:
         language = str(p / "language") if p.is_dir() and (p / "language").is_dir() else R3M_LANGUAGE_MODEL
         try:
             state = read_r3m_checkpoint(weights)
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             raise _load_error("r3m", source, exc, f"R3M's model.pt, a torch.save of {{'r3m': state_dict}} with "
                               f"{self.layout}") from exc
         conv = {k.removeprefix("convnet."): v for k, v in state.items() if k.startswith("convnet.")}
         head = {k.removeprefix("lang_rew."): v for k, v in state.items() if k.startswith("lang_rew.")}
         if "conv1.weight" not in conv:
-            raise ValueError(f"--evaluator-model {source!r}: no ResNet-50 under module.convnet.* (expected {self.layout})")
+            raise ValueError(f"--evaluator-model {source!r}: no ResNet-50 under module.convnet.* "
+                             f"(expected {self.layout})")
         if "pred.0.weight" not in head:
             raise ValueError(f"--evaluator-model {source!r}: no language reward head under module.lang_rew.* "
-                             f"(a checkpoint with the head removed cannot score an instruction; expected {self.layout})")
+                             "(a checkpoint with the head removed cannot score an instruction; "
+                             f"expected {self.layout})")
         try:
             self.convnet = ResNet50(width=int(conv["conv1.weight"].shape[0]))
             self.convnet.load_state_dict(conv, strict=True)
@@ -205,11 +224,12 @@ class R3MScorer:
             self.head = LanguageReward(int(in_dim), int(hidden))
             self.head.load_state_dict(head, strict=True)
         except RuntimeError as exc:
-            raise ValueError(f"--evaluator-model {source!r}: not R3M's ResNet-50 layout ({self.layout}): {exc}") from exc
+            raise ValueError(f"--evaluator-model {source!r}: not R3M's ResNet-50 layout "
+                             f"({self.layout}): {exc}") from exc
         try:
             self.tokenizer = AutoTokenizer.from_pretrained(language)
             self.language = AutoModel.from_pretrained(language).eval()
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             raise _load_error("r3m", language, exc, f"R3M's sentence encoder {R3M_LANGUAGE_MODEL} (hub) "
                               "or a language/ folder beside model.pt") from exc
         lang_dim = int(self.language.config.hidden_size)
@@ -239,7 +259,8 @@ class R3MScorer:
         if x.shape[-2:] != (224, 224):
             h, w = x.shape[-2:]
             s = 256 / min(h, w)
-            x = F.interpolate(x, size=(round(h * s), round(w * s)), mode="bilinear", antialias=True, align_corners=False)
+            x = F.interpolate(x, size=(round(h * s), round(w * s)), mode="bilinear", antialias=True,
+                              align_corners=False)
             top, left = (x.shape[-2] - 224) // 2, (x.shape[-1] - 224) // 2
             x = x[..., top:top + 224, left:left + 224]
         return self.convnet((x - IMAGENET_MEAN) / IMAGENET_STD)
@@ -250,14 +271,14 @@ class R3MScorer:
             return self.head(e[0::2], e[1::2], self.text(missions)).tolist()
 
 
-SCORERS = {"clip": ClipScorer, "r3m": R3MScorer, "roboclip": XClipScorer}
+SCORERS: dict[str, type[Scorer]] = {"clip": ClipScorer, "r3m": R3MScorer, "roboclip": XClipScorer}
 
 
-def load_scorer(evaluator: str, source: str | None):
+def load_scorer(evaluator: str, source: str | None) -> Scorer:
     """The scorer of one baseline, its weights loaded from `source` (default: DEFAULT_MODELS)."""
     source = source or DEFAULT_MODELS[evaluator]
-    scorer = SCORERS[evaluator](source)
-    scorer.source = source
+    scorer = SCORERS[evaluator](source)  # type: ignore[arg-type]  # None: only r3m, which refuses it clearly
+    scorer.source = source or ""
     scorer.tiny_random = is_tiny_random(source)
     if scorer.tiny_random:
         log.warning("the %s evaluator loaded TINY RANDOM weights from %s: its rewards are noise (for tests "

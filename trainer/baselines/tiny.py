@@ -25,8 +25,9 @@ from .scorers import TINY_MARKER
 MARKER_TEXT = ("TINY RANDOM model built offline by trainer.baselines.write_tiny_models: random weights, "
                "its rewards are noise. For tests and the smoke run only, never for results.\n")
 
-_WORDS = ("pick up the a an then put next to open go key ball box door red green blue purple yellow grey "
-          "of you and behind on in").split()
+_WORD_TEXT = ("pick up the a an then put next to open go key ball box door red green blue purple yellow grey "
+              "of you and behind on in")
+_WORDS = _WORD_TEXT.split()
 
 
 def _byte_chars() -> list[str]:
@@ -78,7 +79,9 @@ def _tiny_clip(path: Path, scratch: Path) -> None:
 def _tiny_xclip(path: Path, scratch: Path) -> None:
     import torch
     from transformers import XCLIPConfig, XCLIPModel, XCLIPProcessor
-    from transformers.models.videomae.image_processing_pil_videomae import VideoMAEImageProcessorPil
+    from transformers.models.videomae.image_processing_pil_videomae import (
+        VideoMAEImageProcessorPil,
+    )
 
     tok = _clip_tokenizer(scratch / "xclip-tokenizer")
     config = XCLIPConfig(
