@@ -30,8 +30,8 @@ def train(
     evaluator: str = typer.Option(None, "--evaluator", "-e", help="oracle | alva | clip | r3m | roboclip [config: oracle]"),
     evaluator_model: str = typer.Option(
         None, "--evaluator-model",
-        help="the baseline's weights, a hub name or a local path: clip [openai/clip-vit-base-patch32], "
-             "roboclip [microsoft/xclip-base-patch32], r3m: R3M's ResNet-50 model.pt (required)"),
+        help="the baseline's weights, a hub name or a local path: clip (default openai/clip-vit-base-patch32), "
+             "roboclip (default microsoft/xclip-base-patch32), r3m (required: R3M's ResNet-50 model.pt)"),
     workspace: str = typer.Option(
         None, "--workspace", "-w",
         help="PickupPutNext | OpenPickup | KeyUnlock | GoToPickup, or any gymnasium id [config: PickupPutNext]"),
