@@ -27,7 +27,8 @@ app = typer.Typer(
 @app.callback(invoke_without_command=True)
 def train(
     ctx: typer.Context,
-    evaluator: str = typer.Option(None, "--evaluator", "-e", help="oracle | alva | clip | r3m | roboclip [config: oracle]"),
+    evaluator: str = typer.Option(None, "--evaluator", "-e",
+                                  help="oracle | alva | clip | r3m | roboclip [config: oracle]"),
     evaluator_model: str = typer.Option(
         None, "--evaluator-model",
         help="the baseline's weights, a hub name or a local path: clip (default openai/clip-vit-base-patch32), "
@@ -62,8 +63,9 @@ def train(
     try:
         cfg = build_config(
             str(config) if config else None, overrides or [], evaluator=evaluator, workspace=workspace,
-            seed=seed, evaluator_model=evaluator_model, total_env_steps=steps, time_budget_s=time_budget, runs_dir=runs_dir, run_name=run_name,
+            seed=seed, total_env_steps=steps, time_budget_s=time_budget, runs_dir=runs_dir, run_name=run_name,
             service_url=service_url, api_key=api_key, progress=progress,
+            evaluator_model=evaluator_model,
         )
     except (ValueError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
