@@ -18,6 +18,7 @@ the evaluator log a warning.
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 from .scorers import TINY_MARKER
@@ -128,6 +129,7 @@ def write_tiny_models(folder: Path) -> dict[str, Path]:
     _tiny_clip(paths["clip"], scratch)
     _tiny_r3m(paths["r3m"])
     _tiny_xclip(paths["roboclip"], scratch)
+    shutil.rmtree(scratch)  # the tokenizers were saved with their models
     for p in paths.values():
         (p / TINY_MARKER).write_text(MARKER_TEXT)
     return paths
