@@ -44,6 +44,10 @@ def train(
         None, "--train-while-waiting/--no-train-while-waiting",
         help="also take gradient steps while collection waits for rewards (not the paper's protocol: a slow "
              "evaluator then gets more updates per env step) [off]"),
+    evaluator_model: str = typer.Option(
+        None, "--evaluator-model",
+        help="the baseline's weights, a hub name or a local path: clip (default openai/clip-vit-base-patch32), "
+             "roboclip (default microsoft/xclip-base-patch32), r3m (required: R3M's ResNet-50 model.pt)"),
     workspace: str = typer.Option(
         None, "--workspace", "-w",
         help="PickupPutNext | OpenPickup | KeyUnlock | GoToPickup, or any gymnasium id [config: PickupPutNext]"),
@@ -78,6 +82,7 @@ def train(
             train_while_waiting=train_while_waiting,
             seed=seed, total_env_steps=steps, time_budget_s=time_budget, runs_dir=runs_dir, run_name=run_name,
             service_url=service_url, api_key=api_key, progress=progress,
+            evaluator_model=evaluator_model,
         )
     except (ValueError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)

@@ -47,6 +47,7 @@ class TrainConfig(IQLConfig):
     # --- the run -------------------------------------------------------------------------
     preset: str = "quick"  # quick (these defaults: a short budget) | paper (Table A1's budget, see paper_preset)
     evaluator: str = "oracle"  # who gives the terminal reward: oracle | alva | clip | r3m | roboclip
+    evaluator_model: str | None = None  # the baseline's weights: hub name or path (None: the default, trainer/baselines)
     workspace: str = "PickupPutNext"  # a workspace name, or any registered gymnasium id
     env_kwargs: dict = field(default_factory=dict)  # constructor arguments of the env
     seed: int = 0  # seeds torch, numpy and the envs
