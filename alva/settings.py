@@ -69,7 +69,13 @@ class Settings(BaseSettings):
     vlm_backoff_max_s: float = Field(30.0, description="Longest single back-off wait, Retry-After included.")
     vlm_max_tokens_stage1: int = Field(512, description="Token budget of one segment summary.")
     vlm_max_tokens_stage2: int = Field(16, description="Token budget of the Stage-2 answer.")
-    vlm_temperature: float = Field(0.0, description="Sampling temperature (0: greedy).")
+    vlm_temperature: float | None = Field(
+        None,
+        ge=0,
+        description="Sampling temperature sent to the VLM. Unset (the default): none is sent, so the provider's "
+        "default decoding applies (the `hf` provider uses the model's generation config), as in the paper. "
+        "0: greedy; above 0: sampling at that temperature.",
+    )
     cache_ttl_s: int = Field(
         24 * 3600, ge=0, description="How long a VLM answer is cached for identical inputs, in seconds (0: no cache)."
     )

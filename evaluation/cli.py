@@ -169,7 +169,7 @@ def _run_one(ds, out: Path, client, config, concurrency, timeout, retry_failed, 
              cache: Optional[bool] = None) -> int:
     from evaluation.runner import run_assessments, run_pairs
 
-    extra = {"cache": cache} if cache is not None else None
+    extra = {k: v for k, v in {"cache": cache, "scene": ds.info.get("scene")}.items() if v is not None}  # scene: dataset.json
     try:
         summary = run_assessments(ds, out, client, config, concurrency, timeout, retry_failed, progress, poll_wait,
                                   log=_err, extra_options=extra)

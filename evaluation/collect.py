@@ -179,6 +179,7 @@ def collect(
     info = {
         "name": name or out.name,
         "source": "alva eval collect (BabyAI workspaces of trainer/envs.py)",
+        "scene": "gridworld",  # the prompts' options.scene for these trajectories (alva eval run reads it)
         "params": {
             "workspaces": workspaces,
             "tasks_per_workspace": tasks_per_workspace,

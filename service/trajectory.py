@@ -10,10 +10,11 @@ import io
 import json
 import math
 import tempfile
+import unicodedata
 import zipfile
 import zlib
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -21,6 +22,7 @@ from PIL import Image, UnidentifiedImageError
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from alva.settings import Settings
+from prompts import CONTROL_CHARS, DEFAULT_SCENE, SCENES
 from service.errors import InvalidTrajectory, PayloadTooLarge, UnsupportedMediaType
 
 MAX_ACTION_CHARS = 200
@@ -41,7 +43,13 @@ class Options(BaseModel):
         None, description="Frames per segment F (consecutive segments share a frame). Default 10."
     )
     use_actions: bool = Field(True, description="List the executed actions in the Stage-1 prompt.")
-    use_timesteps: bool = Field(True, description="Label every frame of the composite with its timestep.")
+    use_timesteps: bool = Field(
+        True, description="Give the VLM the timesteps: labels above the composite's frames, frame indices in the prompts."
+    )
+    scene: Literal[SCENES] = Field(  # type: ignore[valid-type]
+        DEFAULT_SCENE,
+        description="Which setting the prompts describe (prompts/scene_<name>.txt): household (the paper's) or gridworld (BabyAI).",
+    )
     cache: bool = Field(True, description="Reuse cached VLM answers for identical inputs (false: ask the VLM afresh).")
     metadata: Any = Field(None, description="Any JSON; echoed back in the result.")
 
@@ -67,7 +75,7 @@ def _errors_text(err: ValidationError, prefix: str) -> str:
     parts = []
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"])
-        msg = "unknown option (allowed: segment_length, use_actions, use_timesteps, cache, metadata)" if e[
+        msg = f"unknown option (allowed: {', '.join(Options.model_fields)})" if e[
             "type"
         ] == "extra_forbidden" else e["msg"]
         parts.append(f"{prefix}.{loc}: {msg}" if loc else f"{prefix}: {msg}")
@@ -87,6 +95,19 @@ def check_text(value: str, field: str) -> str:
         value.encode("utf-8")
     except UnicodeEncodeError:
         raise InvalidTrajectory(f"{field}: not valid Unicode text (a lone surrogate); send UTF-8 text") from None
+    return value
+
+
+def check_prompt_text(value: str, field: str, fix: str) -> str:
+    """Refuses text bound for a prompt that holds a control character: it could forge the prompt's lines."""
+    found = CONTROL_CHARS.search(value)
+    if found:
+        char = found.group()
+        name = unicodedata.name(char, "a control character")
+        raise InvalidTrajectory(
+            f"{field}: holds U+{ord(char):04X} ({name}) at character {found.start()}; control characters, line "
+            f"breaks, tabs and terminal escape sequences are refused in text the VLM reads; {fix}"
+        )
     return value
 
 
@@ -111,6 +132,7 @@ def parse_instruction(value: Any, settings: Settings) -> str:
     if not isinstance(value, str) or not value.strip():
         raise InvalidTrajectory("instruction: missing or empty; send the task in natural language")
     text = check_text(value.strip(), "instruction")
+    check_prompt_text(text, "instruction", "send the instruction as one line of plain text (replace line breaks and tabs with spaces)")
     if len(text) > settings.max_instruction_chars:
         raise InvalidTrajectory(
             f"instruction: {len(text)} characters, over the limit of {settings.max_instruction_chars}; shorten it"
@@ -131,6 +153,7 @@ def parse_actions(value: Any) -> list[str]:
         if len(name) > MAX_ACTION_CHARS:
             raise InvalidTrajectory(f"actions[{i}]: over {MAX_ACTION_CHARS} characters; use the action's name")
         check_text(name, f"actions[{i}]")
+        check_prompt_text(name.strip(), f"actions[{i}]", "send each action as its name alone, one line of plain text")
     return [name.strip() for name in value]
 
 

@@ -501,6 +501,7 @@ def make_evaluator(cfg) -> Evaluator:
         options = {k: v for k, v in {
             "segment_length": cfg.segment_length, "use_actions": cfg.use_actions,
             "use_timesteps": cfg.use_timesteps, "cache": cfg.cache,
+            "scene": "gridworld",  # the trainer's workspaces are BabyAI grid worlds (trainer/envs.py)
         }.items() if v is not None}
         return AlvaEvaluator(
             cfg.service_url, api_key=cfg.api_key, max_in_flight=cfg.max_in_flight, options=options,

@@ -1,9 +1,10 @@
 """The VLM answer cache: content-addressed, shared by every worker through Redis.
 
 The key is a hash of everything that determines an answer: the stage, the provider, the model,
-the sampling settings, the whole prompt (instruction, actions, timesteps, segment position,
-ablation options and prompt templates all end up in it) and the content behind the images: the
-segment's frame bytes and the composite's settings, from which the composite is built
+the sampling settings (the temperature, or none), the whole prompt (instruction, actions,
+timesteps, segment position, scene, ablation options and prompt templates all end up in it) and
+the content behind the images: the segment's frame bytes and the composite's settings (its
+drawing version, size, format and timestep labels), from which the composite is built
 deterministically. A hit therefore skips building the composite too: the entry keeps it, for the
 segment's image route. So an identical trajectory costs no VLM call, and trajectories
 that share a segment share its call. Entries live `ALVA_CACHE_TTL_S`; a request can bypass the
@@ -29,7 +30,7 @@ class AnswerCache:
     def enabled(self) -> bool:
         return self.ttl_s > 0
 
-    def key(self, stage: str, vlm, prompt: str, content: Sequence[bytes], max_tokens: int, temperature: float) -> str:
+    def key(self, stage: str, vlm, prompt: str, content: Sequence[bytes], max_tokens: int, temperature: float | None) -> str:
         digest = hashlib.sha256(json.dumps([stage, vlm.provider, vlm.model, max_tokens, temperature, prompt]).encode())
         for part in content:
             digest.update(len(part).to_bytes(8, "big") + part)

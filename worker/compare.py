@@ -2,7 +2,7 @@
 
 `POST /compare {"a": id, "b": id}` enqueues one `compare_pair(comparison_id)` job on the Stage-2
 queue (text only, so it is taken before Stage-1 work). The job reuses both assessments' Stage-1
-summaries from Redis, fills `prompts/stage2_compare.txt` (Ψ_P), makes one text-only VLM call and
+summaries from Redis, fills `prompts/stage2_compare.txt` (Ψ_P, built in worker/prompts.py), makes one text-only VLM call and
 applies the strict rule: the answer is valid only if, stripped, it is exactly `A` or `B`;
 anything else makes the comparison `invalid` (never turned into a preference).
 
@@ -21,7 +21,8 @@ from rq.job import Job
 
 from alva.settings import get_settings
 from alva.store import Keys, utcnow
-from worker.prompts import prompt_version, templates
+from prompts import DEFAULT_SCENE
+from worker.prompts import compare_prompt, prompt_version
 from worker.vlm import get_vlm
 
 PREFERENCES = {"A": "a", "B": "b"}
@@ -37,23 +38,6 @@ end
 def parse_preference(response: str) -> str | None:
     """`a` or `b`, or None for an invalid answer: the whole stripped answer must be `A` or `B`."""
     return PREFERENCES.get(response.strip())
-
-
-def _format_summaries(segments: list[tuple[int, int, str]]) -> str:
-    return "\n\n".join(
-        f"Segment {k + 1} (timesteps {start}-{end}): {summary.strip()}" for k, (start, end, summary) in enumerate(segments)
-    )
-
-
-def compare_prompt(instruction: str, segments_a: list[tuple[int, int, str]], segments_b: list[tuple[int, int, str]]) -> str:
-    """Ψ_P from the ordered (frame_start, frame_end, summary) of both trajectories' segments."""
-    return templates()["stage2_compare.txt"].format(
-        instruction=instruction,
-        num_segments_a=len(segments_a),
-        summaries_a=_format_summaries(segments_a),
-        num_segments_b=len(segments_b),
-        summaries_b=_format_summaries(segments_b),
-    )
 
 
 def read_summaries(redis: Redis, keys: Keys, aid: str) -> tuple[dict, list[tuple[int, int, str]]]:
@@ -82,9 +66,11 @@ def compare_pair(comparison_id: str) -> dict:
     meta = json.loads(raw)
     vlm = get_vlm()
     redis.eval(MARK_RUNNING, 1, keys.comparison(comparison_id), vlm.provider, vlm.model, prompt_version())
-    _, segments_a = read_summaries(redis, keys, meta["a"])
+    meta_a, segments_a = read_summaries(redis, keys, meta["a"])
     _, segments_b = read_summaries(redis, keys, meta["b"])
-    prompt = compare_prompt(meta["instruction"], segments_a, segments_b)
+    # POST /compare refuses a pair whose scene or use_timesteps differ, so a's options are b's.
+    options = meta_a["options"]
+    prompt = compare_prompt(meta["instruction"], segments_a, segments_b, options["use_timesteps"], options.get("scene", DEFAULT_SCENE))
     began = time.perf_counter()
     response = vlm.complete(prompt, [], settings.vlm_max_tokens_stage2)
     latency = round(time.perf_counter() - began, 4)

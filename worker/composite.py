@@ -1,8 +1,9 @@
 """The composite image Ω of one segment: its frames in a grid, in temporal order, each labelled.
 
 Frames go left to right, top to bottom, on a near-square grid; the whole is scaled down (never
-up) so that its longest side is at most `max_side`. Labels `t=12` sit in a white box in each
-tile's top-left corner, scaled with the tile so they stay legible.
+up) so that its longest side is at most `max_side`. A label `t=12` sits in a white band above
+each frame, never on it: every pixel of every frame reaches the VLM (scaled only when the grid
+must shrink to fit). With `timesteps=None` (the ablation) there is no band and no label.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import cv2
 import numpy as np
 
 # Bump when the drawing changes: the answer cache keys composites by their inputs and this.
-COMPOSITE_VERSION = 1
+COMPOSITE_VERSION = 2
 GAP = 4  # pixels of white between tiles, so frames read as separate pictures
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 
@@ -25,14 +26,47 @@ def grid_shape(n: int) -> tuple[int, int]:
     return math.ceil(n / cols), cols
 
 
-def _label(tile: np.ndarray, text: str) -> None:
-    h = tile.shape[0]
-    scale = max(0.4, h / 224 * 0.8)
-    thickness = max(1, round(scale * 2))
-    (tw, th), base = cv2.getTextSize(text, FONT, scale, thickness)
-    pad = max(2, round(scale * 4))
-    cv2.rectangle(tile, (0, 0), (tw + 2 * pad, th + base + 2 * pad), (255, 255, 255), thickness=-1)
-    cv2.putText(tile, text, (pad, th + pad), FONT, scale, (0, 0, 0), thickness, cv2.LINE_AA)
+def _font(tile_h: int) -> tuple[float, int, int]:
+    """(font scale, stroke, padding) of a label for a tile `tile_h` high: legible, scaled with the tile."""
+    scale = max(0.4, tile_h / 224 * 0.8)
+    return scale, max(1, round(scale * 2)), max(2, round(scale * 4))
+
+
+def band_height(tile_h: int) -> int:
+    """Height of the label band above a tile; it grows with the tile, never shrinks as it grows."""
+    scale, thickness, pad = _font(tile_h)
+    (_, th), base = cv2.getTextSize("t=0", FONT, scale, thickness)
+    return th + base + 2 * pad
+
+
+def _band(text: str, tile_h: int, tile_w: int, height: int) -> np.ndarray:
+    """A white band with `text` in black; text wider than the tile is shrunk, then clipped to the band."""
+    band = np.full((height, tile_w, 3), 255, np.uint8)
+    scale, thickness, pad = _font(tile_h)
+    (tw, th), _ = cv2.getTextSize(text, FONT, scale, thickness)
+    if tw > tile_w - 2 * pad:
+        scale = max(0.25, scale * (tile_w - 2 * pad) / tw)
+        thickness = max(1, round(scale * 2))
+        (_, th), _ = cv2.getTextSize(text, FONT, scale, thickness)
+    cv2.putText(band, text, (pad, pad + th), FONT, scale, (0, 0, 0), thickness, cv2.LINE_AA)
+    return band
+
+
+def _tile_size(h: int, w: int, rows: int, cols: int, max_side: int, labelled: bool) -> tuple[int, int, int]:
+    """(tile height, tile width, band height): the largest tiles (at most 1:1) whose grid fits `max_side`."""
+
+    def fit(band: int) -> float:
+        usable_h = max_side - GAP * (rows - 1) - rows * band
+        return min(1.0, (max_side - GAP * (cols - 1)) / (cols * w), max(usable_h, rows) / (rows * h))
+
+    scale = fit(0)
+    if labelled:  # the band shrinks with the tile, so a second fit that leaves room for it holds
+        scale = fit(band_height(max(1, int(h * scale))))
+    th, tw = max(1, int(h * scale)), max(1, int(w * scale))
+    if not labelled:
+        return th, tw, 0
+    # Only a `max_side` too small for legible labels gets here with too little room: thinner bands.
+    return th, tw, max(1, min(band_height(th), (max_side - GAP * (rows - 1)) // rows - th))
 
 
 def build_composite(
@@ -42,17 +76,16 @@ def build_composite(
     n = len(frames)
     rows, cols = grid_shape(n)
     h, w = frames[0].shape[:2]
-    scale = min(1.0, (max_side - GAP * (cols - 1)) / (cols * w), (max_side - GAP * (rows - 1)) / (rows * h))
-    th, tw = max(1, int(h * scale)), max(1, int(w * scale))
-    canvas = np.full((rows * th + GAP * (rows - 1), cols * tw + GAP * (cols - 1), 3), 255, np.uint8)
+    th, tw, bh = _tile_size(h, w, rows, cols, max_side, timesteps is not None)
+    pitch_y, pitch_x = bh + th + GAP, tw + GAP
+    canvas = np.full((rows * pitch_y - GAP, cols * pitch_x - GAP, 3), 255, np.uint8)
     for i, frame in enumerate(frames):
         tile = frame if (th, tw) == (h, w) else cv2.resize(frame, (tw, th), interpolation=cv2.INTER_AREA)
-        tile = np.ascontiguousarray(tile)
-        if timesteps is not None:
-            _label(tile, f"t={timesteps[i]}")
         r, c = divmod(i, cols)
-        y, x = r * (th + GAP), c * (tw + GAP)
-        canvas[y : y + th, x : x + tw] = tile
+        y, x = r * pitch_y, c * pitch_x
+        if timesteps is not None:
+            canvas[y : y + bh, x : x + tw] = _band(f"t={timesteps[i]}", th, tw, bh)
+        canvas[y + bh : y + bh + th, x : x + tw] = tile
     return canvas
 
 

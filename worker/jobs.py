@@ -25,6 +25,7 @@ from alva.store import Keys, utcnow
 from worker.cache import AnswerCache
 from worker.classes import JobHandedBack
 from worker.composite import COMPOSITE_VERSION, build_composite, decode_frames, encode_image
+from prompts import DEFAULT_SCENE
 from worker.prompts import prompt_version, stage1_prompt, stage2_prompt
 from worker.scoring import parse_score
 from worker.vlm import get_vlm
@@ -134,6 +135,7 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
         index,
         use_actions=options["use_actions"],
         use_timesteps=options["use_timesteps"],
+        scene_name=options.get("scene", DEFAULT_SCENE),  # records from before the option: the default
     )
     summary, latency, cached, image = _answer(
         redis, keys.prefix, vlm, "stage1", prompt, [layout, *encoded], composite, settings.vlm_max_tokens_stage1,
@@ -175,7 +177,8 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
     if failures:
         return finalize(redis, keys, assessment_id, "failed", vlm=vlm, error="Stage 1 failed: " + "; ".join(failures))
 
-    prompt = stage2_prompt(meta["instruction"], summaries)
+    options = meta["options"]
+    prompt = stage2_prompt(meta["instruction"], summaries, options["use_timesteps"], options.get("scene", DEFAULT_SCENE))
     response, latency, cached, _ = _answer(
         redis, keys.prefix, vlm, "stage2", prompt, [], lambda: [], settings.vlm_max_tokens_stage2,
         meta["options"].get("cache", True),

@@ -80,7 +80,7 @@ _POST_ERRORS = {
         401: "Missing or wrong API key (when ALVA_API_KEY is set).",
         404: "`a` or `b` names no assessment (never existed, or expired).",
         409: "An assessment's Stage-1 summaries are not all ready (retry later), or one of its segments failed (never).",
-        422: "Malformed body, `a` equal to `b`, or the two assessments have different instructions.",
+        422: "Malformed body, `a` equal to `b`, or the two assessments have different instructions, scenes or use_timesteps.",
         503: "The queue (Redis) cannot be reached; nothing was stored.",
     }.items()
 }
@@ -137,6 +137,12 @@ def post_compare(body: CompareIn, response: Response, redis: RedisDep, keys: Key
             f"b: its instruction ({meta_b['instruction']!r}) differs from a's ({meta_a['instruction']!r}); "
             "a preference compares two attempts at one instruction"
         )
+    for option in ("scene", "use_timesteps"):  # what Ψ_P shows of both: one prompt, one setting
+        if meta_a["options"].get(option) != meta_b["options"].get(option):
+            raise InvalidTrajectory(
+                f"b: its options.{option} ({meta_b['options'].get(option)!r}) differs from a's "
+                f"({meta_a['options'].get(option)!r}); compare two assessments made with the same {option}"
+            )
     cid = uuid.uuid4().hex
     meta = {
         "id": cid,

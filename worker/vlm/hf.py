@@ -22,7 +22,7 @@ from worker.vlm.base import VLMError
 class HFVLM:
     provider = "hf"
 
-    def __init__(self, model: str, device: str = "cpu", temperature: float = 0.0):
+    def __init__(self, model: str, device: str = "cpu", temperature: float | None = None):
         self.model = model
         self.device = device
         self.temperature = temperature
@@ -52,11 +52,16 @@ class HFVLM:
         )
         inputs = self._processor(text=chat, images=pil_images or None, return_tensors="pt")
         inputs = inputs.to(self._model.device, dtype=self._model.dtype)  # casts only the float tensors
-        sampling = {"do_sample": True, "temperature": self.temperature} if self.temperature > 0 else {"do_sample": False}
         with self._lock, torch.inference_mode():
-            out = self._model.generate(**inputs, max_new_tokens=max_tokens, **sampling)
+            out = self._model.generate(**inputs, max_new_tokens=max_tokens, **self.decoding())
         new_tokens = out[0, inputs["input_ids"].shape[1] :]
         return self._processor.decode(new_tokens, skip_special_tokens=True)
+
+    def decoding(self) -> dict:
+        """generate() overrides: none when no temperature is set (the model's own generation config)."""
+        if self.temperature is None:
+            return {}
+        return {"do_sample": True, "temperature": self.temperature} if self.temperature > 0 else {"do_sample": False}
 
 
 def _load(model: str):

@@ -73,7 +73,7 @@ class OpenAIVLM:
         max_attempts: int = 5,
         backoff_s: float = 1.0,
         backoff_max_s: float = 30.0,
-        temperature: float = 0.0,
+        temperature: float | None = None,
         limiter: SharedLimiter | None = None,
         metrics: SharedMetrics | None = None,
     ):
@@ -129,8 +129,9 @@ class OpenAIVLM:
             "model": self.model,
             "messages": [{"role": "user", "content": content}],
             "max_tokens": max_tokens,
-            "temperature": self.temperature,
         }
+        if self.temperature is not None:  # unset: the provider's default decoding (the paper's setting)
+            body["temperature"] = self.temperature
         return self.retrying(self._attempt, body)
 
     def _attempt(self, body: dict) -> str:
