@@ -54,8 +54,12 @@ def scene(name: str = DEFAULT_SCENE) -> dict[str, str]:
 
 
 def quoted(text: str) -> str:
-    """User text as one JSON string literal: delimited, escaped, always one line."""
-    return json.dumps(text, ensure_ascii=False)
+    """User text as one JSON string literal: delimited, escaped, always one line.
+
+    JSON escapes quotes, backslashes and C0 controls but leaves DEL, C1 and U+2028/U+2029 as they
+    are, so those are escaped too.
+    """
+    return escape_controls(json.dumps(text, ensure_ascii=False))
 
 
 def escape_controls(text: str) -> str:
