@@ -86,6 +86,17 @@ def test_text_only_prompt(vlm, generated):
     assert call["inputs"].get("pixel_values") is None
 
 
+def test_decoding_is_the_models_own_unless_a_temperature_is_set(vlm, generated, monkeypatch):
+    assert vlm.temperature is None  # ALVA_VLM_TEMPERATURE unset: the model's generation config decides
+    vlm.complete("Score?", [], max_tokens=2)
+    assert not {"do_sample", "temperature"} & set(generated[0]["inputs"])
+    for temperature, overrides in ((0.0, {"do_sample": False}), (0.7, {"do_sample": True, "temperature": 0.7})):
+        monkeypatch.setattr(vlm, "temperature", temperature)
+        vlm.complete("Score?", [], max_tokens=2)
+        sent = generated[-1]["inputs"]
+        assert {k: sent[k] for k in ("do_sample", "temperature") if k in sent} == overrides
+
+
 def test_sampling_when_temperature_is_set(model_dir):
     vlm = make_vlm(Settings(vlm_provider="hf", vlm_model=str(model_dir), vlm_temperature=0.7))
     assert isinstance(vlm.complete("Score?", [jpeg()], max_tokens=3), str)

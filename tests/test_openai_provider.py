@@ -23,7 +23,8 @@ def test_sends_chat_completions_with_data_url_images(fake_vlm):
     answer = make(fake_vlm).complete("describe", [JPEG, PNG], max_tokens=77)
     assert answer == "the agent turned left"
     (call,) = fake_vlm.calls
-    assert call.body["model"] == "fake-vlm" and call.body["max_tokens"] == 77 and call.body["temperature"] == 0.0
+    assert call.body["model"] == "fake-vlm" and call.body["max_tokens"] == 77
+    assert "temperature" not in call.body  # none set: the provider's default decoding
     assert call.images == [
         "data:image/jpeg;base64," + base64.b64encode(JPEG).decode(),
         "data:image/png;base64," + base64.b64encode(PNG).decode(),
