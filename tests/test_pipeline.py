@@ -17,6 +17,7 @@ import pytest
 from PIL import Image
 
 from support import action_names, make_frames, npz_bytes, png_bytes, wait_until
+from worker.composite import band_height
 
 
 def post_npz(client, frames, actions, instruction="pick up the ball, then open the door", options=None):
@@ -52,7 +53,7 @@ def test_fifty_actions_done_with_what_the_vlm_was_sent(stack, fake_vlm):
     assert result["stage2"]["response"] == "3" and result["error"] is None
     assert result["provider"] == "openai" and result["model"] == "fake-vlm" and len(result["prompt_version"]) == 12
     assert result["metadata"] == {"episode": 7}
-    assert result["options"] == {"segment_length": 10, "use_actions": True, "use_timesteps": True, "cache": True}
+    assert result["options"] == {"segment_length": 10, "use_actions": True, "use_timesteps": True, "scene": "household", "cache": True}
     assert result["finished_at"] >= result["created_at"]
 
     stage1 = sorted(fake_vlm.stage_calls(1), key=lambda c: int(re.search(r"timesteps (\d+)", c.prompt).group(1)))
@@ -78,7 +79,8 @@ def test_composite_image_is_what_the_vlm_saw(stack, fake_vlm):
         sent = {base64.b64decode(c.images[0].split(",", 1)[1]) for c in fake_vlm.stage_calls(1)}
         assert image.content in sent
         decoded = cv2.imdecode(np.frombuffer(image.content, np.uint8), cv2.IMREAD_COLOR)
-        assert decoded.shape == (2 * 48 + 4, 2 * 64 + 4, 3)  # frames 9, 10, 11: a 2x2 grid, one tile empty
+        band = band_height(48)  # each frame's timestep label sits in a band above it, not on it
+        assert decoded.shape == (2 * (band + 48) + 4, 2 * 64 + 4, 3)  # frames 9, 10, 11: a 2x2 grid, one tile empty
         assert client.get(f"/assess/{aid}/segments/2/image").status_code == 404
 
 
@@ -124,14 +126,15 @@ def test_ablations_change_what_the_vlm_is_sent(stack, fake_vlm):
         bare_call = fake_vlm.stage_calls(1)[-1]
         full_img = client.get(f"/assess/{full['id']}/segments/0/image").content
         bare_img = client.get(f"/assess/{bare['id']}/segments/0/image").content
-    assert bare["options"] == {"segment_length": 10, "use_actions": False, "use_timesteps": False, "cache": True}
+    assert bare["options"] == {"segment_length": 10, "use_actions": False, "use_timesteps": False, "scene": "household", "cache": True}
     assert "MoveAhead" in full_call.prompt and "MoveAhead" not in bare_call.prompt
     assert "labelled with its timestep" in full_call.prompt and "t=" not in bare_call.prompt
     a = cv2.imdecode(np.frombuffer(full_img, np.uint8), cv2.IMREAD_COLOR).astype(int)
     b = cv2.imdecode(np.frombuffer(bare_img, np.uint8), cv2.IMREAD_COLOR).astype(int)
-    assert a.shape == b.shape
-    assert np.abs(a[:14, :30] - b[:14, :30]).mean() > 20  # a label in the first tile's corner
-    assert np.abs(a[20:48, 40:64] - b[20:48, 40:64]).mean() < 3  # and not elsewhere in the tile
+    band = band_height(48)  # the labels sit in a band above each tile (a 2x2 grid here), never on it
+    assert a.shape == (b.shape[0] + 2 * band, b.shape[1], 3)
+    assert (a[:band, :64] < 128).any() and (a[:band, :64] > 200).mean() > 0.5  # dark text on white: a label
+    assert np.abs(a[band : band + 48, :64] - b[:48, :64]).mean() < 3  # and the whole first tile, as without labels
 
 
 def test_segment_length_option(stack, fake_vlm):
