@@ -25,11 +25,11 @@ import httpx
 import numpy as np
 import pytest
 from PIL import Image
+from support import Stack, action_names, base_env, png_bytes, wait_until
 
 from alva.processes import Supervisor
 from alva.redis_server import free_port
 from alva.settings import Settings
-from support import Stack, action_names, base_env, png_bytes, wait_until
 from worker.composite import GAP, grid_shape
 from worker.vlm.openai import OpenAIVLM
 
@@ -127,7 +127,7 @@ def test_no_frame_index_reaches_the_vlm_without_timesteps(client, fake_vlm):
     assert len(stage1) == 9 and len(stage2) == 4  # 3 x 3 segments; 3 scores and 1 comparison
     for call in stage1 + stage2:
         text = call.prompt
-        assert "t=" not in text and not re.search(r"timestep|\bframes? \d|\d+\s*(-|to)\s*\d+", text, re.I), text
+        assert "t=" not in text and not re.search(r"timestep|\bframes? \d|\d+\s*(-|to)\s*\d+", text, re.IGNORECASE), text
     for call in stage1:  # numbers: the frame count (5), the segment number (1-3), the actions' numbers (1-4)
         assert numbers(call.prompt) <= {5} | {1, 2, 3} | {1, 2, 3, 4}, call.prompt
         image = composite_of(call)  # and no label band: exactly the grid of frames
@@ -268,7 +268,7 @@ def test_alva_eval_on_collected_babyai_data_sends_the_gridworld_scene(stack, fak
     assert ds.info["scene"] == "gridworld"
     cmd = [sys.executable, "-m", "alva", "eval", "run", str(root), "--url", stack.url, "--out", str(tmp_path / "run"),
            "--no-progress", "--poll-wait", "0.5"]
-    done = subprocess.run(cmd, env={**os.environ, "PYTHONUNBUFFERED": "1"}, capture_output=True, text=True, timeout=120)
+    done = subprocess.run(cmd, env={**os.environ, "PYTHONUNBUFFERED": "1"}, capture_output=True, text=True, timeout=120, check=False)
     assert done.returncode == 0, done.stdout + done.stderr
     assert f"{len(ds)} done" in done.stdout, done.stdout
     stage1, stage2 = fake_vlm.stage_calls(1), fake_vlm.stage_calls(2)  # (equal Stage-2 prompts share a cached answer)

@@ -174,7 +174,7 @@ def test_ablation_flags_change_what_the_vlm_is_sent_as_documented(eval_stack, fa
     segment0 = next(c for c in seen["F6-both"] if "timesteps 0 to 5" in c.prompt)
     assert "The actions executed between consecutive frames were:" in segment0.prompt
     assert "- t=0 -> t=1: MoveAhead" in segment0.prompt and "each labelled with its timestep t" in segment0.prompt
-    segment0 = next(c for c in seen["F6-actions"] if "timesteps 0 to 5" in c.prompt)
+    segment0 = next(c for c in seen["F6-actions"] if "segment 1 of the episode" in c.prompt)  # no frame range without timesteps
     assert "1. MoveAhead" in segment0.prompt and "t=0 ->" not in segment0.prompt
     assert "each labelled with its timestep" not in segment0.prompt
     for name in ("F6-timesteps", "F6-video"):
