@@ -72,7 +72,7 @@ def test_any_input_change_misses(stack, fake_vlm, change):
         final(client, post(client, frames, actions, instruction))
         if change == "frames":
             frames = frames.copy()
-            frames[2, 30:34, 40:44] = 255 - frames[2, 30:34, 40:44]  # (the top-left corner is under the label)
+            frames[2, 30:34, 40:44] = 255 - frames[2, 30:34, 40:44]  # (any pixel: none is under a label)
         elif change == "actions":
             actions = actions[:-1] + ["Done"]
         elif change == "instruction":
