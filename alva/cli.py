@@ -146,7 +146,8 @@ def assess(
     instruction: Optional[str] = typer.Option(None, help="The instruction (else from the .npz or instruction.txt)."),
     segment_length: Optional[int] = typer.Option(None, help="Frames per segment (default: the service's, 10)."),
     no_actions: bool = typer.Option(False, "--no-actions", help="Leave the action list out of the prompts."),
-    no_timesteps: bool = typer.Option(False, "--no-timesteps", help="Leave the timestep labels out of the composites."),
+    no_timesteps: bool = typer.Option(False, "--no-timesteps", help="Leave every timestep out: no labels on the composites, no frame indices in the prompts."),
+    scene: Optional[str] = typer.Option(None, help="The setting the prompts describe: household (the service's default) or gridworld."),
     timeout: float = typer.Option(600, help="Seconds to wait for the result."),
     api_key: Optional[str] = typer.Option(None, envvar="ALVA_API_KEY", help="Bearer token, when the service needs one."),
     as_json: bool = typer.Option(False, "--json", help="Print the raw result JSON."),
@@ -168,6 +169,8 @@ def assess(
         options["use_actions"] = False
     if no_timesteps:
         options["use_timesteps"] = False
+    if scene is not None:
+        options["scene"] = scene  # checked by the service (422 naming the scenes)
     headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
     try:
         with httpx.Client(base_url=url, headers=headers, timeout=60) as http:

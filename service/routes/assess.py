@@ -13,6 +13,7 @@ from starlette.exceptions import HTTPException
 from starlette.formparsers import MultiPartException
 
 from alva.store import FINAL_STATUSES, assemble
+from prompts import SCENES
 from service.deps import AsyncRedisDep, KeysDep, RedisDep, SettingsDep
 from service.errors import InvalidTrajectory, NotFound, PayloadTooLarge, UnsupportedMediaType
 from service.intake import from_form, from_json
@@ -67,6 +68,8 @@ POST_BODY = {
                                 "segment_length": {"type": "integer", "minimum": 2},
                                 "use_actions": {"type": "boolean"},
                                 "use_timesteps": {"type": "boolean"},
+                                "scene": {"type": "string", "enum": list(SCENES)},
+                                "cache": {"type": "boolean"},
                                 "metadata": {},
                             },
                             "additionalProperties": False,
