@@ -2,9 +2,9 @@
 
 `POST /compare {"a": id, "b": id}` enqueues one `compare_pair(comparison_id)` job on the Stage-2
 queue (text only, so it is taken before Stage-1 work). The job reuses both assessments' Stage-1
-summaries from Redis, fills `prompts/stage2_compare.txt` (Ψ_P, built in worker/prompts.py), makes one text-only VLM call and
-applies the strict rule: the answer is valid only if, stripped, it is exactly `A` or `B`;
-anything else makes the comparison `invalid` (never turned into a preference).
+summaries from Redis, fills `prompts/stage2_compare.txt` (Ψ_P, built in worker/prompts.py), makes
+one text-only VLM call and applies the strict rule: the answer is valid only if, stripped, it is
+exactly `A` or `B`; anything else makes the comparison `invalid` (never turned into a preference).
 
 Record `{p}:c:{id}` (see alva/store.py): `meta` (id, a, b, instruction, metadata, created_at),
 `status` (queued → running → done | invalid | failed) and, once final, `result` (JSON).

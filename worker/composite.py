@@ -56,8 +56,8 @@ def _tile_size(h: int, w: int, rows: int, cols: int, max_side: int, labelled: bo
     """(tile height, tile width, band height): the largest tiles (at most 1:1) whose grid fits `max_side`."""
 
     def fit(band: int) -> float:
-        usable_h = max_side - GAP * (rows - 1) - rows * band
-        return min(1.0, (max_side - GAP * (cols - 1)) / (cols * w), max(usable_h, rows) / (rows * h))
+        usable_h = max(rows, max_side - GAP * (rows - 1) - rows * band)  # at least 1 px a row
+        return min(1.0, (max_side - GAP * (cols - 1)) / (cols * w), usable_h / (rows * h))
 
     scale = fit(0)
     if labelled:  # the band shrinks with the tile, so a second fit that leaves room for it holds

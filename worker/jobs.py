@@ -22,10 +22,10 @@ from alva.logs import current_assessment
 from alva.settings import get_settings
 from alva.shared_metrics import STAGE_DURATION, VLM_CALL_DURATION, SharedMetrics
 from alva.store import Keys, utcnow
+from prompts import DEFAULT_SCENE
 from worker.cache import AnswerCache
 from worker.classes import JobHandedBack
 from worker.composite import COMPOSITE_VERSION, build_composite, decode_frames, encode_image
-from prompts import DEFAULT_SCENE
 from worker.prompts import prompt_version, stage1_prompt, stage2_prompt
 from worker.scoring import parse_score
 from worker.vlm import get_vlm
