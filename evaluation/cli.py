@@ -36,6 +36,11 @@ Cache = typer.Option(
     help="Send options.cache: --no-cache asks the service for fresh VLM answers, not its cached ones for identical "
     "inputs [default: the service's]. Cached answers are left out of the latencies either way.",
 )
+Opponents = typer.Option(
+    None, "--opponents", min=1,
+    help="Pairwise mode: compare each trajectory with about K others of its instruction, drawn without the labels "
+    "[default: every pair of an instruction, n(n-1)/2 calls].",
+)
 PollWait = typer.Option(5.0, "--poll-wait", min=0.1, help="Seconds each GET ?wait= holds (Ctrl-C waits for at most this).")
 
 
@@ -92,20 +97,32 @@ def collect(
     tile_size: int = typer.Option(32, "--tile-size", min=4, help="Pixels per grid tile; frames are 7 tiles square (32: 224x224)."),
     name: Optional[str] = typer.Option(None, "--name", help="The data set's name in runs and reports [the folder's name]."),
     force: bool = typer.Option(False, "--force", help="Write into a folder that already holds a data set."),
+    from_checkpoints: Optional[list[Path]] = typer.Option(
+        None, "--from-checkpoints",
+        help="The paper's data: roll out the policies a trainer run kept at several training stages (RUN_DIR/snapshots/, "
+        "or its checkpoint.pt), natural mix of outcomes. A run folder or a folder of run folders; repeatable. "
+        "Without it: the balanced set of graded controllers.",
+    ),
+    per_workspace: int = typer.Option(500, "--per-workspace", min=1, help="--from-checkpoints: trajectories per workspace (the paper: about 500)."),
+    max_stages: Optional[int] = typer.Option(None, "--max-stages", min=1, help="--from-checkpoints: use at most this many snapshots per run, spread evenly [all]."),
     progress: Optional[bool] = Progress,
 ) -> None:
-    """Roll out controllers of graded skill on the BabyAI workspaces; write .npz files and their labels."""
+    """Roll out controllers on the BabyAI workspaces (graded, balanced; or trained policies at several stages); write .npz files and labels."""
     _need("minigrid")
     from evaluation.collect import collect as do_collect
-    from evaluation.collect import describe
+    from evaluation.collect import collect_from_checkpoints, describe
 
     if (out / "index.jsonl").exists() and not force:
         _err(f"{out} already holds a data set (index.jsonl); pass --force to overwrite it")
         raise typer.Exit(EXIT_BAD)
     names = [w.strip() for w in workspaces.split(",") if w.strip()]
     try:
-        entries, warnings = do_collect(out, names, tasks, per_outcome, seed, max_attempts, max_steps, tile_size, _progress(progress),
-                                       name=name)
+        if from_checkpoints:
+            entries, warnings = collect_from_checkpoints(out, list(from_checkpoints), per_workspace, seed, max_stages,
+                                                         _progress(progress), name=name)
+        else:
+            entries, warnings = do_collect(out, names, tasks, per_outcome, seed, max_attempts, max_steps, tile_size,
+                                           _progress(progress), name=name)
     except ValueError as exc:
         _err(str(exc))
         raise typer.Exit(EXIT_BAD)
@@ -166,7 +183,7 @@ def _finish(summaries: list, what: str = "trajectories") -> int:
 
 
 def _run_one(ds, out: Path, client, config, concurrency, timeout, retry_failed, pairwise, seed, progress, poll_wait,
-             cache: Optional[bool] = None) -> int:
+             cache: Optional[bool] = None, opponents: Optional[int] = None) -> int:
     from evaluation.runner import run_assessments, run_pairs
 
     extra = {"cache": cache} if cache is not None else None
@@ -181,7 +198,7 @@ def _run_one(ds, out: Path, client, config, concurrency, timeout, retry_failed, 
     if code not in (EXIT_OK, EXIT_PENDING) or not pairwise:
         return code
     try:
-        pairs = run_pairs(out, client, concurrency, timeout, seed, None, retry_failed, progress, poll_wait, log=_err)
+        pairs = run_pairs(out, client, concurrency, timeout, seed, opponents, retry_failed, progress, poll_wait, log=_err)
     except ValueError as exc:
         _err(str(exc))
         return EXIT_BAD
@@ -206,6 +223,7 @@ def run(
     progress: Optional[bool] = Progress,
     poll_wait: float = PollWait,
     cache: Optional[bool] = Cache,
+    opponents: Optional[int] = Opponents,
 ) -> None:
     """Assess every trajectory of DATASET (resumable: rerun the same command after an interruption)."""
     from evaluation.runner import RunConfig
@@ -215,7 +233,8 @@ def run(
     out = out or Path("runs") / "eval" / ds.name / config.name
     client = _client(url, api_key, concurrency)
     try:
-        code = _run_one(ds, out, client, config, concurrency, timeout, retry_failed, pairwise, seed, _progress(progress), poll_wait, cache)
+        code = _run_one(ds, out, client, config, concurrency, timeout, retry_failed, pairwise, seed, _progress(progress), poll_wait, cache,
+                        opponents)
     finally:
         client.close()
     raise typer.Exit(code)
@@ -254,6 +273,7 @@ def sweep(
     progress: Optional[bool] = Progress,
     poll_wait: float = PollWait,
     cache: Optional[bool] = Cache,
+    opponents: Optional[int] = Opponents,
 ) -> None:
     """Run the data set under every configuration of the sweep (each run resumable), then report."""
     from evaluation.runner import RunConfig, now
@@ -275,7 +295,7 @@ def sweep(
         for config in configs:
             with_pairs = pairwise and config == RunConfig(base_length)
             code = max(code, _run_one(ds, out / config.name, client, config, concurrency, timeout, retry_failed,
-                                      with_pairs, seed, _progress(progress), poll_wait, cache))
+                                      with_pairs, seed, _progress(progress), poll_wait, cache, opponents))
             if code not in (EXIT_OK, EXIT_PENDING):
                 raise typer.Exit(code)
     finally:

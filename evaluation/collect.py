@@ -19,6 +19,7 @@ The ground truth comes from BabyAI's own verifiers (`info["subtasks_done"]`, `in
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -205,3 +206,140 @@ def describe(entries: list[dict]) -> str:
         lines.append(f"{ws:<16} {row['success']:>8} {row['partial']:>8} {row['failure']:>8}")
     return "\n".join(lines)
 
+
+
+# --- the paper's data: controllers at different training stages ------------------------------
+
+
+def find_policy_runs(paths: list[Path]) -> list[Path]:
+    """Trainer run folders (config.json + snapshots/ or checkpoint.pt), given or anywhere below."""
+    found: list[Path] = []
+    for p in map(Path, paths):
+        candidates = [p] if (p / "config.json").is_file() else sorted(c.parent for c in p.rglob("config.json")) if p.is_dir() else []
+        runs = [c for c in candidates if (c / "snapshots").is_dir() or (c / "checkpoint.pt").is_file()]
+        if not runs:
+            raise ValueError(f"{p}: no trainer run folder here (config.json with snapshots/ or checkpoint.pt); "
+                             "train with `alva train --set snapshots=true` to keep the policy of every evaluation point")
+        found += runs
+    return list(dict.fromkeys(found))
+
+
+def policy_stages(run_dir: Path, max_stages: int | None = None) -> list[Path]:
+    """The run's policy snapshots in training order (spread evenly when there are more than
+    `max_stages`), or its last checkpoint when it kept none."""
+    snaps = sorted((run_dir / "snapshots").glob("step_*.pt")) if (run_dir / "snapshots").is_dir() else []
+    if not snaps:
+        return [run_dir / "checkpoint.pt"]
+    if max_stages and len(snaps) > max_stages:
+        keep = np.unique(np.linspace(0, len(snaps) - 1, max_stages).round().astype(int))
+        snaps = [snaps[i] for i in keep]
+    return snaps
+
+
+class Policy:
+    """A trainer policy loaded from a snapshot or checkpoint, acting as it did in training."""
+
+    def __init__(self, cfg, path: Path):
+        import torch
+
+        from trainer.features import FeatureSpec, MissionTokenizer
+
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        self.path = path
+        self.spec = FeatureSpec.from_dict(state["spec"])
+        self.tokenizer = MissionTokenizer(cfg.mission_max_len, cfg.hash_buckets)
+        self.cfg = cfg
+        self.env_steps = int(state.get("counters", {}).get("env_steps") or (state.get("metrics") or {}).get("env_steps") or 0)
+        self.success_rate = (state.get("metrics") or {}).get("success_rate")
+        self.agent = None
+        self._state = state["agent"]
+
+    def bind(self, num_actions: int) -> None:
+        from trainer.iql import IQLAgent
+
+        self.agent = IQLAgent(self.spec, num_actions, self.tokenizer.size, self.cfg.iql())
+        self.agent.load_state_dict(self._state)
+        self.agent.eval()
+
+
+def rollout_policy(env, policy: Policy, task: int, seed: int, generator) -> dict:
+    """One episode of the policy on `task`, actions sampled as in training (softmax / temperature)."""
+    from trainer.loop import EpisodeRecorder, contexts
+
+    obs, info = env.reset(seed=seed, options={"task": task})
+    rec = EpisodeRecorder(policy.spec, keep_frames=True)
+    rec.start(obs, info)
+    names = list(env.get_wrapper_attr("action_names"))
+    terminated = truncated = False
+    while not (terminated or truncated):
+        ctx = contexts([rec], policy.cfg.context_len, len(names), policy.tokenizer)
+        action = int(policy.agent.act(ctx, temperature=policy.cfg.sample_temperature, generator=generator)[0])
+        obs, _, terminated, truncated, info = env.step(action)
+        rec.step(action, obs)
+    return {"frames": np.stack(rec.frames), "actions": [names[a] for a in rec.actions], "info": info,
+            "instruction": rec.mission}
+
+
+def collect_from_checkpoints(
+    out: Path,
+    run_dirs: list[Path],
+    per_workspace: int = 500,
+    seed: int = 0,
+    max_stages: int | None = None,
+    progress: bool = True,
+    name: str | None = None,
+) -> tuple[list[dict], list[str]]:
+    """The paper's data (Section 4.3): trajectories of the policies a training run kept at several
+    stages, about `per_workspace` per workspace, tasks in turn, stages in turn: the outcomes
+    come as they come (no balancing). Returns (index entries, warnings)."""
+    import torch
+    from tqdm import tqdm
+
+    from trainer.config import config_from_dict
+    from trainer.loop import make_envs
+
+    out = Path(out)
+    runs = find_policy_runs(run_dirs)
+    by_workspace: dict[str, list[tuple[object, Path]]] = {}
+    for run in runs:
+        cfg = config_from_dict(json.loads((run / "config.json").read_text()))
+        for stage in policy_stages(run, max_stages):
+            by_workspace.setdefault(cfg.workspace, []).append((cfg, stage))
+    warnings = [f"{run}: no snapshots/, only its last checkpoint (one training stage); train with --set snapshots=true"
+                for run in runs if not (run / "snapshots").is_dir()]
+    entries: list[dict] = []
+    stages_info: dict[str, list[dict]] = {}
+    with tqdm(total=per_workspace * len(by_workspace), unit="traj", desc="collect", disable=not progress) as bar:
+        for wi, (ws, stages) in enumerate(sorted(by_workspace.items())):
+            policies = [Policy(cfg, path) for cfg, path in stages]
+            env = make_envs(stages[0][0], 1, render_rgb=True)[0]
+            num_tasks = int(env.get_wrapper_attr("num_tasks"))
+            for p in policies:
+                p.bind(env.action_space.n)
+            stages_info[ws] = [{"file": str(p.path), "env_steps": p.env_steps, "success_rate": p.success_rate} for p in policies]
+            ws_name = ws.split("/")[-1].removesuffix("-v0")
+            for k in range(per_workspace):
+                policy, task = policies[k % len(policies)], (k // len(policies)) % num_tasks
+                episode_seed = _seed(seed, wi, task, k)
+                run = rollout_policy(env, policy, task, episode_seed, torch.Generator().manual_seed(episode_seed))
+                info = run["info"]
+                label = {"workspace": ws_name, "task": task, "subtasks_done": int(info["subtasks_done"]),
+                         "num_subtasks": len(info["subtasks"]), "success": bool(info["success"])}
+                tid = f"{ws_name}-{k:04d}"
+                rel = f"trajectories/{tid}.npz"
+                write_trajectory(out / rel, run["frames"], run["actions"], run["instruction"])
+                entries.append({"id": tid, "file": rel, **label, "instruction": run["instruction"],
+                                "subtasks": list(info["subtasks"]), "num_actions": len(run["actions"]),
+                                "controller": f"policy@{policy.env_steps}", "stage_env_steps": policy.env_steps,
+                                "checkpoint": policy.path.name, "seed": episode_seed})
+                bar.update(1)
+            env.close()
+    info = {
+        "name": name or out.name,
+        "source": "alva eval collect --from-checkpoints (trainer policies at several training stages)",
+        "params": {"runs": [str(r) for r in runs], "per_workspace": per_workspace, "seed": seed, "max_stages": max_stages},
+        "stages": stages_info,
+        "count": len(entries),
+    }
+    write_index(out, entries, info)
+    return entries, warnings

@@ -17,6 +17,14 @@ Definitions (docs/evaluation.md):
   accuracy = correct / pairs (an invalid answer is not correct), accuracy_decided = correct /
   valid answers. The evaluative scores are scored on the very same pairs (the higher score is
   the implied preference; equal scores are a tie, an invalid score makes the pair undecided).
+- Across workspaces (the paper's Tables 3 and 4): each metric per workspace, then the mean and
+  the population standard deviation (ddof=0, as the trainer's tables) over the workspaces where it
+  is defined; the pooled figures (one confusion matrix over all trajectories) are kept apart.
+- Preference feedback in Table 4's terms (`preference_classification`): the pairs are drawn
+  without looking at the labels (every pair of one instruction, or K opponents each), and a
+  trajectory is predicted successful when it is preferred in every valid comparison it took part
+  in (the top of the preference signal, as score 3 is the top of the evaluative one); then the
+  same confusion matrix and metrics as the evaluative scores.
 """
 
 from __future__ import annotations
@@ -77,14 +85,37 @@ def binary_metrics(records: list[dict], success_score: int = SUCCESS_SCORE) -> d
     }
 
 
+ACROSS_KEYS = ("accuracy", "precision", "recall", "f1", "fpr", "invalid_share")
+
+
+def across_workspaces(per_workspace: dict[str, dict], keys: Iterable[str] = ACROSS_KEYS) -> dict:
+    """Mean and population std (ddof=0) over workspaces of each metric, where it is defined.
+
+    `n` says over how many workspaces: a workspace whose metric is undefined (say, precision
+    with no predicted success) is left out of that metric's mean, never counted as 0.
+    """
+    out = {}
+    for k in keys:
+        values = [m[k] for m in per_workspace.values() if m.get(k) is not None]
+        out[k] = {
+            "mean": float(np.mean(values)) if values else None,
+            "std": float(np.std(values)) if values else None,
+            "n": len(values),
+            "of": len(per_workspace),
+        }
+    return out
+
+
 def evaluative_metrics(records: list[dict], success_score: int = SUCCESS_SCORE) -> dict:
-    """`overall` and `per_workspace` binary metrics."""
+    """`overall` (pooled), `per_workspace` binary metrics, and their mean ± std `across_workspaces`."""
     workspaces = sorted({r["label"]["workspace"] for r in records})
+    per_workspace = {
+        ws: binary_metrics([r for r in records if r["label"]["workspace"] == ws], success_score) for ws in workspaces
+    }
     return {
         "overall": binary_metrics(records, success_score),
-        "per_workspace": {
-            ws: binary_metrics([r for r in records if r["label"]["workspace"] == ws], success_score) for ws in workspaces
-        },
+        "per_workspace": per_workspace,
+        "across_workspaces": across_workspaces(per_workspace),
     }
 
 
@@ -217,3 +248,72 @@ def implied_preference_metrics(pairs: list[dict], records: dict[str, dict]) -> d
         "accuracy_ties_half": _ratio(correct + 0.5 * ties, n),
         "tie_share": _ratio(ties, n),
     }
+
+
+def preference_verdicts(pairs: list[dict]) -> dict[str, dict]:
+    """Per trajectory: its label, valid comparisons won and lost, and invalid ones.
+
+    Failed or refused comparisons are left out; an invalid answer names no winner, so it counts
+    for neither trajectory (only in `invalid`).
+    """
+    out: dict[str, dict] = {}
+    for p in pairs:
+        if p["status"] in ("failed", "rejected"):
+            continue
+        for side, other in (("a", "b"), ("b", "a")):
+            v = out.setdefault(p[side], {"label": p[f"label_{side}"], "won": 0, "lost": 0, "invalid": 0})
+            if p["status"] != "done":
+                v["invalid"] += 1
+            elif p["preferred"] == side:
+                v["won"] += 1
+            else:
+                v["lost"] += 1
+    return out
+
+
+def preference_classification(pairs: list[dict]) -> dict:
+    """Accuracy, precision, recall, F1 of preference feedback, as Table 4 reports them.
+
+    A trajectory is predicted successful when it is preferred in every valid comparison it took
+    part in (won >= 1, lost == 0); one with no valid comparison is `invalid` (left out of the
+    confusion matrix, counted in the invalid share). Then `evaluative_metrics` over these
+    predictions: pooled, per workspace, and mean ± std across workspaces.
+    """
+    records = []
+    for tid, v in sorted(preference_verdicts(pairs).items()):
+        decided = v["won"] + v["lost"]
+        records.append({
+            "id": tid,
+            "status": "done" if decided else "invalid",
+            "score": (SUCCESS_SCORE if v["lost"] == 0 else 0) if decided else None,
+            "label": v["label"],
+        })
+    return {**evaluative_metrics(records), "trajectories": len(records),
+            "comparisons_per_trajectory": _ratio(sum(2 for p in pairs if p["status"] not in ("failed", "rejected")), len(records))}
+
+
+def stage_latency_by_backbone(records: list[dict]) -> dict[str, dict]:
+    """Table A2: per backbone (`provider / model` of the results), the mean Stage-1 time per
+    trajectory (the sum of its segments' VLM calls, as if queried one after another as the paper
+    did; the service runs them in parallel, so its wall clock is shorter), the mean Stage-2 call,
+    their sum, and Stage 1's share of it. Trajectories with any cached answer are left out.
+    """
+    groups: dict[str, dict[str, list[float]]] = {}
+    for r in records:
+        body = r.get("result")
+        if not body or r["status"] not in ("done", "invalid"):
+            continue
+        segments, s2 = body.get("segments") or [], body.get("stage2") or {}
+        if any(s.get("cached") for s in segments) or s2.get("cached"):
+            continue
+        if s2.get("latency_s") is None or any(s.get("latency_s") is None for s in segments):
+            continue
+        g = groups.setdefault(f"{body.get('provider')} / {body.get('model')}", {"stage1": [], "stage2": []})
+        g["stage1"].append(float(sum(s["latency_s"] for s in segments)))
+        g["stage2"].append(float(s2["latency_s"]))
+    out = {}
+    for backbone, g in sorted(groups.items()):
+        s1, s2 = float(np.mean(g["stage1"])), float(np.mean(g["stage2"]))
+        out[backbone] = {"n": len(g["stage1"]), "stage1_s": s1, "stage2_s": s2, "total_s": s1 + s2,
+                         "stage1_share": _ratio(s1, s1 + s2)}
+    return out

@@ -404,12 +404,20 @@ def pair_key(a: str, b: str) -> str:
     return f"{a}|{b}"
 
 
-def select_pairs(records: Iterable[dict], seed: int = 0, max_pairs_per_instruction: int | None = None) -> list[tuple[str, str]]:
-    """Ordered pairs (shown as A, B) of trajectories with one instruction and different progress.
+def _hash(*keys) -> bytes:
+    return hashlib.sha256("|".join(map(str, keys)).encode()).digest()
 
-    Only trajectories whose assessment has all its Stage-1 summaries take part. Which of the two
-    is shown as A is decided by a hash of (seed, the two ids), so the more advanced trajectory is
-    A about half the time and the choice is the same on every resume.
+
+def select_pairs(records: Iterable[dict], seed: int = 0, opponents: int | None = None) -> list[tuple[str, str]]:
+    """Ordered pairs (shown as A, B) of trajectories with one instruction, chosen without the labels.
+
+    Only trajectories whose assessment has all its Stage-1 summaries take part. Every pair of an
+    instruction's trajectories is compared (a round robin), or, with `opponents` K, each
+    trajectory meets about K others: the members in an order drawn from (seed, id), each paired
+    with the next ceil(K/2) around the circle. The labels play no part (Table 4's per-trajectory
+    metrics need the pairs of equal progress too; the pairwise accuracy scores only the pairs of
+    different progress). Which of the two is shown as A is decided by a hash of (seed, the two
+    ids), so the choice is the same on every resume.
     """
     groups: dict[tuple, list[dict]] = {}
     for r in records:
@@ -420,18 +428,17 @@ def select_pairs(records: Iterable[dict], seed: int = 0, max_pairs_per_instructi
         groups.setdefault((label["workspace"], instruction), []).append(r)
     pairs = []
     for key in sorted(groups):
-        members = sorted(groups[key], key=lambda r: r["id"])
-        chosen = []
-        for i, x in enumerate(members):
-            for y in members[i + 1 :]:
-                if x["label"]["subtasks_done"] == y["label"]["subtasks_done"]:
-                    continue
-                a, b = x["id"], y["id"]
-                flip = hashlib.sha256(f"{seed}|{a}|{b}".encode()).digest()[0] & 1
-                chosen.append((b, a) if flip else (a, b))
-        if max_pairs_per_instruction is not None:
-            chosen = chosen[:max_pairs_per_instruction]
-        pairs.extend(chosen)
+        ids = sorted(r["id"] for r in groups[key])
+        n = len(ids)
+        if opponents is None or opponents >= n - 1:
+            edges = [(ids[i], ids[j]) for i in range(n) for j in range(i + 1, n)]
+        else:
+            ring = sorted(ids, key=lambda t: _hash(seed, "ring", t))
+            hops = max(1, -(-opponents // 2))
+            edges = list(dict.fromkeys(tuple(sorted((ring[i], ring[(i + h) % n]))) for i in range(n) for h in range(1, hops + 1)))
+        for a, b in edges:
+            flip = _hash(seed, a, b)[0] & 1
+            pairs.append((b, a) if flip else (a, b))
     return pairs
 
 
@@ -441,7 +448,7 @@ def run_pairs(
     concurrency: int = 8,
     timeout_s: float = 600.0,
     seed: int = 0,
-    max_pairs_per_instruction: int | None = None,
+    opponents: int | None = None,
     retry_failed: bool = False,
     progress: bool = True,
     poll_s: float = 5.0,
@@ -452,16 +459,16 @@ def run_pairs(
     if not store.exists():
         raise ValueError(f"{out}: no run here; the pairwise mode compares the trajectories of an evaluative run")
     with store.locked():
-        return _run_pairs(store, client, concurrency, timeout_s, seed, max_pairs_per_instruction, retry_failed, progress,
+        return _run_pairs(store, client, concurrency, timeout_s, seed, opponents, retry_failed, progress,
                           poll_s, log)
 
 
-def _run_pairs(store, client, concurrency, timeout_s, seed, max_pairs_per_instruction, retry_failed, progress, poll_s,
+def _run_pairs(store, client, concurrency, timeout_s, seed, opponents, retry_failed, progress, poll_s,
                log) -> RunSummary:
     from tqdm import tqdm
 
     records = store.results()
-    pairs = select_pairs(records.values(), seed, max_pairs_per_instruction)
+    pairs = select_pairs(records.values(), seed, opponents)
     done = store.pairs()
     pending = store.pairs_pending()
     retry = ("failed", "rejected") if retry_failed else ()

@@ -70,6 +70,7 @@ class TrainConfig:
     eval_episodes_per_task: int = 1
     eval_greedy: bool = True
     checkpoint_every_steps: int = 50_000
+    snapshots: bool = False  # keep the policy of every evaluation point in snapshots/ (for `alva eval collect --from-checkpoints`)
     final_drain_s: float = 60.0  # at the end, wait this long for pending rewards
 
     # --- the evaluators --------------------------------------------------------------------

@@ -349,6 +349,8 @@ class Trainer:
         self.best_success = max(self.best_success, ev["success_rate"])
         self._last_eval_at = (self.env_steps, self.updates)
         self._last_row = row
+        if self.cfg.snapshots:
+            self.save_snapshot(row)
         return row
 
     # -- the loop ----------------------------------------------------------------------------------
@@ -465,6 +467,13 @@ class Trainer:
         tmp = path.with_suffix(".tmp")
         torch.save(state, tmp)
         os.replace(tmp, path)
+        return path
+
+    def save_snapshot(self, row: dict) -> Path:
+        """The policy at this evaluation point, with its metrics: snapshots/step_<env steps>.pt."""
+        path = self.run_dir / "snapshots" / f"step_{self.env_steps:09d}.pt"
+        path.parent.mkdir(exist_ok=True)
+        torch.save({"agent": self.agent.state_dict(), "spec": self.spec.to_dict(), "metrics": row}, path)
         return path
 
     def _load(self, path: Path) -> None:
