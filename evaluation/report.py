@@ -21,7 +21,9 @@ from evaluation.metrics import (
     evaluative_metrics,
     implied_preference_metrics,
     latency_metrics,
+    preference_classification,
     preference_metrics,
+    stage_latency_by_backbone,
 )
 from evaluation.runner import ABLATION_LABELS, ABLATIONS, RunConfig, RunStore
 
@@ -102,6 +104,61 @@ def table(header: list[str], rows: list[list]) -> str:
 
 def yes(flag: bool) -> str:
     return "yes" if flag else "no"
+
+
+def pct(x) -> str:
+    return "—" if x is None else f"{100 * x:.1f}"
+
+
+def pm(cell: dict) -> str:
+    """A mean ± std over workspaces, in %, as the paper prints it; (n/of) when a workspace had it undefined."""
+    if cell["mean"] is None:
+        return "—"
+    text = f"{100 * cell['mean']:.1f} ± {100 * cell['std']:.1f}"
+    return text if cell["n"] == cell["of"] else f"{text} ({cell['n']}/{cell['of']} ws)"
+
+
+PAPER_METRICS = ("accuracy", "precision", "recall", "f1")
+PAPER_HEADER = ["Acc. (%)", "Prec. (%)", "Rec. (%)", "F1 (%)"]
+
+
+def across_row(m: dict) -> list[str]:
+    """accuracy, precision, recall, F1: mean ± std over workspaces (Tables 3 and 4)."""
+    return [pm(m["across_workspaces"][k]) for k in PAPER_METRICS]
+
+
+def pooled_row(m: dict) -> list[str]:
+    return [pct(m["overall"][k]) for k in PAPER_METRICS]
+
+
+def table3(runs: list[Run], metrics: dict, base: Run) -> str:
+    """The ablations at the base F, as Table 3: mean ± std over workspaces, then the pooled figures."""
+    rows = [[ABLATION_LABELS[r.config.ablation]] + across_row(metrics[r.name]["evaluative"])
+            for r in runs if r.config.segment_length == base.config.segment_length]
+    pooled = [[ABLATION_LABELS[r.config.ablation] + " (pooled)"] + pooled_row(metrics[r.name]["evaluative"])
+              for r in runs if r.config.segment_length == base.config.segment_length]
+    return table(["configuration"] + PAPER_HEADER, rows + pooled)
+
+
+def table4(base: Run, metrics: dict) -> str | None:
+    """Evaluative against preference feedback, as Table 4 (per-trajectory success classification)."""
+    m = metrics[base.name]
+    if "preference_classification" not in m:
+        return None
+    p, e = m["preference_classification"], m["evaluative"]
+    rows = [["preference-based"] + across_row(p), ["evaluative"] + across_row(e),
+            ["preference-based (pooled)"] + pooled_row(p), ["evaluative (pooled)"] + pooled_row(e)]
+    return table(["feedback type"] + PAPER_HEADER, rows)
+
+
+def table_a2(runs: list[Run], metrics: dict) -> str:
+    """Table A2: per backbone and run, Stage 1 per trajectory, Stage 2, total, Stage 1's share."""
+    rows = []
+    for r in runs:
+        for backbone, t in metrics[r.name]["stage_latency"].items():
+            rows.append([f"`{backbone}`", f"`{r.name}`", t["n"], f"{t['stage1_s']:.3f}", f"{t['stage2_s']:.3f}",
+                         f"{t['total_s']:.3f}", pct(t["stage1_share"])])
+    return table(["VLM", "run", "trajectories", "Stage 1 (s)", "Stage 2 (s)", "Total (s)", "Stage 1 share (%)"], rows)
 
 
 # --- figures ----------------------------------------------------------------------------------
@@ -237,9 +294,11 @@ def compute(runs: list[Run]) -> dict:
             "options": r.config.options(),
             "evaluative": evaluative_metrics(r.records),
             "latency": latency_metrics(r.records),
+            "stage_latency": stage_latency_by_backbone(r.records),
         }
         if r.pairs:
             entry["preference"] = preference_metrics(r.pairs)
+            entry["preference_classification"] = preference_classification(r.pairs)
             entry["implied_preference"] = implied_preference_metrics(r.pairs, by_id)
         out[r.name] = entry
     return out
@@ -316,7 +375,11 @@ def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], t
             m = metrics[r.name]["evaluative"]["overall"]
             rows.append([ABLATION_LABELS[r.config.ablation], f3(m["accuracy"]), f3(m["precision"]), f3(m["recall"]),
                          f3(m["f1"]), f3(m["fpr"]), f3(m["invalid_share"])])
-        lines += [table(["configuration", "accuracy", "precision", "recall", "F1", "FPR", "invalid share"], rows), ""]
+        lines += ["Pooled (one confusion matrix over every trajectory):", "",
+                  table(["configuration", "accuracy", "precision", "recall", "F1", "FPR", "invalid share"], rows), "",
+                  "As the paper's Table 3: each metric per workspace, then mean ± std (population) over the workspaces; "
+                  "a workspace where a metric is undefined is left out of its mean (noted as n/of ws):", "",
+                  table3(runs, metrics, base), ""]
         if "ablations" in figures:
             lines += [f"![ablations]({figures['ablations']})", ""]
     length_runs = [r for r in runs if r.config.ablation == base.config.ablation]
@@ -333,11 +396,15 @@ def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], t
 
     lines += [f"## Per workspace (`{base.name}`)", ""]
     rows = []
-    groups = list(bm["evaluative"]["per_workspace"].items()) + [("**overall**", bm["evaluative"]["overall"])]
+    groups = list(bm["evaluative"]["per_workspace"].items()) + [("**pooled**", bm["evaluative"]["overall"])]
     for ws, m in groups:
         c = m["confusion"]
         rows.append([ws, m["n"], c["tp"], c["fp"], c["fn"], c["tn"], f3(m["accuracy"]), f3(m["precision"]),
                      f3(m["recall"]), f3(m["f1"]), f3(m["fpr"]), f3(m["invalid_share"])])
+    across = bm["evaluative"]["across_workspaces"]
+    rows.append(["**mean ± std over workspaces**", "—", "—", "—", "—", "—"]
+                + [f"{across[k]['mean']:.3f} ± {across[k]['std']:.3f}" if across[k]["mean"] is not None else "—"
+                   for k in ("accuracy", "precision", "recall", "f1", "fpr", "invalid_share")])
     lines += [table(["workspace", "n", "TP", "FP", "FN", "TN", "accuracy", "precision", "recall", "F1", "FPR", "invalid share"], rows), ""]
     for name, rel in figures.items():
         if name.startswith("confusion_"):
@@ -373,6 +440,14 @@ def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], t
                          f3(p["accuracy_decided"]), "1 per pair", fs(p["latency_call"]["p50"])])
         lines += [table(["paradigm", "pairs", "correct", "accuracy", "ties", "invalid", "accuracy (decided)",
                          "judgement calls", "judgement call p50"], rows), ""]
+        t4 = table4(base, metrics)
+        if t4:
+            pc = bm["preference_classification"]
+            lines += [f"As the paper's Table 4 (`{base.name}`): success classification per trajectory. Evaluative: score 3 "
+                      "⇔ predicted success. Preference-based: predicted success ⇔ the trajectory was preferred in every "
+                      "valid comparison it took part in (pairs drawn without the labels, "
+                      f"{pc['comparisons_per_trajectory'] or 0:.1f} comparisons per trajectory); mean ± std over workspaces, "
+                      "then pooled (definition: `docs/evaluation.md`).", "", t4, ""]
         for r in paired:
             p = metrics[r.name]["preference"]
             lines += [f"`{r.name}`: agent A was the more advanced one in {f3(p['share_a_better'])} of the pairs and was "
@@ -397,6 +472,10 @@ def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], t
                      "—"])
     lines += [table(["run", "VLM calls / trajectory", "Stage 1 mean", "Stage 1 p50", "Stage 1 p95", "Stage 2 mean",
                      "Stage 2 p50", "Stage 2 p95", "queue-to-result mean", "p50", "p95", "cached answers"], rows), ""]
+    lines += ["### Per-stage latency (Table A2)", "",
+              "Stage 1: the sum of a trajectory's segment calls (the paper queried them one after another; the service "
+              "runs them in parallel, so its queue-to-result time is shorter); Stage 2: the scoring call; means over the "
+              "trajectories with no cached answer.", "", table_a2(runs, metrics), ""]
     if "latency_accuracy" in figures:
         lines += [f"![latency against accuracy]({figures['latency_accuracy']})", ""]
     lines += ["## Reproduce", "", "This report was rendered from the raw results with:", "", "```bash",

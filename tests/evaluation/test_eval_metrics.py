@@ -114,12 +114,12 @@ def test_preference_and_implied_preference_by_hand():
     assert e["accuracy"] == pytest.approx(3 / 5) and e["accuracy_decided"] == 1.0 and e["accuracy_ties_half"] == pytest.approx(4 / 5)
 
 
-def test_pairs_share_an_instruction_and_differ_in_progress():
+def test_pairs_share_an_instruction():
     records = [rec("a0", "A", 0, "done", 0), rec("a1", "A", 1, "done", 2), rec("a2", "A", 2, "invalid"),
                rec("a3", "A", 2, "done", 3), rec("b0", "B", 0, "done", 0), rec("b1", "B", 0, "done", 1)]
     records[3]["result"]["segments"][0]["status"] = "failed"  # no summaries: left out
     pairs = select_pairs(records, seed=0)
-    assert sorted(tuple(sorted(p)) for p in pairs) == [("a0", "a1"), ("a0", "a2"), ("a1", "a2")]
+    assert sorted(tuple(sorted(p)) for p in pairs) == [("a0", "a1"), ("a0", "a2"), ("a1", "a2"), ("b0", "b1")]
     assert select_pairs(records, seed=0) == pairs  # stable across resumes
     flips = {tuple(p) == tuple(sorted(p)) for s in range(8) for p in select_pairs(records, seed=s)}
     assert flips == {True, False}  # the more advanced one is sometimes A, sometimes B

@@ -300,7 +300,7 @@ def test_report_renders_from_a_small_run(scripted_run, tmp_path):
                     "## Latency by stage"):
         assert heading in text
     assert "| `F10-both` | 10 | yes | yes | 8 | 7 | 0.714 | 0.667 | 0.667 | 0.667 | 0.250 | 0.125 | 0 |" in text
-    assert "| **overall** | 8 | 2 | 1 | 1 | 3 | 0.714 |" in text
+    assert "| **pooled** | 8 | 2 | 1 | 1 | 3 | 0.714 |" in text
     for rel in ("figures/confusion_F10-both.png", "figures/latency_accuracy.png", "figures/score_by_progress.png"):
         assert f"]({rel})" in text
         assert (tmp_path / "report" / rel).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
