@@ -213,9 +213,11 @@ def _mount_optional_parts() -> None:
         app.add_typer(train_app, name="train")
     try:
         from evaluation.cli import app as eval_app
+        from evaluation.cli import reproduce
     except ImportError:
         return
     app.add_typer(eval_app, name="eval")
+    app.command("reproduce")(reproduce)
 
 
 _mount_optional_parts()

@@ -89,7 +89,8 @@ def collect(
     workspaces: str = typer.Option(
         "PickupPutNext,OpenPickup,KeyUnlock,GoToPickup", "--workspaces", help="Comma-separated workspace names."
     ),
-    tasks: int = typer.Option(3, "--tasks", min=1, max=10, help="Tasks per workspace (of the ten fixed ones)."),
+    tasks: Optional[int] = typer.Option(None, "--tasks", min=1, max=10,
+                                        help="Tasks per workspace, of the ten fixed ones [3; --from-checkpoints: all ten]."),
     per_outcome: int = typer.Option(2, "--per-outcome", min=1, help="Trajectories per task of each outcome: success, partial, failure."),
     seed: int = typer.Option(0, "--seed", help="Seed of every roll-out (a collection is reproducible)."),
     max_attempts: int = typer.Option(40, "--max-attempts", min=1, help="Most roll-outs per task to fill the outcome classes."),
@@ -119,9 +120,9 @@ def collect(
     try:
         if from_checkpoints:
             entries, warnings = collect_from_checkpoints(out, list(from_checkpoints), per_workspace, seed, max_stages,
-                                                         _progress(progress), name=name)
+                                                         _progress(progress), name=name, tasks=tasks)
         else:
-            entries, warnings = do_collect(out, names, tasks, per_outcome, seed, max_attempts, max_steps, tile_size,
+            entries, warnings = do_collect(out, names, tasks or 3, per_outcome, seed, max_attempts, max_steps, tile_size,
                                            _progress(progress), name=name)
     except ValueError as exc:
         _err(str(exc))
@@ -328,3 +329,89 @@ def report_cmd(
         _err(str(exc))
         raise typer.Exit(EXIT_BAD)
     typer.echo(f"report: {path}")
+
+
+def reproduce(
+    out: Path = typer.Argument(Path("runs/reproduce"), help="The run folder (resumable: rerun the same command)."),
+    smoke: bool = typer.Option(False, "--smoke", help="The whole path in minutes, here: own stack on the simulated (mock) VLM, "
+                               "tiny budgets, tiny random baselines; the report says so everywhere."),
+    url: Optional[str] = typer.Option(None, "--url", envvar="ALVA_URL", help="A running service (default: start one "
+                                      "here, as `alva up` does, on the VLM that the ALVA_VLM_ variables configure)."),
+    api_key: Optional[str] = ApiKey,
+    preset: Optional[str] = typer.Option(None, "--preset", help="Training budget: paper (500k env steps; 800k for the "
+                                         "hardest workspace) or quick [paper; --smoke: its own tiny budget]."),
+    workspaces: Optional[str] = typer.Option(None, "--workspaces", help="Comma-separated [the four BabyAI workspaces]."),
+    seeds: Optional[str] = typer.Option(None, "--seeds", help="Training seeds, comma-separated [0,1,2; --smoke: 0,1]."),
+    evaluators: Optional[str] = typer.Option(None, "--evaluators", help="Of oracle, alva, clip, r3m, roboclip [all]."),
+    evaluator_model: Optional[list[str]] = typer.Option(None, "--evaluator-model", help="A baseline's weights: NAME=HUB_ID_OR_PATH, "
+                                                        "e.g. clip=openai/clip-vit-base-patch32 (repeatable)."),
+    per_workspace: Optional[int] = typer.Option(None, "--per-workspace", min=1, help="Trajectories per workspace [500; --smoke: 12]."),
+    tasks: Optional[int] = typer.Option(None, "--tasks", min=1, max=10, help="Tasks per workspace in the data set [10; --smoke: 3]."),
+    max_stages: Optional[int] = typer.Option(None, "--max-stages", min=1, help="Policy snapshots per run to collect from [all]."),
+    balanced: bool = typer.Option(False, "--balanced", help="Collect the balanced set of graded controllers instead."),
+    segment_lengths: str = typer.Option("5,10,20", "--segment-lengths", help="Segment lengths F of the sweep."),
+    opponents: Optional[int] = typer.Option(None, "--opponents", min=1, help="Preference mode: comparisons per trajectory "
+                                            "[8; --smoke: every pair of an instruction]."),
+    concurrency: int = Concurrency,
+    timeout: float = Timeout,
+    train_jobs: Optional[int] = typer.Option(None, "--train-jobs", min=1, help="Training runs at once [1; --smoke: 2]."),
+    report_dir: Optional[Path] = typer.Option(None, "--report-dir", help="Where the report goes [OUT/report]."),
+    progress: Optional[bool] = Progress,
+) -> None:
+    """The paper's protocol in one command: collection, the evaluation sweep, the training runs; one report
+    setting this run's Tables 2, 3, 4 and A2 beside the paper's (docs/evaluation.md)."""
+    import os
+    import shlex
+
+    _need("minigrid")
+    _need("matplotlib")
+    from evaluation.reproduce import BASELINES, EVALUATORS, Reproduction, ReproduceError, smoke_plan, Plan
+
+    plan = smoke_plan() if smoke else Plan()
+    if preset is not None:
+        if preset not in ("quick", "paper"):
+            raise typer.BadParameter("--preset: quick or paper")
+        plan.preset = preset
+    if workspaces:
+        plan.workspaces = [w.strip() for w in workspaces.split(",") if w.strip()]
+    if seeds:
+        plan.seeds = _split_ints(seeds, "--seeds")
+    if evaluators:
+        plan.evaluators = [e.strip() for e in evaluators.split(",") if e.strip()]
+        bad = [e for e in plan.evaluators if e not in EVALUATORS]
+        if bad:
+            raise typer.BadParameter(f"--evaluators: unknown {', '.join(bad)}; of {', '.join(EVALUATORS)}")
+    for item in evaluator_model or []:
+        name, _, model = item.partition("=")
+        if name not in BASELINES or not model:
+            raise typer.BadParameter(f"--evaluator-model {item!r}: NAME=HUB_ID_OR_PATH with NAME one of {', '.join(BASELINES)}")
+        plan.evaluator_models[name] = model
+    plan.per_workspace = per_workspace or plan.per_workspace
+    plan.tasks = tasks or plan.tasks
+    plan.max_stages = max_stages
+    plan.balanced = balanced
+    plan.segment_lengths = _split_ints(segment_lengths, "--segment-lengths")
+    plan.opponents = opponents if opponents is not None else plan.opponents
+    stack_env = None
+    if smoke:
+        if url:
+            raise typer.BadParameter("--smoke starts its own service on the simulated VLM; leave --url out")
+        stack_env = {k: v for k, v in os.environ.items() if not k.startswith("ALVA_")}
+        stack_env["ALVA_VLM_PROVIDER"] = "mock"
+    elif not url:
+        if not os.environ.get("ALVA_VLM_PROVIDER"):
+            _err("no VLM: pass --url of a running service, or set ALVA_VLM_PROVIDER (and ALVA_VLM_MODEL, ...) so that "
+                 "reproduce starts the service itself; `--smoke` runs on a simulated VLM")
+            raise typer.Exit(EXIT_BAD)
+        stack_env = dict(os.environ)
+    command = "alva reproduce " + shlex.join(sys.argv[2:] if len(sys.argv) > 1 and sys.argv[1] == "reproduce" else sys.argv[1:])
+    repro = Reproduction(plan, out, url=url, api_key=api_key, concurrency=concurrency, timeout_s=timeout,
+                         train_jobs=train_jobs or (2 if smoke else 1), report_dir=report_dir, command=command, progress=_progress(progress))
+    try:
+        repro.run(stack_env)
+    except ReproduceError as exc:
+        _err(str(exc))
+        raise typer.Exit(EXIT_BAD)
+    except KeyboardInterrupt:
+        _err("interrupted: rerun the same command to resume")
+        raise typer.Exit(EXIT_INTERRUPTED)

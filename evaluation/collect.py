@@ -252,13 +252,16 @@ class Policy:
         self.env_steps = int(state.get("counters", {}).get("env_steps") or (state.get("metrics") or {}).get("env_steps") or 0)
         self.success_rate = (state.get("metrics") or {}).get("success_rate")
         self.agent = None
-        self._state = state["agent"]
+        self._state = state
 
     def bind(self, num_actions: int) -> None:
         from trainer.iql import IQLAgent
 
         self.agent = IQLAgent(self.spec, num_actions, self.tokenizer.size, self.cfg.iql())
-        self.agent.load_state_dict(self._state)
+        if "policy" in self._state:  # a snapshot keeps the policy only
+            self.agent.policy.load_state_dict(self._state["policy"])
+        else:  # checkpoint.pt: the whole agent
+            self.agent.load_state_dict(self._state["agent"])
         self.agent.eval()
 
 
@@ -288,10 +291,12 @@ def collect_from_checkpoints(
     max_stages: int | None = None,
     progress: bool = True,
     name: str | None = None,
+    tasks: int | None = None,
 ) -> tuple[list[dict], list[str]]:
     """The paper's data (Section 4.3): trajectories of the policies a training run kept at several
-    stages, about `per_workspace` per workspace, tasks in turn, stages in turn: the outcomes
-    come as they come (no balancing). Returns (index entries, warnings)."""
+    stages, about `per_workspace` per workspace, stages in turn, the first `tasks` tasks in turn
+    (all ten by default): the outcomes come as they come (no balancing). Returns (index entries,
+    warnings)."""
     import torch
     from tqdm import tqdm
 
@@ -314,6 +319,10 @@ def collect_from_checkpoints(
             policies = [Policy(cfg, path) for cfg, path in stages]
             env = make_envs(stages[0][0], 1, render_rgb=True)[0]
             num_tasks = int(env.get_wrapper_attr("num_tasks"))
+            if tasks is not None:
+                if not 1 <= tasks <= num_tasks:
+                    raise ValueError(f"{ws} has {num_tasks} tasks; asked for {tasks}")
+                num_tasks = tasks
             for p in policies:
                 p.bind(env.action_space.n)
             stages_info[ws] = [{"file": str(p.path), "env_steps": p.env_steps, "success_rate": p.success_rate} for p in policies]
@@ -337,7 +346,8 @@ def collect_from_checkpoints(
     info = {
         "name": name or out.name,
         "source": "alva eval collect --from-checkpoints (trainer policies at several training stages)",
-        "params": {"runs": [str(r) for r in runs], "per_workspace": per_workspace, "seed": seed, "max_stages": max_stages},
+        "params": {"runs": [str(r) for r in runs], "per_workspace": per_workspace, "seed": seed, "max_stages": max_stages,
+                   "tasks": tasks},
         "stages": stages_info,
         "count": len(entries),
     }

@@ -473,7 +473,7 @@ class Trainer:
         """The policy at this evaluation point, with its metrics: snapshots/step_<env steps>.pt."""
         path = self.run_dir / "snapshots" / f"step_{self.env_steps:09d}.pt"
         path.parent.mkdir(exist_ok=True)
-        torch.save({"agent": self.agent.state_dict(), "spec": self.spec.to_dict(), "metrics": row}, path)
+        torch.save({"policy": self.agent.policy.state_dict(), "spec": self.spec.to_dict(), "metrics": row}, path)
         return path
 
     def _load(self, path: Path) -> None:

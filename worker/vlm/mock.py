@@ -2,6 +2,7 @@
 
 Its answers are made up from a hash of the prompt (so they are repeatable) and say so: every
 summary starts with "[mock]", and every result records `provider: "mock"`, `model: "mock"`.
+A score is a digit 0-3, a comparison a letter A or B, both drawn from the prompt's hash.
 """
 
 from __future__ import annotations
@@ -18,4 +19,6 @@ class MockVLM:
         digest = hashlib.sha256(prompt.encode()).hexdigest()
         if images:
             return f"[mock] dry-run summary of {len(images)} composite image(s), prompt {digest[:8]}; no model was called."
+        if "A or B" in prompt:  # a comparison (prompts/stage2_compare.txt): a letter, drawn the same way
+            return "AB"[int(digest, 16) % 2]
         return str(int(digest, 16) % 4)
