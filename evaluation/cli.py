@@ -365,7 +365,14 @@ def reproduce(
 
     _need("minigrid")
     _need("matplotlib")
-    from evaluation.reproduce import BASELINES, EVALUATORS, Reproduction, ReproduceError, smoke_plan, Plan
+    from evaluation.reproduce import (
+        BASELINES,
+        EVALUATORS,
+        Plan,
+        ReproduceError,
+        Reproduction,
+        smoke_plan,
+    )
 
     plan = smoke_plan() if smoke else Plan()
     if preset is not None:

@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from evaluation.dataset import write_index, write_trajectory
 from evaluation.dataset import outcome as outcome_of
+from evaluation.dataset import write_index, write_trajectory
 
 OUTCOMES = ("success", "partial", "failure")
 

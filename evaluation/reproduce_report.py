@@ -15,7 +15,13 @@ from pathlib import Path
 import numpy as np
 
 from evaluation import paper
-from evaluation.reproduce import BASELINES, SMOKE_LINE, SMOKE_NOTE, SMOKE_TRAIN, run_name
+from evaluation.reproduce import (
+    BASELINES,
+    SMOKE_LINE,
+    SMOKE_NOTE,
+    SMOKE_TRAIN,
+    run_name,
+)
 from evaluation.runner import ABLATION_LABELS, ABLATIONS, RunConfig, now
 
 
@@ -223,7 +229,7 @@ def eval_sections(repro, summary: dict, banner: list[str]) -> tuple[list[str], l
            _table(["F", "Acc. (%)", "Prec. (%)", "Rec. (%)", "F1 (%)"], rows), ""]
     if (repro.report_dir / "eval/figures/segment_length.png").exists():
         seg += ["![segment length](eval/figures/segment_length.png)", ""]
-    seg += [f"Every configuration in full (confusion matrices, invalid shares, latencies): [eval/report.md](eval/report.md).", ""]
+    seg += ["Every configuration in full (confusion matrices, invalid shares, latencies): [eval/report.md](eval/report.md).", ""]
     return t3, t4, ta2, seg
 
 

@@ -151,7 +151,7 @@ class RunStore:
                     "resume it with the same options, or give another --out"
                 )
             if info.get("dataset_fingerprint") != dataset.fingerprint():
-                notices.append(f"the data set's index changed since this run started; trajectories already assessed keep their results")
+                notices.append("the data set's index changed since this run started; trajectories already assessed keep their results")
                 info["dataset_fingerprint"] = dataset.fingerprint()
             if info.get("url") != url:
                 notices.append(f"resuming against {url} (the run started against {info.get('url')})")

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import pytest
+from test_eval_metrics import RECORDS, rec
 
 from evaluation.metrics import (
     across_workspaces,
@@ -12,7 +13,6 @@ from evaluation.metrics import (
     stage_latency_by_backbone,
 )
 from evaluation.runner import select_pairs
-from test_eval_metrics import RECORDS, rec
 
 
 def test_mean_and_std_over_workspaces_leave_undefined_ones_out():

@@ -11,7 +11,13 @@ import os
 import pytest
 
 from evaluation import reproduce
-from evaluation.reproduce import Plan, Reproduction, ReproduceError, RunFolder, train_command
+from evaluation.reproduce import (
+    Plan,
+    ReproduceError,
+    Reproduction,
+    RunFolder,
+    train_command,
+)
 
 TINY_TRAIN = ["--steps", "256", "--set", "eval_every_steps=128", "--set", "demos_per_task=1", "--set", "learning_starts=64",
               "--set", "num_envs=2", "--set", "batch_size=16", "--set", "final_drain_s=20", "--set", "torch_threads=1"]
