@@ -260,8 +260,16 @@ def data_section(repro) -> list[str]:
              _table(["workspace", "success", "partial", "failure", "trajectories", "return"], rows), ""]
     stages = ds.info.get("stages")
     if stages:
-        rows = [[ws, len(v), ", ".join(f"{s['env_steps']}" for s in v)] for ws, v in sorted(stages.items())]
-        lines += ["Training stages (env steps of each snapshot used):", "", _table(["workspace", "policies", "env steps"], rows), ""]
+        rows = []
+        for ws, v in sorted(stages.items()):
+            by_run: dict[str, list[str]] = {}
+            for st in v:  # a snapshot lives in RUN/snapshots/ (or is RUN/checkpoint.pt)
+                f = Path(st["file"])
+                run = (f.parent.parent if f.parent.name == "snapshots" else f.parent).name
+                by_run.setdefault(run, []).append(str(st["env_steps"]))
+            rows.append([ws, len(v), "; ".join(f"`{run}`: {', '.join(steps)}" for run, steps in by_run.items())])
+        lines += ["Training stages (the env steps of each policy snapshot used, per run):", "",
+                  _table(["workspace", "policies", "env steps"], rows), ""]
     return lines
 
 
