@@ -303,6 +303,8 @@ class Reproduction:
                 logf.write(f"$ {shlex.join(cmd)}\n")
                 logf.flush()
                 env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+                if self.api_key and self.url:  # the key of the service given by --url (the trainer reads ALVA_API_KEY)
+                    env["ALVA_API_KEY"] = self.api_key
                 live.append(((ev, ws, seed), subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=env),
                              time.monotonic(), logf))
             time.sleep(0.5)
