@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -251,7 +252,7 @@ class Policy:
         self.cfg = cfg
         self.env_steps = int(state.get("counters", {}).get("env_steps") or (state.get("metrics") or {}).get("env_steps") or 0)
         self.success_rate = (state.get("metrics") or {}).get("success_rate")
-        self.agent = None
+        self.agent: Any = None  # an IQLAgent once bound to the env's action count
         self._state = state
 
     def bind(self, num_actions: int) -> None:
@@ -305,7 +306,7 @@ def collect_from_checkpoints(
 
     out = Path(out)
     runs = find_policy_runs(run_dirs)
-    by_workspace: dict[str, list[tuple[object, Path]]] = {}
+    by_workspace: dict[str, list[tuple[Any, Path]]] = {}
     for run in runs:
         cfg = config_from_dict(json.loads((run / "config.json").read_text()))
         for stage in policy_stages(run, max_stages):
@@ -324,26 +325,26 @@ def collect_from_checkpoints(
                     raise ValueError(f"{ws} has {num_tasks} tasks; asked for {tasks}")
                 num_tasks = tasks
             for p in policies:
-                p.bind(env.action_space.n)
+                p.bind(int(env.action_space.n))  # type: ignore[attr-defined]  # a Discrete space
             stages_info[ws] = [{"file": str(p.path), "env_steps": p.env_steps, "success_rate": p.success_rate} for p in policies]
             ws_name = ws.split("/")[-1].removesuffix("-v0")
             for k in range(per_workspace):
                 policy, task = policies[k % len(policies)], (k // len(policies)) % num_tasks
                 episode_seed = _seed(seed, wi, task, k)
-                run = rollout_policy(env, policy, task, episode_seed, torch.Generator().manual_seed(episode_seed))
-                info = run["info"]
-                label = {"workspace": ws_name, "task": task, "subtasks_done": int(info["subtasks_done"]),
-                         "num_subtasks": len(info["subtasks"]), "success": bool(info["success"])}
+                episode = rollout_policy(env, policy, task, episode_seed, torch.Generator().manual_seed(episode_seed))
+                final = episode["info"]
+                label = {"workspace": ws_name, "task": task, "subtasks_done": int(final["subtasks_done"]),
+                         "num_subtasks": len(final["subtasks"]), "success": bool(final["success"])}
                 tid = f"{ws_name}-{k:04d}"
                 rel = f"trajectories/{tid}.npz"
-                write_trajectory(out / rel, run["frames"], run["actions"], run["instruction"])
-                entries.append({"id": tid, "file": rel, **label, "instruction": run["instruction"],
-                                "subtasks": list(info["subtasks"]), "num_actions": len(run["actions"]),
+                write_trajectory(out / rel, episode["frames"], episode["actions"], episode["instruction"])
+                entries.append({"id": tid, "file": rel, **label, "instruction": episode["instruction"],
+                                "subtasks": list(final["subtasks"]), "num_actions": len(episode["actions"]),
                                 "controller": f"policy@{policy.env_steps}", "stage_env_steps": policy.env_steps,
                                 "checkpoint": policy.path.name, "seed": episode_seed})
                 bar.update(1)
             env.close()
-    info = {
+    about = {
         "name": name or out.name,
         "source": "alva eval collect --from-checkpoints (trainer policies at several training stages)",
         "params": {"runs": [str(r) for r in runs], "per_workspace": per_workspace, "seed": seed, "max_stages": max_stages,
@@ -351,5 +352,5 @@ def collect_from_checkpoints(
         "stages": stages_info,
         "count": len(entries),
     }
-    write_index(out, entries, info)
+    write_index(out, entries, about)
     return entries, warnings

@@ -32,7 +32,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator
 
 from evaluation import paper
 from evaluation.runner import now
@@ -209,7 +209,7 @@ def train_cli_options() -> set[str]:
 def baselines_available() -> Callable[[Path], dict[str, str]] | None:
     """`trainer.baselines.write_tiny_models`, when the baselines are installed; else None."""
     try:
-        from trainer.baselines import write_tiny_models  # noqa: PLC0415 - optional part
+        from trainer.baselines import write_tiny_models  # type: ignore[import-not-found,unused-ignore]  # optional part
     except ImportError:
         return None
     return write_tiny_models
@@ -287,7 +287,7 @@ class Reproduction:
         if not todo:
             return
         self.say(f"training: {len(todo)} of {len(runs)} runs to do ({self.train_jobs} at a time)")
-        live: list[tuple[tuple, subprocess.Popen, float, object]] = []
+        live: list[tuple[tuple, subprocess.Popen, float, Any]] = []
         queue = list(todo)
         while queue or live:
             while queue and len(live) < self.train_jobs:
@@ -418,13 +418,14 @@ class Reproduction:
                     not self.folder.done("train-" + run_name(*r)) for r in others if r[0] == "alva")
                 if need_service and self.url is None and stack_env is None:
                     raise ReproduceError("no service: pass --url, or let reproduce start one (set ALVA_VLM_PROVIDER)")
-                with (service_stack(stack_env, log_dir=self.out) if need_service and self.url is None
-                      else _given(self.url)) as url:
-                    if need_service and self.url is None:
+                own = need_service and self.url is None
+                with (service_stack(stack_env or {}, log_dir=self.out) if own else _given(self.url)) as url:
+                    if own:
                         self.say(f"service stack up at {url} (embedded Redis, API, 2 workers; provider "
-                                 f"{stack_env.get('ALVA_VLM_PROVIDER')})")
+                                 f"{(stack_env or {}).get('ALVA_VLM_PROVIDER')})")
                     self.say("step 3/5 sweep")
-                    self.sweep(data, url)
+                    if url is not None:  # None only when neither the sweep nor an alva run is left to do
+                        self.sweep(data, url)
                     self.say(f"step 4/5 train: {len(others)} runs of {', '.join(e for e in evaluators if e != 'oracle') or 'no other evaluator'}")
                     self.train(others, url, models, options)
             finally:
