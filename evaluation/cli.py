@@ -36,6 +36,11 @@ Cache = typer.Option(
     help="Send options.cache: --no-cache asks the service for fresh VLM answers, not its cached ones for identical "
     "inputs [default: the service's]. Cached answers are left out of the latencies either way.",
 )
+Opponents = typer.Option(
+    None, "--opponents", min=1,
+    help="Pairwise mode: compare each trajectory with about K others of its instruction, drawn without the labels "
+    "[default: every pair of an instruction, n(n-1)/2 calls].",
+)
 PollWait = typer.Option(5.0, "--poll-wait", min=0.1, help="Seconds each GET ?wait= holds (Ctrl-C waits for at most this).")
 
 
@@ -84,7 +89,8 @@ def collect(
     workspaces: str = typer.Option(
         "PickupPutNext,OpenPickup,KeyUnlock,GoToPickup", "--workspaces", help="Comma-separated workspace names."
     ),
-    tasks: int = typer.Option(3, "--tasks", min=1, max=10, help="Tasks per workspace (of the ten fixed ones)."),
+    tasks: Optional[int] = typer.Option(None, "--tasks", min=1, max=10,
+                                        help="Tasks per workspace, of the ten fixed ones [3; --from-checkpoints: all ten]."),
     per_outcome: int = typer.Option(2, "--per-outcome", min=1, help="Trajectories per task of each outcome: success, partial, failure."),
     seed: int = typer.Option(0, "--seed", help="Seed of every roll-out (a collection is reproducible)."),
     max_attempts: int = typer.Option(40, "--max-attempts", min=1, help="Most roll-outs per task to fill the outcome classes."),
@@ -92,20 +98,32 @@ def collect(
     tile_size: int = typer.Option(32, "--tile-size", min=4, help="Pixels per grid tile; frames are 7 tiles square (32: 224x224)."),
     name: Optional[str] = typer.Option(None, "--name", help="The data set's name in runs and reports [the folder's name]."),
     force: bool = typer.Option(False, "--force", help="Write into a folder that already holds a data set."),
+    from_checkpoints: Optional[list[Path]] = typer.Option(
+        None, "--from-checkpoints",
+        help="The paper's data: roll out the policies a trainer run kept at several training stages (RUN_DIR/snapshots/, "
+        "or its checkpoint.pt), natural mix of outcomes. A run folder or a folder of run folders; repeatable. "
+        "Without it: the balanced set of graded controllers.",
+    ),
+    per_workspace: int = typer.Option(500, "--per-workspace", min=1, help="--from-checkpoints: trajectories per workspace (the paper: about 500)."),
+    max_stages: Optional[int] = typer.Option(None, "--max-stages", min=1, help="--from-checkpoints: use at most this many snapshots per run, spread evenly [all]."),
     progress: Optional[bool] = Progress,
 ) -> None:
-    """Roll out controllers of graded skill on the BabyAI workspaces; write .npz files and their labels."""
+    """Roll out controllers on the BabyAI workspaces (graded, balanced; or trained policies at several stages); write .npz files and labels."""
     _need("minigrid")
     from evaluation.collect import collect as do_collect
-    from evaluation.collect import describe
+    from evaluation.collect import collect_from_checkpoints, describe
 
     if (out / "index.jsonl").exists() and not force:
         _err(f"{out} already holds a data set (index.jsonl); pass --force to overwrite it")
         raise typer.Exit(EXIT_BAD)
     names = [w.strip() for w in workspaces.split(",") if w.strip()]
     try:
-        entries, warnings = do_collect(out, names, tasks, per_outcome, seed, max_attempts, max_steps, tile_size, _progress(progress),
-                                       name=name)
+        if from_checkpoints:
+            entries, warnings = collect_from_checkpoints(out, list(from_checkpoints), per_workspace, seed, max_stages,
+                                                         _progress(progress), name=name, tasks=tasks)
+        else:
+            entries, warnings = do_collect(out, names, tasks or 3, per_outcome, seed, max_attempts, max_steps, tile_size,
+                                           _progress(progress), name=name)
     except ValueError as exc:
         _err(str(exc))
         raise typer.Exit(EXIT_BAD)
@@ -166,7 +184,7 @@ def _finish(summaries: list, what: str = "trajectories") -> int:
 
 
 def _run_one(ds, out: Path, client, config, concurrency, timeout, retry_failed, pairwise, seed, progress, poll_wait,
-             cache: Optional[bool] = None) -> int:
+             cache: Optional[bool] = None, opponents: Optional[int] = None) -> int:
     from evaluation.runner import run_assessments, run_pairs
 
     extra = {k: v for k, v in {"cache": cache, "scene": ds.info.get("scene")}.items() if v is not None}  # scene: dataset.json
@@ -181,7 +199,7 @@ def _run_one(ds, out: Path, client, config, concurrency, timeout, retry_failed, 
     if code not in (EXIT_OK, EXIT_PENDING) or not pairwise:
         return code
     try:
-        pairs = run_pairs(out, client, concurrency, timeout, seed, None, retry_failed, progress, poll_wait, log=_err)
+        pairs = run_pairs(out, client, concurrency, timeout, seed, opponents, retry_failed, progress, poll_wait, log=_err)
     except ValueError as exc:
         _err(str(exc))
         return EXIT_BAD
@@ -206,6 +224,7 @@ def run(
     progress: Optional[bool] = Progress,
     poll_wait: float = PollWait,
     cache: Optional[bool] = Cache,
+    opponents: Optional[int] = Opponents,
 ) -> None:
     """Assess every trajectory of DATASET (resumable: rerun the same command after an interruption)."""
     from evaluation.runner import RunConfig
@@ -215,7 +234,8 @@ def run(
     out = out or Path("runs") / "eval" / ds.name / config.name
     client = _client(url, api_key, concurrency)
     try:
-        code = _run_one(ds, out, client, config, concurrency, timeout, retry_failed, pairwise, seed, _progress(progress), poll_wait, cache)
+        code = _run_one(ds, out, client, config, concurrency, timeout, retry_failed, pairwise, seed, _progress(progress), poll_wait, cache,
+                        opponents)
     finally:
         client.close()
     raise typer.Exit(code)
@@ -254,6 +274,7 @@ def sweep(
     progress: Optional[bool] = Progress,
     poll_wait: float = PollWait,
     cache: Optional[bool] = Cache,
+    opponents: Optional[int] = Opponents,
 ) -> None:
     """Run the data set under every configuration of the sweep (each run resumable), then report."""
     from evaluation.runner import RunConfig, now
@@ -275,7 +296,7 @@ def sweep(
         for config in configs:
             with_pairs = pairwise and config == RunConfig(base_length)
             code = max(code, _run_one(ds, out / config.name, client, config, concurrency, timeout, retry_failed,
-                                      with_pairs, seed, _progress(progress), poll_wait, cache))
+                                      with_pairs, seed, _progress(progress), poll_wait, cache, opponents))
             if code not in (EXIT_OK, EXIT_PENDING):
                 raise typer.Exit(code)
     finally:
@@ -308,3 +329,96 @@ def report_cmd(
         _err(str(exc))
         raise typer.Exit(EXIT_BAD)
     typer.echo(f"report: {path}")
+
+
+def reproduce(
+    out: Path = typer.Argument(Path("runs/reproduce"), help="The run folder (resumable: rerun the same command)."),
+    smoke: bool = typer.Option(False, "--smoke", help="The whole path in minutes, here: own stack on the simulated (mock) VLM, "
+                               "tiny budgets, tiny random baselines; the report says so everywhere."),
+    url: Optional[str] = typer.Option(None, "--url", envvar="ALVA_URL", help="A running service (default: start one "
+                                      "here, as `alva up` does, on the VLM that the ALVA_VLM_ variables configure)."),
+    api_key: Optional[str] = ApiKey,
+    preset: Optional[str] = typer.Option(None, "--preset", help="Training budget: paper (500k env steps; 800k for the "
+                                         "hardest workspace) or quick [paper; --smoke: its own tiny budget]."),
+    workspaces: Optional[str] = typer.Option(None, "--workspaces", help="Comma-separated [the four BabyAI workspaces]."),
+    seeds: Optional[str] = typer.Option(None, "--seeds", help="Training seeds, comma-separated [0,1,2; --smoke: 0,1]."),
+    evaluators: Optional[str] = typer.Option(None, "--evaluators", help="Of oracle, alva, clip, r3m, roboclip [all]."),
+    evaluator_model: Optional[list[str]] = typer.Option(None, "--evaluator-model", help="A baseline's weights: NAME=HUB_ID_OR_PATH, "
+                                                        "e.g. clip=openai/clip-vit-base-patch32 (repeatable)."),
+    per_workspace: Optional[int] = typer.Option(None, "--per-workspace", min=1, help="Trajectories per workspace [500; --smoke: 12]."),
+    tasks: Optional[int] = typer.Option(None, "--tasks", min=1, max=10, help="Tasks per workspace in the data set [10; --smoke: 3]."),
+    max_stages: Optional[int] = typer.Option(None, "--max-stages", min=1, help="Policy snapshots per run to collect from [all]."),
+    balanced: bool = typer.Option(False, "--balanced", help="Collect the balanced set of graded controllers instead."),
+    segment_lengths: str = typer.Option("5,10,20", "--segment-lengths", help="Segment lengths F of the sweep."),
+    opponents: Optional[int] = typer.Option(None, "--opponents", min=1, help="Preference mode: comparisons per trajectory "
+                                            "[8; --smoke: every pair of an instruction]."),
+    concurrency: int = Concurrency,
+    timeout: float = Timeout,
+    train_jobs: Optional[int] = typer.Option(None, "--train-jobs", min=1, help="Training runs at once [1; --smoke: 2]."),
+    report_dir: Optional[Path] = typer.Option(None, "--report-dir", help="Where the report goes [OUT/report]."),
+    progress: Optional[bool] = Progress,
+) -> None:
+    """The paper's protocol in one command: collection, the evaluation sweep, the training runs; one report
+    setting this run's Tables 2, 3, 4 and A2 beside the paper's (docs/evaluation.md)."""
+    import os
+    import shlex
+
+    _need("minigrid")
+    _need("matplotlib")
+    from evaluation.reproduce import (
+        BASELINES,
+        EVALUATORS,
+        Plan,
+        ReproduceError,
+        Reproduction,
+        smoke_plan,
+    )
+
+    plan = smoke_plan() if smoke else Plan()
+    if preset is not None:
+        if preset not in ("quick", "paper"):
+            raise typer.BadParameter("--preset: quick or paper")
+        plan.preset = preset
+    if workspaces:
+        plan.workspaces = [w.strip() for w in workspaces.split(",") if w.strip()]
+    if seeds:
+        plan.seeds = _split_ints(seeds, "--seeds")
+    if evaluators:
+        plan.evaluators = [e.strip() for e in evaluators.split(",") if e.strip()]
+        bad = [e for e in plan.evaluators if e not in EVALUATORS]
+        if bad:
+            raise typer.BadParameter(f"--evaluators: unknown {', '.join(bad)}; of {', '.join(EVALUATORS)}")
+    for item in evaluator_model or []:
+        name, _, model = item.partition("=")
+        if name not in BASELINES or not model:
+            raise typer.BadParameter(f"--evaluator-model {item!r}: NAME=HUB_ID_OR_PATH with NAME one of {', '.join(BASELINES)}")
+        plan.evaluator_models[name] = model
+    plan.per_workspace = per_workspace or plan.per_workspace
+    plan.tasks = tasks or plan.tasks
+    plan.max_stages = max_stages
+    plan.balanced = balanced
+    plan.segment_lengths = _split_ints(segment_lengths, "--segment-lengths")
+    plan.opponents = opponents if opponents is not None else plan.opponents
+    stack_env = None
+    if smoke:
+        if url:
+            raise typer.BadParameter("--smoke starts its own service on the simulated VLM; leave --url out")
+        stack_env = {k: v for k, v in os.environ.items() if not k.startswith("ALVA_")}
+        stack_env["ALVA_VLM_PROVIDER"] = "mock"
+    elif not url:
+        if not os.environ.get("ALVA_VLM_PROVIDER"):
+            _err("no VLM: pass --url of a running service, or set ALVA_VLM_PROVIDER (and ALVA_VLM_MODEL, ...) so that "
+                 "reproduce starts the service itself; `--smoke` runs on a simulated VLM")
+            raise typer.Exit(EXIT_BAD)
+        stack_env = dict(os.environ)
+    command = "alva reproduce " + shlex.join(sys.argv[2:] if len(sys.argv) > 1 and sys.argv[1] == "reproduce" else sys.argv[1:])
+    repro = Reproduction(plan, out, url=url, api_key=api_key, concurrency=concurrency, timeout_s=timeout,
+                         train_jobs=train_jobs or (2 if smoke else 1), report_dir=report_dir, command=command, progress=_progress(progress))
+    try:
+        repro.run(stack_env)
+    except ReproduceError as exc:
+        _err(str(exc))
+        raise typer.Exit(EXIT_BAD)
+    except KeyboardInterrupt:
+        _err("interrupted: rerun the same command to resume")
+        raise typer.Exit(EXIT_INTERRUPTED)

@@ -85,6 +85,7 @@ class TrainConfig(IQLConfig):
     eval_episodes_per_task: int = 1  # greedy episodes per fixed task at each point
     eval_greedy: bool = True  # argmax actions when evaluating
     checkpoint_every_steps: int = 50_000  # env steps between checkpoints (also one at the end)
+    snapshots: bool = False  # keep the policy of every evaluation point in snapshots/ (for `alva eval collect --from-checkpoints`)
     final_drain_s: float = 60.0  # at the end, wait this long for pending rewards
 
     # --- the evaluators --------------------------------------------------------------------
