@@ -2,18 +2,22 @@
 #   docker build -t alva .                      # api, worker, dashboard: no torch
 #   docker build --target trainer -t alva-trainer .
 #   docker build --target hf -t alva-hf .        # workers with the local `hf` provider
-FROM python:3.11-slim AS base
+# BASE_IMAGE: any Debian-based image with Python 3.11 on PATH as `python`/`pip` (the compose
+# test passes one it builds with debootstrap, as no registry is reachable there).
+ARG BASE_IMAGE=python:3.11-slim
+FROM ${BASE_IMAGE} AS base
 ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 # OpenCV (headless) needs glib; curl-free health checks use `alva ready`.
+# /runs belongs to alva (uid 1000) in the image, so a new named volume mounted there starts with
+# that owner (Docker copies the image directory's ownership and content into an empty volume):
+# the trainer, which runs as alva, can write its runs.
 RUN apt-get update && apt-get install -y --no-install-recommends libglib2.0-0 && rm -rf /var/lib/apt/lists/* \
-    && useradd --create-home --uid 1000 alva
+    && useradd --create-home --uid 1000 alva \
+    && mkdir /runs && chown alva:alva /runs
 WORKDIR /app
-COPY pyproject.toml README.md ./
-COPY alva ./alva
-COPY service ./service
-COPY worker ./worker
-COPY prompts ./prompts
-COPY trainer ./trainer
+# The whole tree, filtered by .dockerignore: every package of pyproject.toml (alva, service,
+# worker, trainer, prompts, evaluation) is installed, so every `alva` command works.
+COPY . .
 RUN pip install ".[dashboard]"
 USER alva
 EXPOSE 8000
@@ -29,6 +33,7 @@ USER root
 RUN if [ -n "$TORCH_INDEX_URL" ]; then pip install --index-url "$TORCH_INDEX_URL" torch==2.13.0; fi \
     && pip install ".[trainer]"
 USER alva
+VOLUME ["/runs"]
 CMD ["alva", "train", "--help"]
 
 FROM base AS hf

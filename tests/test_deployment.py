@@ -135,7 +135,11 @@ def test_compose_topology_as_processes(fake_vlm, tmp_path):
             assert int(list(csv.DictReader(f))[-1]["stored"]) == result["stored"]
         assert len(fake_vlm.stage_calls(2)) >= result["stored"]
 
-        page = httpx.get(f"http://127.0.0.1:{ports['dashboard']}/0/data/queues.json", timeout=10).json()
+        queues = f"http://127.0.0.1:{ports['dashboard']}/0/data/queues.json"
+        assert httpx.get(queues, timeout=10).status_code == 401  # basic auth, from the compose environment
+        dashboard_env = env_of("dashboard")
+        page = httpx.get(queues, auth=(dashboard_env["RQ_DASHBOARD_USERNAME"], dashboard_env["RQ_DASHBOARD_PASSWORD"]),
+                         timeout=10).json()
         assert {"alva-stage1", "alva-stage2"} <= {q["name"] for q in page["queues"]}
     finally:
         supervisor.stop()
