@@ -52,7 +52,7 @@ def host_debian_mirror() -> str:
         if not path.is_file() or path.suffix not in (".list", ".sources", ""):
             continue
         text = path.read_text()
-        for uri in re.findall(r"^URIs:\s*(\S+)", text, re.M) + re.findall(r"^deb\s+(?:\[[^]]*\]\s+)?(\S+)", text, re.M):
+        for uri in re.findall(r"^URIs:\s*(\S+)", text, re.MULTILINE) + re.findall(r"^deb\s+(?:\[[^]]*\]\s+)?(\S+)", text, re.MULTILINE):
             if uri.rstrip("/").endswith("/debian"):
                 return uri
     return "http://deb.debian.org/debian"
@@ -101,7 +101,7 @@ def host_apt_and_ca_files() -> list[Path]:
     apt = Path("/etc/apt")
     sources = [p for p in [apt / "sources.list", *sorted((apt / "sources.list.d").glob("*"))]
                if p.is_file() and p.suffix in (".list", ".sources")]
-    keyrings = {Path(k) for s in sources for k in re.findall(r"(?:Signed-By:\s*|signed-by=)(/\S+?)(?:\]|\s|$)", s.read_text(), re.M)}
+    keyrings = {Path(k) for s in sources for k in re.findall(r"(?:Signed-By:\s*|signed-by=)(/\S+?)(?:\]|\s|$)", s.read_text(), re.MULTILINE)}
     conf = [p for p in sorted((apt / "apt.conf.d").glob("*")) if p.is_file() and "Acquire::" in p.read_text(errors="replace")]
     auth = [p for p in sorted((apt / "auth.conf.d").glob("*")) if p.is_file()]
     cas = sorted(Path("/usr/local/share/ca-certificates").glob("**/*.crt"))
@@ -154,22 +154,34 @@ def container_pip_config(host: dict[str, str], served: str, tree: Path, serve_ro
     return "\n".join(lines) + "\n"
 
 
-def build_base(docker: list[str], env: dict, workdir: Path, served: str, serve_root: Path) -> str:
-    """The base image of the test: the cached rootfs plus, in a layer built from `workdir`, the
-    host's apt, CA and pip configuration (never committed, never cached)."""
-    rootfs = import_rootfs(docker, env)
+def base_context(workdir: Path, served: str, serve_root: Path) -> str:
+    """Writes the build context of the test's base image into `workdir`: the cached rootfs plus,
+    in a layer of its own, the host's apt, CA and pip configuration (never committed, never
+    cached). Returns a digest of everything that makes the image."""
     tree = workdir / "tree"
     for path in host_apt_and_ca_files():
         _copy(path, tree)
     (tree / "etc").mkdir(parents=True, exist_ok=True)
     (tree / "etc" / "pip.conf").write_text(container_pip_config(host_pip_config(), served, tree, serve_root))
     # The host's sources replace debootstrap's (else apt reads each twice).
-    (workdir / "Dockerfile").write_text(f"FROM {rootfs}\nRUN rm -f /etc/apt/sources.list /etc/apt/sources.list.d/*\n"
+    (workdir / "Dockerfile").write_text(f"FROM alva-compose-rootfs:{recipe_key()}\n"
+                                        "RUN rm -f /etc/apt/sources.list /etc/apt/sources.list.d/*\n"
                                         "COPY tree/ /\nRUN update-ca-certificates\n")
-    tag = "alva-compose-base:test"
-    subprocess.run([*docker, "build", "--network", "host", "-t", tag, str(workdir)], env=env, check=True,
+    digest = hashlib.sha256(recipe_key().encode())
+    for path in sorted(p for p in workdir.rglob("*") if p.is_file()):
+        digest.update(str(path.relative_to(workdir)).encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+BASE_TAG = "alva-compose-base:test"
+
+
+def build_base(docker: list[str], env: dict, workdir: Path) -> str:
+    """The base image of the test, from the context `base_context` wrote."""
+    import_rootfs(docker, env)
+    subprocess.run([*docker, "build", "--network", "host", "-t", BASE_TAG, str(workdir)], env=env, check=True,
                    capture_output=True, timeout=600)
-    return tag
+    return BASE_TAG
 
 
 # --- the loopback package index of the builds ------------------------------------------------
@@ -180,7 +192,7 @@ class PackageIndex:
     `container_pip_config`), and a PEP 503 index holding torch's CPU wheel alone
     (`torch_index_url`, the Dockerfile's TORCH_INDEX_URL)."""
 
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, port: int = 0):
         import functools
         import threading
         from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
@@ -191,7 +203,11 @@ class PackageIndex:
 
         self.root = root
         root.mkdir(parents=True, exist_ok=True)
-        self.server = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Quiet, directory=str(root)))
+        handler = functools.partial(Quiet, directory=str(root))
+        try:  # the port of the last run, so that the base image (its pip.conf names it) is the same
+            self.server = ThreadingHTTPServer(("127.0.0.1", port), handler)
+        except OSError:
+            self.server = ThreadingHTTPServer(("127.0.0.1", 0), handler)
         self.url = f"http://127.0.0.1:{self.server.server_port}"
         threading.Thread(target=self.server.serve_forever, daemon=True).start()
 

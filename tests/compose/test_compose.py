@@ -22,6 +22,7 @@ containers and the volumes.
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import json
 import os
@@ -35,10 +36,9 @@ import time
 import tomllib
 from pathlib import Path
 
+import base_image
 import httpx
 import pytest
-
-import base_image
 from fakevlm import FakeVLM
 from support import ROOT, wait_until
 
@@ -115,7 +115,8 @@ class Engine:
         return run
 
     def stop(self) -> None:
-        """By its PID: SIGTERM (dockerd stops its containers and containerd), then SIGKILL after 60 s."""
+        """By its PID: SIGTERM (dockerd stops its containers and containerd), then SIGKILL after
+        60 s; then what it left mounted under its folder (its network namespace) is unmounted."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
@@ -124,6 +125,9 @@ class Engine:
                 self.proc.kill()
                 self.proc.wait(10)
         self.log.close()
+        mounts = [line.split()[1] for line in Path("/proc/mounts").read_text().splitlines()]
+        for mount in sorted((m for m in mounts if m.startswith(f"{self.root}/")), reverse=True):
+            subprocess.run(["umount", "-l", mount], check=False, timeout=60)
 
 
 # --- the override -----------------------------------------------------------------------------
@@ -132,7 +136,7 @@ def y(value) -> str:
     return json.dumps(value)  # JSON is YAML: every value below is written as JSON
 
 
-def override_file(config: dict, ports: dict[str, int], base: str, torch_index: str, env_file: Path) -> str:
+def override_file(config: dict, ports: dict[str, int], base: str, torch_index: str, env_file: Path, cache_from: list[str]) -> str:
     """Host networking for every service and build, every port moved and bound to 127.0.0.1."""
     redis_url = f"redis://127.0.0.1:{ports['redis']}/0"
     api_url = f"http://127.0.0.1:{ports['api']}"
@@ -155,8 +159,12 @@ def override_file(config: dict, ports: dict[str, int], base: str, torch_index: s
     common = f"""    network_mode: host
     env_file: !override [{y(str(env_file))}]
 """
-    build = f"""    build: {{network: host, args: {{BASE_IMAGE: {y(base)}, TORCH_INDEX_URL: {y(torch_index)}}}}}
-"""
+    # BUILDKIT_INLINE_CACHE: the images carry their build cache, for the next run (image_cache).
+    build = f"""    build:
+      network: host
+      args: {{BASE_IMAGE: {y(base)}, TORCH_INDEX_URL: {y(torch_index)}, BUILDKIT_INLINE_CACHE: "1"}}
+""" + (f"""      cache_from: {y(cache_from)}
+""" if cache_from else "")
     redis_cmd = [*config["services"]["redis"]["command"], "--bind", "127.0.0.1", "--port", str(ports["redis"])]
     text = f"""services:
   redis:
@@ -232,13 +240,26 @@ class Stack:
         raise AssertionError(f"{aid} not final within {timeout_s} s: {record}")
 
 
+IMAGES = ("alva:latest", "alva-trainer:latest")
+
+
+def image_cache(base_digest: str) -> Path:
+    """The images of the last run whose base and dependencies were the same, saved with their
+    inline build cache: loaded, they let the next build reuse the dependency layers (a change of
+    the code rebuilds only the layers after `COPY . .`). Keyed on the base image's digest, the
+    Dockerfile and pyproject.toml; buildkit itself decides which layers still hold."""
+    key = hashlib.sha256(base_digest.encode() + (ROOT / "Dockerfile").read_bytes() + (ROOT / "pyproject.toml").read_bytes())
+    return base_image.CACHE / f"images-{key.hexdigest()[:16]}.tar"
+
+
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     started = time.monotonic()
     compose_bin = ensure_tools()
     tmp = tmp_path_factory.mktemp("compose")
     vlm = FakeVLM().start()
-    index = base_image.PackageIndex(tmp / "index")
+    port_file = base_image.CACHE / "index-port"
+    index = base_image.PackageIndex(tmp / "index", int(port_file.read_text()) if port_file.exists() else 0)
     engine_root = Path(os.environ.get("TMPDIR", "/tmp")) / f"alva-dockerd-{secrets.token_hex(4)}"  # a short socket path
     engine_root.mkdir()
     engine = None
@@ -247,9 +268,16 @@ def stack(tmp_path_factory):
         tarball = base_image.base_tarball()
         log(f"base tarball ready ({time.monotonic() - started:.0f} s): {tarball}")
         engine = Engine(engine_root)
-        base = base_image.build_base(["docker"], engine.env, tmp / "base", index.url, index.root)
+        port_file.write_text(str(index.server.server_port))
+        saved = image_cache(base_image.base_context(tmp / "base", index.url, index.root))
         torch_index = index.add_torch()
-        log(f"engine up, base image {base}, torch index {torch_index} ({time.monotonic() - started:.0f} s)")
+        if saved.exists():
+            engine.docker("load", "-i", str(saved), timeout=900)
+            base = base_image.BASE_TAG
+            log(f"engine up, images of the last run loaded from {saved} as build cache ({time.monotonic() - started:.0f} s)")
+        else:
+            base = base_image.build_base(["docker"], engine.env, tmp / "base")
+            log(f"engine up, base image {base} built ({time.monotonic() - started:.0f} s)")
 
         ports = {name: free_port() for name in ("redis", "api", "dashboard")}
         env = {line.split("=", 1)[0]: line.split("=", 1)[1] for line in (ROOT / ".env.example").read_text().splitlines()
@@ -268,7 +296,7 @@ def stack(tmp_path_factory):
                                            capture_output=True, text=True, check=True, timeout=60).stdout)
         assert set(config["services"]) == set(SERVICES), sorted(config["services"])
         override = tmp / "compose.test.yml"
-        override.write_text(override_file(config, ports, base, torch_index, env_file))
+        override.write_text(override_file(config, ports, base, torch_index, env_file, list(IMAGES) if saved.exists() else []))
         compose_cmd = [*plain, "-f", str(override)]
         s = Stack(engine, compose_cmd, ports, env, vlm)
         final = json.loads(s.compose("config", "--format", "json").stdout)
@@ -278,6 +306,12 @@ def stack(tmp_path_factory):
         build = s.compose("build", timeout=1500)
         (tmp / "build.log").write_text(build.stdout + build.stderr)
         log(f"images built in {time.monotonic() - t0:.0f} s ({time.monotonic() - started:.0f} s in all)")
+        if not saved.exists():
+            for old in base_image.CACHE.glob("images-*.tar"):
+                old.unlink()
+            engine.docker("save", "-o", str(saved.with_suffix(".partial")), base, *IMAGES, timeout=900)
+            saved.with_suffix(".partial").rename(saved)
+            log(f"images saved to {saved} ({time.monotonic() - started:.0f} s)")
         s.compose("up", "-d", "--wait", "--wait-timeout", "180", "redis", "api", "worker", "dashboard", timeout=300)
         log(f"stack up ({time.monotonic() - started:.0f} s)")
         yield s

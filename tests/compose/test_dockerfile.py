@@ -12,6 +12,12 @@ import tomllib
 from support import ROOT
 
 
+def stages() -> dict[str, str]:
+    """The Dockerfile's stages by name: the text from each `FROM ... AS name` to the next FROM."""
+    parts = re.split(r"^(?=FROM )", (ROOT / "Dockerfile").read_text(), flags=re.MULTILINE)
+    return {re.match(r"FROM \S+ AS (\S+)", part).group(1): part for part in parts if part.startswith("FROM ")}
+
+
 def dockerignore() -> list[str]:
     return [line.strip() for line in (ROOT / ".dockerignore").read_text().splitlines() if line.strip() and not line.startswith("#")]
 
@@ -29,8 +35,8 @@ def test_every_package_of_pyproject_goes_into_the_image():
     include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
     packages = sorted({pattern.rstrip("*") for pattern in include})
     assert packages, include
-    base_stage = (ROOT / "Dockerfile").read_text().split("AS trainer")[0]
-    assert re.search(r"^COPY \. \.$", base_stage, re.M), "the base stage must copy the whole (filtered) tree"
+    for target in ("base", "trainer", "hf"):
+        assert re.search(r"^COPY \. \.$", stages()[target], re.MULTILINE), f"target {target} must copy the whole (filtered) tree"
     for package in packages:
         assert (ROOT / package).is_dir(), package
         assert not ignored(package, dockerignore()), f".dockerignore leaves {package}/ out of the image"
@@ -46,6 +52,6 @@ def test_what_must_stay_out_of_the_image_is_ignored():
 
 def test_base_image_is_an_argument_and_runs_belong_to_alva():
     text = (ROOT / "Dockerfile").read_text()
-    assert text.index("ARG BASE_IMAGE=python:3.11-slim") < text.index("FROM ${BASE_IMAGE} AS base")
+    assert text.index("ARG BASE_IMAGE=python:3.11-slim") < text.index("FROM ${BASE_IMAGE} AS system")
     # A new named volume takes the ownership of the image's directory: /runs must be alva's.
     assert re.search(r"mkdir /runs && chown alva:alva /runs", text)
