@@ -228,7 +228,7 @@ class Stack:
         return json.loads(run.stdout)["id"]
 
     def wait_final(self, aid: str, timeout_s: float = 240) -> dict:
-        deadline = time.monotonic() + timeout_s
+        deadline, record = time.monotonic() + timeout_s, None
         while time.monotonic() < deadline:
             try:
                 record = httpx.get(f"{self.api}/assess/{aid}", params={"wait": 20}, headers=self.auth, timeout=30).json()
@@ -362,6 +362,7 @@ def test_worker_container_sigkilled_mid_run_loses_nothing(stack):
     stack.vlm.stage1_latency_s = 3.0  # so that a job is running when the worker dies
     ids = [stack.curl_upload(p) for p in ("examples/unlock_door.npz", "examples/pickup_key_random.npz")]
     wait_until(lambda: len(stack.vlm.calls) >= 1, 60, 0.2, "a Stage-1 call in flight")
+    interrupted = stack.vlm.calls[0].prompt
     cid = stack.compose("ps", "-q", "worker").stdout.split()[0]
     pid = int(stack.engine.docker("inspect", "-f", "{{.State.Pid}}", cid).stdout)
     os.kill(pid, signal.SIGKILL)  # from the host, as a crash: the restart policy brings it back
@@ -372,6 +373,8 @@ def test_worker_container_sigkilled_mid_run_loses_nothing(stack):
     for aid in ids:
         record = stack.wait_final(aid)
         assert record["status"] == "done", record
+    # The job the kill interrupted ran again (no answer cache here): its prompt was sent twice.
+    assert sum(c.prompt == interrupted for c in stack.vlm.calls) >= 2
 
 
 def test_redis_restart_loses_nothing(stack):
@@ -380,6 +383,9 @@ def test_redis_restart_loses_nothing(stack):
     before = stack.curl_upload("examples/pickup_ball.npz")
     queued = [stack.curl_upload(p) for p in ("examples/put_ball_next_to_box.npz", "examples/unlock_door.npz")]
     assert stack.wait_final(before)["status"] == "done"
+    pending = [aid for aid in queued
+               if httpx.get(f"{stack.api}/assess/{aid}", headers=stack.auth, timeout=10).json()["status"] not in ("done", "failed")]
+    assert pending, "every assessment finished before the restart: the test would show nothing"
     stack.compose("restart", "redis", timeout=120)
     log("redis restarted")
     stack.vlm.stage1_latency_s = 0.0
