@@ -64,11 +64,11 @@ def free_port() -> int:
 # --- the tools --------------------------------------------------------------------------------
 
 def ensure_tools() -> Path:
-    """dockerd, docker, debootstrap (apt) and Compose v2 (compose-go): installed when missing.
+    """dockerd, docker, debootstrap, curl (apt) and Compose v2 (compose-go): installed when missing.
     Returns the compose binary. Skips, loudly, only where they are missing and cannot be
     installed (not root, or no apt-get); a failed install fails."""
-    missing = [pkg for binary, pkg in (("dockerd", "docker.io"), ("docker", "docker.io"), ("debootstrap", "debootstrap"))
-               if not shutil.which(binary)]
+    needed = (("dockerd", "docker.io"), ("docker", "docker.io"), ("debootstrap", "debootstrap"), ("curl", "curl"))
+    missing = [pkg for binary, pkg in needed if not shutil.which(binary)]
     if missing:
         if os.geteuid() != 0 or not shutil.which("apt-get"):
             pytest.skip(f"SKIPPED LOUDLY: the compose test needs {sorted(set(missing))} and cannot install them "
