@@ -21,7 +21,7 @@ from typing import cast
 
 import av
 
-from service.errors import AlvaError, InvalidTrajectory, PayloadTooLarge, UnsupportedMediaType
+from service.errors import DecodeBusy, InvalidTrajectory, PayloadTooLarge, UnsupportedMediaType
 
 # --- videos -------------------------------------------------------------------------------------
 
@@ -150,17 +150,6 @@ def clean_jpeg(data: bytes, field: str) -> bytes:
 
 
 # --- the process-wide decode budget ------------------------------------------------------------
-
-
-class DecodeBusy(AlvaError):
-    """This API process is decoding as many pixels as ALVA_MAX_DECODE_PIXELS allows: retry soon."""
-
-    status_code = 503
-    retry_after_s = 1
-
-    def __init__(self, detail: str):
-        super().__init__(detail)
-        self.headers = {"Retry-After": str(self.retry_after_s)}
 
 
 class DecodeBudget:

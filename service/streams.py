@@ -37,7 +37,7 @@ from redis.exceptions import WatchError
 from alva.segments import Segment, split_segments
 from alva.settings import Settings
 from alva.store import Keys, utcnow
-from service.errors import AlvaError, InvalidTrajectory, NotFound, PayloadTooLarge
+from service.errors import InvalidTrajectory, NotFound, PayloadTooLarge, StreamConflict, StreamExpired, TooManyStreams
 from service.submit import (
     Idempotency,
     defer_on_new_parents,
@@ -98,24 +98,6 @@ redis.call('ZADD', KEYS[1], ARGV[5], ARGV[9])
 if ARGV[10] ~= '' then redis.call('SET', KEYS[4], ARGV[10], 'EX', ARGV[8]) end
 return {'opened'}
 """
-
-
-class StreamConflict(AlvaError):
-    status_code = 409
-
-
-class StreamExpired(AlvaError):
-    status_code = 410
-
-
-class TooManyStreams(AlvaError):
-    """ALVA_MAX_OPEN_STREAMS are open: retry after `retry_after_s`, when the oldest may expire."""
-
-    status_code = 429
-
-    def __init__(self, detail: str, retry_after_s: int):
-        super().__init__(detail)
-        self.headers = {"Retry-After": str(retry_after_s)}
 
 
 def _expired_result(settings: Settings) -> str:

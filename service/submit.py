@@ -32,7 +32,7 @@ from rq.serializers import JSONSerializer
 from alva.segments import Segment, split_segments
 from alva.settings import Settings
 from alva.store import Keys, utcnow
-from service.errors import AlvaError, InvalidTrajectory, QueueUnavailable
+from service.errors import IdempotencyMismatch, InvalidTrajectory, QueueUnavailable
 from service.trajectory import Options, Trajectory
 
 # Jobs are named by import path, so the API never imports the workers' code (or torch).
@@ -122,12 +122,6 @@ def queue_errors():
 
 IDEMPOTENCY_HEADER = "Idempotency-Key"
 MAX_IDEMPOTENCY_KEY_CHARS = 255
-
-
-class IdempotencyMismatch(AlvaError):
-    """An `Idempotency-Key` sent again with a different request."""
-
-    status_code = 422
 
 
 @dataclass(frozen=True)

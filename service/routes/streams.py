@@ -10,7 +10,6 @@ import logging
 from contextlib import asynccontextmanager, suppress
 
 from fastapi import APIRouter, Header, Request, Response
-from fastapi.responses import JSONResponse
 from redis.exceptions import RedisError
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
@@ -23,7 +22,6 @@ from service.errors import InvalidTrajectory, PayloadTooLarge, UnsupportedMediaT
 from service.routes.assess import ERRORS, ID_PATTERN, not_found
 from service.schemas import ErrorOut, StreamState
 from service.streams import (
-    TooManyStreams,
     append_steps,
     close_stream,
     open_stream,
@@ -129,10 +127,7 @@ async def post_stream(
     _only(data, {"instruction", "options"})
     instruction = parse_instruction(data.get("instruction"), settings)
     options = parse_options(data.get("options"), settings)
-    try:
-        opened, _ = await run_in_threadpool(open_stream, redis, settings, instruction, options, idempotency_key)
-    except TooManyStreams as exc:
-        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=exc.headers)
+    opened, _ = await run_in_threadpool(open_stream, redis, settings, instruction, options, idempotency_key)
     response.headers["Location"] = f"/assess/{opened['id']}"
     return opened
 
