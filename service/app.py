@@ -1,4 +1,20 @@
-"""The FastAPI application: `uvicorn service.app:create_app --factory` (or `alva serve`)."""
+"""The FastAPI application: `uvicorn service.app:create_app --factory` (or `alva serve`).
+
+What wraps every route, from the outside in (all set up in `create_app`):
+
+- middlewares (pure ASGI, so they see every byte and every status): `RequestMetrics`
+  (service/metrics.py: the request counters and latencies, with bounded labels), then
+  `BodyLimits` (service/limits.py: 413 over ALVA_MAX_UPLOAD_BYTES, 408 for a body slower than
+  ALVA_BODY_MIN_RATE); metrics are outermost so they count the 408s and 413s too;
+- exception handlers, each answering `{"detail": ...}` (the `ErrorOut` schema):
+  `AlvaError` (service/errors.py: every error a client can act on, its status code and its
+  headers, e.g. `Retry-After`), `RedisError` (503: the queue cannot be reached) and
+  `RequestValidationError` (422, FastAPI's own checks of query, path and JSON-model bodies,
+  flattened to one line);
+- the API key (`require_api_key`) on every router but health's /healthz, and on the docs.
+
+The handlers are all `async def`, for the reason given in service/routes/__init__.py.
+"""
 
 from __future__ import annotations
 
@@ -16,6 +32,7 @@ from alva.settings import Settings, get_settings
 from alva.store import Keys
 from service.deps import require_api_key
 from service.errors import AlvaError
+from service.schemas import request_schemas
 from service.limits import BodyLimits
 from service.metrics import REGISTRY, QueueCollector, RequestMetrics
 from service.routes import assess, compare, health, streams
@@ -65,6 +82,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         **({} if docs_open else {"openapi_url": None, "docs_url": None, "redoc_url": None}),
     )
     app.dependency_overrides[get_settings] = lambda: settings
+    _with_request_schemas(app)
     if not docs_open:
         _docs_behind_key(app)
     app.include_router(health.router)
@@ -87,11 +105,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         parts = [f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()]
         return JSONResponse({"detail": "; ".join(parts)}, status_code=422)
 
-    # Pure ASGI middlewares (the last added is the outermost): metrics see the bodies' 408 and 413.
+    # The last added is the outermost: metrics see the bodies' 408 and 413 (see the docstring).
     app.add_middleware(BodyLimits, max_bytes=settings.max_upload_bytes, timeout_s=settings.body_timeout_s,
                        min_rate=settings.body_min_rate)
     app.add_middleware(RequestMetrics)
     return app
+
+
+def _with_request_schemas(app: FastAPI) -> None:
+    """Adds the request-body models (service/schemas.py), which the routes name by `$ref`, to
+    the OpenAPI document's components."""
+    build = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = build()
+            schema.setdefault("components", {}).setdefault("schemas", {}).update(request_schemas())
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def _docs_behind_key(app: FastAPI) -> None:

@@ -4,26 +4,23 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 
-from fastapi import APIRouter, Header, Path, Query, Request, Response
+from fastapi import APIRouter, Header, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
 from starlette.formparsers import MultiPartException
 
 from alva.store import assemble
-from prompts import SCENES
-from service.deps import AsyncRedisDep, KeysDep, RedisDep, SettingsDep, WaitersDep
+from service.deps import AsyncRedisDep, KeysDep, RecordId, RedisDep, SegmentIndex, SettingsDep, WaitersDep
 from service.errors import InvalidTrajectory, NotFound, PayloadTooLarge, UnsupportedMediaType
 from service.intake import from_form, from_json
 from service.metrics import ASSESSMENTS_ACCEPTED
-from service.schemas import Accepted, AssessmentOut, ErrorOut
+from service.schemas import Accepted, AssessForm, AssessJSON, AssessmentOut, ErrorOut, request_body
 from service.submit import IDEMPOTENCY_HEADER, create_assessment
 from service.waiters import long_poll
 
 router = APIRouter(tags=["assessments"])
 log = logging.getLogger("alva.api")
-ID_PATTERN = re.compile(r"^[0-9a-f]{32}$")
 
 ERRORS = {
     code: {"model": ErrorOut, "description": text}
@@ -32,69 +29,17 @@ ERRORS = {
         413: "Over a size limit: body, number of frames, pixels per frame.",
         415: "Unsupported media type of the body or of a frame.",
         422: "Malformed or inconsistent trajectory; `detail` names the field and the fix.",
-        503: "The queue (Redis) cannot be reached; nothing was stored.",
+        503: "The queue (Redis) cannot be reached, or the API is decoding other uploads (retry after `Retry-After`); "
+             "nothing was stored.",
     }.items()
 }
-
-_FRAME_SCHEMA = {"type": "string", "format": "binary"}
-POST_BODY = {
-    "requestBody": {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "properties": {
-                        "instruction": {"type": "string", "example": "pick up the red ball, then open the door"},
-                        "actions": {"type": "string", "description": "JSON array of action names", "example": '["MoveAhead","Pickup"]'},
-                        "frames": {"type": "array", "items": _FRAME_SCHEMA, "description": "One PNG/JPEG per frame, in order (T+1 for T actions)."},
-                        "video": {**_FRAME_SCHEMA, "description": "One video; every decoded frame is one I_t."},
-                        "trajectory": {**_FRAME_SCHEMA, "description": ".npz with frames uint8 [T+1,H,W,3], actions [T] str, optional instruction."},
-                        "options": {"type": "string", "description": "JSON object", "example": '{"segment_length": 10, "use_actions": true, "use_timesteps": true, "metadata": {"run": "demo"}}'},
-                    },
-                }
-            },
-            "application/json": {
-                "schema": {
-                    "type": "object",
-                    "required": ["instruction", "actions", "frames"],
-                    "properties": {
-                        "instruction": {"type": "string"},
-                        "actions": {"type": "array", "items": {"type": "string"}},
-                        "frames": {"type": "array", "items": {"type": "string", "format": "byte"}, "description": "base64 PNG or JPEG"},
-                        "options": {
-                            "type": "object",
-                            "properties": {
-                                "segment_length": {"type": "integer", "minimum": 2},
-                                "use_actions": {"type": "boolean"},
-                                "use_timesteps": {"type": "boolean"},
-                                "scene": {"type": "string", "enum": list(SCENES)},
-                                "cache": {"type": "boolean"},
-                                "metadata": {},
-                            },
-                            "additionalProperties": False,
-                        },
-                    },
-                    "additionalProperties": False,
-                },
-                "example": {
-                    "instruction": "go to the red ball",
-                    "actions": ["MoveAhead"],
-                    "frames": ["<base64 PNG of I_0>", "<base64 PNG of I_1>"],
-                    "options": {"segment_length": 10},
-                },
-            },
-        },
-    }
-}
-
 
 @router.post(
     "/assess",
     status_code=202,
     response_model=Accepted,
     responses=ERRORS,
-    openapi_extra=POST_BODY,
+    openapi_extra=request_body(AssessJSON, AssessForm),
     summary="Create an assessment of one trajectory (answers at once, before any VLM call)",
 )
 async def post_assess(
@@ -147,7 +92,7 @@ def not_found(aid: str) -> NotFound:
 
 @router.get("/assess/{assessment_id}", response_model=AssessmentOut, responses={404: {"model": ErrorOut}, 401: {"model": ErrorOut}})
 async def get_assessment(
-    assessment_id: str,
+    assessment_id: RecordId,
     async_redis: AsyncRedisDep,
     keys: KeysDep,
     settings: SettingsDep,
@@ -155,8 +100,6 @@ async def get_assessment(
     wait: float = Query(0, ge=0, description="Hold the request up to this many seconds until the assessment is final."),
 ) -> dict:
     """The assessment; with `?wait=S`, answered as soon as it is final or after S seconds."""
-    if not ID_PATTERN.match(assessment_id):
-        raise not_found(assessment_id)
     result = await long_poll(
         waiters, keys.done_channel(assessment_id), lambda: _load(async_redis, keys, assessment_id), min(wait, settings.max_wait_s)
     )
@@ -171,11 +114,9 @@ async def get_assessment(
     response_class=Response,
 )
 async def get_segment_image(
-    assessment_id: str, async_redis: AsyncRedisDep, keys: KeysDep, index: int = Path(ge=0)
+    assessment_id: RecordId, index: SegmentIndex, async_redis: AsyncRedisDep, keys: KeysDep
 ) -> Response:
     """The composite image of segment `index`, exactly as it was sent to the VLM."""
-    if not ID_PATTERN.match(assessment_id):
-        raise not_found(assessment_id)
     meta = await async_redis.hget(keys.assessment(assessment_id), "meta")
     if meta is None:
         raise not_found(assessment_id)

@@ -9,70 +9,28 @@ on the Stage-2 queue. The answer is valid only if, stripped, it is exactly `A` o
 from __future__ import annotations
 
 import json
-import re
 import uuid
-from typing import Any, Literal
 
 from fastapi import APIRouter, Header, Query, Response
-from pydantic import BaseModel, ConfigDict, Field
+from starlette.concurrency import run_in_threadpool
 from rq import Queue
 from rq.callbacks import Callback
 from rq.job import Job
 from rq.serializers import JSONSerializer
 
 from alva.store import Keys, utcnow
-from service.deps import AsyncRedisDep, KeysDep, RedisDep, SettingsDep, WaitersDep
-from service.errors import AlvaError, InvalidTrajectory, NotFound
-from service.schemas import ErrorOut
+from service.deps import ID_PATTERN, AsyncRedisDep, KeysDep, RecordId, RedisDep, SettingsDep, WaitersDep
+from service.errors import InvalidTrajectory, NotFound, NotReady
+from service.schemas import CompareAccepted, CompareIn, ComparisonOut, ErrorOut
 from service.submit import IDEMPOTENCY_HEADER, Idempotency, create_once
 from service.trajectory import check_metadata
 from service.waiters import long_poll
 
 router = APIRouter(tags=["comparisons"])
-ID_PATTERN = re.compile(r"^[0-9a-f]{32}$")
 
 # Named by import path, so the API never imports the workers' code.
 COMPARE_FUNC = "worker.compare.compare_pair"
 COMPARE_FAILURE = "worker.compare.on_compare_failure"
-
-
-class NotReady(AlvaError):
-    """A referenced assessment has no complete set of Stage-1 summaries (yet, or ever)."""
-
-    status_code = 409
-
-
-class CompareIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    a: str = Field(description="Id of the first assessment (shown to the VLM as agent A).")
-    b: str = Field(description="Id of the second assessment (agent B); same instruction as `a`.")
-    metadata: Any = Field(None, description="Any JSON, echoed back in the result.")
-
-
-class CompareAccepted(BaseModel):
-    id: str
-    status: Literal["queued"]
-    a: str
-    b: str
-
-
-class ComparisonOut(BaseModel):
-    id: str
-    status: Literal["queued", "running", "done", "invalid", "failed"]
-    preferred: Literal["a", "b"] | None = Field(None, description="Set only when status is done.")
-    a: str
-    b: str
-    response: str | None = Field(None, description="The raw VLM answer (kept as is when it is invalid).")
-    latency_s: float | None = Field(None, description="Seconds of the comparison's VLM call.")
-    error: str | None = None
-    provider: str | None = None
-    model: str | None = None
-    prompt_version: str | None = None
-    instruction: str
-    metadata: Any = None
-    created_at: str
-    finished_at: str | None = None
 
 
 _POST_ERRORS = {
@@ -94,7 +52,7 @@ def _text(value) -> str | None:
 
 def _check_summaries(redis, keys: Keys, field: str, aid: str) -> dict:
     """The assessment's meta, once every segment has its summary; 404 / 409 otherwise."""
-    if not ID_PATTERN.match(aid):
+    if not ID_PATTERN.fullmatch(aid):
         raise NotFound(f"{field}: no assessment with id {aid!r} (ids are 32 hex digits, from POST /assess)")
     raw, status = redis.hmget(keys.assessment(aid), "meta", "status")
     if raw is None:
@@ -129,10 +87,17 @@ def _check_summaries(redis, keys: Keys, field: str, aid: str) -> dict:
     responses=_POST_ERRORS,
     summary="Ask which of two assessed trajectories made more progress (answers at once)",
 )
-def post_compare(
+async def post_compare(
     body: CompareIn, response: Response, redis: RedisDep, keys: KeysDep, settings: SettingsDep,
     idempotency_key: str | None = Header(None, alias=IDEMPOTENCY_HEADER, description="Retries with the same key create one comparison."),
 ) -> dict:
+    accepted = await run_in_threadpool(create_comparison, body, redis, keys, settings, idempotency_key)
+    response.headers["Location"] = f"/compare/{accepted['id']}"
+    return accepted
+
+
+def create_comparison(body: CompareIn, redis, keys: Keys, settings, idempotency_key: str | None) -> dict:
+    """Checks the two assessments and enqueues the comparison (blocking Redis calls: in a thread)."""
     check_metadata(body.metadata, "metadata")  # as POST /assess checks its own: echoed back on every GET
     idempotency = Idempotency.of(idempotency_key, settings, "compare", body.a, body.b, json.dumps(body.metadata, sort_keys=True))
     if body.a == body.b:
@@ -182,7 +147,6 @@ def post_compare(
         return {"id": cid, "status": "queued", "a": body.a, "b": body.b}
 
     accepted, _ = create_once(redis, settings, idempotency, write)
-    response.headers["Location"] = f"/compare/{accepted['id']}"
     return accepted
 
 
@@ -222,7 +186,7 @@ async def _load(async_redis, keys: Keys, cid: str) -> dict | None:
 
 @router.get("/compare/{comparison_id}", response_model=ComparisonOut, responses={404: {"model": ErrorOut}, 401: {"model": ErrorOut}})
 async def get_comparison(
-    comparison_id: str,
+    comparison_id: RecordId,
     async_redis: AsyncRedisDep,
     keys: KeysDep,
     settings: SettingsDep,
@@ -230,8 +194,6 @@ async def get_comparison(
     wait: float = Query(0, ge=0, description="Hold the request up to this many seconds until the comparison is final."),
 ) -> dict:
     """The comparison; with `?wait=S`, answered as soon as it is final or after S seconds."""
-    if not ID_PATTERN.match(comparison_id):
-        raise _not_found(comparison_id)
     result = await long_poll(
         waiters, keys.comparison_done_channel(comparison_id), lambda: _load(async_redis, keys, comparison_id),
         min(wait, settings.max_wait_s),

@@ -7,6 +7,7 @@ from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from redis.exceptions import RedisError
 from rq import Queue, Worker
+from starlette.concurrency import run_in_threadpool
 
 from service.deps import KeysDep, RedisDep, require_api_key
 from service.metrics import REGISTRY
@@ -15,12 +16,17 @@ router = APIRouter(tags=["operations"])
 
 
 @router.get("/healthz", summary="The process is up")
-def healthz() -> dict:
+async def healthz() -> dict:
     return {"status": "ok"}
 
 
 @router.get("/readyz", summary="Redis reachable, a worker registered, a VLM configured", dependencies=[Depends(require_api_key)])
-def readyz(redis: RedisDep, keys: KeysDep) -> JSONResponse:
+async def readyz(redis: RedisDep, keys: KeysDep) -> JSONResponse:
+    return await run_in_threadpool(_readiness, redis, keys)
+
+
+def _readiness(redis, keys) -> JSONResponse:
+    """Blocking Redis calls (and RQ's worker registry): run in a thread."""
     problems: list[str] = []
     workers: list[str] = []
     vlms: list[str] = []
@@ -42,5 +48,6 @@ def readyz(redis: RedisDep, keys: KeysDep) -> JSONResponse:
 
 
 @router.get("/metrics", summary="Prometheus metrics", dependencies=[Depends(require_api_key)], response_class=Response)
-def metrics() -> Response:
-    return Response(generate_latest(REGISTRY), media_type=CONTENT_TYPE_LATEST)
+async def metrics() -> Response:
+    # The queue collector reads Redis (blocking): the registry is rendered in a thread.
+    return Response(await run_in_threadpool(generate_latest, REGISTRY), media_type=CONTENT_TYPE_LATEST)

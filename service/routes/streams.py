@@ -17,10 +17,10 @@ from starlette.exceptions import HTTPException
 from starlette.formparsers import MultiPartException
 
 from alva.settings import get_settings
-from service.deps import RedisDep, SettingsDep
+from service.deps import RecordId, RedisDep, SettingsDep
 from service.errors import InvalidTrajectory, PayloadTooLarge, UnsupportedMediaType
-from service.routes.assess import ERRORS, ID_PATTERN, not_found
-from service.schemas import ErrorOut, StreamState
+from service.routes.assess import ERRORS
+from service.schemas import ErrorOut, StepsForm, StepsJSON, StreamOpenForm, StreamOpenJSON, StreamState, request_body
 from service.streams import (
     append_steps,
     close_stream,
@@ -114,7 +114,7 @@ def _only(data: dict, allowed: set[str]) -> None:
 
 
 @router.post("/assess/stream", status_code=201, response_model=StreamState, responses=STREAM_ERRORS,
-             summary="Open a streaming assessment at the start of an episode")
+             openapi_extra=request_body(StreamOpenJSON, StreamOpenForm), summary="Open a streaming assessment at the start of an episode")
 async def post_stream(
     request: Request, response: Response, settings: SettingsDep, redis: RedisDep,
     idempotency_key: str | None = Header(None, alias=IDEMPOTENCY_HEADER, description="Retries with the same key open one stream."),
@@ -156,20 +156,16 @@ def _decode_steps(data: dict, settings) -> tuple[list, list[str]]:
 
 
 @router.post("/assess/{assessment_id}/steps", response_model=StreamState, responses=STREAM_ERRORS,
-             summary="Append frames and actions to an open stream")
-async def post_steps(assessment_id: str, request: Request, settings: SettingsDep, redis: RedisDep) -> dict:
+             openapi_extra=request_body(StepsJSON, StepsForm), summary="Append frames and actions to an open stream")
+async def post_steps(assessment_id: RecordId, request: Request, settings: SettingsDep, redis: RedisDep) -> dict:
     """The first append brings I_0 (and may bring more: one frame more than actions); every later
     one as many frames as actions, each action followed by the frame it led to. Segments whose
     frames are all in are summarised at once."""
-    if not ID_PATTERN.match(assessment_id):
-        raise not_found(assessment_id)
     frames, actions = await run_in_threadpool(_decode_steps, await _fields(request, settings), settings)
     return await run_in_threadpool(append_steps, redis, settings, assessment_id, frames, actions)
 
 
 @router.post("/assess/{assessment_id}/close", status_code=202, response_model=StreamState, responses=STREAM_ERRORS,
              summary="Close a stream: its last segment and Stage 2 follow")
-async def post_close(assessment_id: str, settings: SettingsDep, redis: RedisDep) -> dict:
-    if not ID_PATTERN.match(assessment_id):
-        raise not_found(assessment_id)
+async def post_close(assessment_id: RecordId, settings: SettingsDep, redis: RedisDep) -> dict:
     return await run_in_threadpool(close_stream, redis, settings, assessment_id)
