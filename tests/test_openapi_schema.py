@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 
 from alva.settings import Settings
 from service.app import create_app
+from service.errors import DecodeBusy, NotFound, TooManyStreams
 from service.intake import FORM_FIELDS, JSON_FIELDS, from_json
 from service.schemas import AssessForm, AssessJSON, StepsForm, StepsJSON, StreamOpenForm, StreamOpenJSON
 from service.trajectory import Options, parse_options
@@ -128,3 +129,28 @@ def test_a_malformed_id_is_a_404_that_says_what_an_id_is():
         assert r.status_code == 404 and "32 hex digits" in r.json()["detail"]
         r = client.get(f"/assess/{'0' * 32}/segments/-1/image")
         assert r.status_code == 422 and "index" in r.json()["detail"]
+
+
+@pytest.mark.parametrize(("error", "status", "retry_after"), [
+    (TooManyStreams("too many streams", retry_after_s=7), 429, "7"),
+    (DecodeBusy("decoding"), 503, str(DecodeBusy.retry_after_s)),
+    (NotFound("gone"), 404, None),
+])
+def test_the_one_handler_keeps_each_errors_status_and_headers(error, status, retry_after):
+    app = create_app(SETTINGS)
+
+    async def fail():
+        raise error
+
+    app.add_api_route("/fail", fail)
+    r = TestClient(app).get("/fail")  # no lifespan: the route needs no Redis
+    assert (r.status_code, r.headers.get("retry-after"), r.json()) == (status, retry_after, {"detail": error.detail})
+
+
+def test_every_error_class_lives_in_service_errors():
+    from service.errors import AlvaError
+
+    for module in sorted((ROOT / "service").rglob("*.py")):
+        if module.name != "errors.py":
+            assert not re.search(r"class \w+\(AlvaError\)", module.read_text()), module.relative_to(ROOT)
+    assert len(AlvaError.__subclasses__()) >= 12
