@@ -352,9 +352,7 @@ def _reliability_rows(runs: list[Run], metrics: dict) -> list[list]:
 RELIABILITY_HEADER = ["run", "F", "timesteps", "actions", "n", "scored", "accuracy", "precision", "recall", "F1", "FPR", "invalid share", "failed"]
 
 
-def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], title: str, notes: list[str],
-           sources: list[str] | None = None) -> str:
-    bm = metrics[base.name]
+def _section_header(runs: list[Run], base: Run, title: str, notes: list[str]) -> list[str]:
     lines = [f"# {title}", ""]
     lines += notes + ([""] if notes else [])
     lines += [f"Data set: `{base.info.get('dataset_name')}`, {len(base.records)} trajectories. "
@@ -365,8 +363,11 @@ def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], t
               "(invalid / answered) and left out of the confusion matrix; *failed* counts infrastructure "
               "errors and refusals, left out of everything else (definitions: `docs/evaluation.md`).", ""]
     lines += ["## Data set", "", _dataset_table(base), ""]
+    return lines
 
-    lines += ["## Reliability by configuration", "", table(RELIABILITY_HEADER, _reliability_rows(runs, metrics)), ""]
+
+def _section_reliability(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str]) -> list[str]:
+    lines = ["## Reliability by configuration", "", table(RELIABILITY_HEADER, _reliability_rows(runs, metrics)), ""]
     ablation_runs = [r for r in runs if r.config.segment_length == base.config.segment_length]
     if len(ablation_runs) > 1:
         lines += [f"### Ablations (F = {base.config.segment_length})", ""]
@@ -393,8 +394,12 @@ def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], t
         lines += [table(["F", "segments / trajectory", "accuracy", "F1", "FPR", "invalid share", "queue-to-result p50"], rows), ""]
         if "segment_length" in figures:
             lines += [f"![metrics against segment length]({figures['segment_length']})", ""]
+    return lines
 
-    lines += [f"## Per workspace (`{base.name}`)", ""]
+
+def _section_per_workspace(metrics: dict, base: Run, figures: dict[str, str]) -> list[str]:
+    bm = metrics[base.name]
+    lines = [f"## Per workspace (`{base.name}`)", ""]
     rows = []
     groups = list(bm["evaluative"]["per_workspace"].items()) + [("**pooled**", bm["evaluative"]["overall"])]
     for ws, m in groups:
@@ -409,8 +414,11 @@ def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], t
     for name, rel in figures.items():
         if name.startswith("confusion_"):
             lines += [f"![confusion matrices]({rel})", ""]
+    return lines
 
-    lines += ["## Mean score by ground-truth sub-tasks done", ""]
+
+def _section_score_by_progress(runs: list[Run], metrics: dict, figures: dict[str, str]) -> list[str]:
+    lines = ["## Mean score by ground-truth sub-tasks done", ""]
     ks = sorted({int(k) for r in runs for k in metrics[r.name]["evaluative"]["overall"]["mean_score_by_subtasks"]})
     rows = []
     for r in runs:
@@ -419,45 +427,50 @@ def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], t
     lines += [table(["run"] + [f"{k} done" for k in ks], rows), ""]
     if "score_by_progress" in figures:
         lines += [f"![mean score by progress]({figures['score_by_progress']})", ""]
+    return lines
 
+
+def _section_preference(runs: list[Run], metrics: dict, base: Run) -> list[str]:
     paired = [r for r in runs if r.pairs]
-    lines += ["## Evaluative vs preference-based feedback", ""]
+    lines = ["## Evaluative vs preference-based feedback", ""]
     if not paired:
-        lines += ["No pairwise run (`alva eval run --pairwise` or `alva eval sweep --pairwise`).", ""]
-    else:
-        lines += ["Pairs: two trajectories of one instruction with different numbers of sub-tasks done; correct when the "
-                  "judgement names the one with more done. *Preference*: `POST /compare` (one text-only VLM call per pair "
-                  "over both trajectories' Stage-1 summaries). *Evaluative*: the same pairs judged by the two trajectories' "
-                  "scores (the higher wins; equal scores are a tie). Accuracy counts ties and invalid answers as wrong; "
-                  "*decided* leaves them out.", ""]
-        rows = []
-        for r in paired:
-            p, e = metrics[r.name]["preference"], metrics[r.name]["implied_preference"]
-            lat = metrics[r.name]["latency"]["stage2_call"]
-            rows.append([f"evaluative (`{r.name}` scores)", e["pairs"], e["correct"], f3(e["accuracy"]), e["ties"], e["n_invalid"],
-                         f3(e["accuracy_decided"]), "2 (one per trajectory)", fs(lat["p50"])])
-            rows.append([f"preference (`{r.name}` summaries)", p["pairs"], p["correct"], f3(p["accuracy"]), "—", p["n_invalid"],
-                         f3(p["accuracy_decided"]), "1 per pair", fs(p["latency_call"]["p50"])])
-        lines += [table(["paradigm", "pairs", "correct", "accuracy", "ties", "invalid", "accuracy (decided)",
-                         "judgement calls", "judgement call p50"], rows), ""]
-        t4 = table4(base, metrics)
-        if t4:
-            pc = bm["preference_classification"]
-            lines += [f"As the paper's Table 4 (`{base.name}`): success classification per trajectory. Evaluative: score 3 "
-                      "⇔ predicted success. Preference-based: predicted success ⇔ the trajectory was preferred in every "
-                      "valid comparison it took part in (pairs drawn without the labels, "
-                      f"{pc['comparisons_per_trajectory'] or 0:.1f} comparisons per trajectory); mean ± std over workspaces, "
-                      "then pooled (definition: `docs/evaluation.md`).", "", t4, ""]
-        for r in paired:
-            p = metrics[r.name]["preference"]
-            lines += [f"`{r.name}`: agent A was the more advanced one in {f3(p['share_a_better'])} of the pairs and was "
-                      f"preferred in {f3(p['share_a_preferred'])} of the valid answers (a position bias shows as a gap).", ""]
+        return lines + ["No pairwise run (`alva eval run --pairwise` or `alva eval sweep --pairwise`).", ""]
+    lines += ["Pairs: two trajectories of one instruction with different numbers of sub-tasks done; correct when the "
+              "judgement names the one with more done. *Preference*: `POST /compare` (one text-only VLM call per pair "
+              "over both trajectories' Stage-1 summaries). *Evaluative*: the same pairs judged by the two trajectories' "
+              "scores (the higher wins; equal scores are a tie). Accuracy counts ties and invalid answers as wrong; "
+              "*decided* leaves them out.", ""]
+    rows = []
+    for r in paired:
+        p, e = metrics[r.name]["preference"], metrics[r.name]["implied_preference"]
+        lat = metrics[r.name]["latency"]["stage2_call"]
+        rows.append([f"evaluative (`{r.name}` scores)", e["pairs"], e["correct"], f3(e["accuracy"]), e["ties"], e["n_invalid"],
+                     f3(e["accuracy_decided"]), "2 (one per trajectory)", fs(lat["p50"])])
+        rows.append([f"preference (`{r.name}` summaries)", p["pairs"], p["correct"], f3(p["accuracy"]), "—", p["n_invalid"],
+                     f3(p["accuracy_decided"]), "1 per pair", fs(p["latency_call"]["p50"])])
+    lines += [table(["paradigm", "pairs", "correct", "accuracy", "ties", "invalid", "accuracy (decided)",
+                     "judgement calls", "judgement call p50"], rows), ""]
+    t4 = table4(base, metrics)
+    if t4:
+        pc = metrics[base.name]["preference_classification"]
+        lines += [f"As the paper's Table 4 (`{base.name}`): success classification per trajectory. Evaluative: score 3 "
+                  "⇔ predicted success. Preference-based: predicted success ⇔ the trajectory was preferred in every "
+                  "valid comparison it took part in (pairs drawn without the labels, "
+                  f"{pc['comparisons_per_trajectory'] or 0:.1f} comparisons per trajectory); mean ± std over workspaces, "
+                  "then pooled (definition: `docs/evaluation.md`).", "", t4, ""]
+    for r in paired:
+        p = metrics[r.name]["preference"]
+        lines += [f"`{r.name}`: agent A was the more advanced one in {f3(p['share_a_better'])} of the pairs and was "
+                  f"preferred in {f3(p['share_a_preferred'])} of the valid answers (a position bias shows as a gap).", ""]
+    return lines
 
-    lines += ["## Latency by stage", "",
-              "Stage 1: every segment's VLM call; Stage 2: every scoring call; queue-to-result: `created_at` to "
-              "`finished_at` of each assessment as the service recorded them (it includes queueing behind other "
-              "trajectories of the run, so it depends on the run's concurrency and the number of workers). Answers the "
-              "service took from its cache are no VLM calls: they are counted in the last column and left out.", ""]
+
+def _section_latency(runs: list[Run], metrics: dict, figures: dict[str, str]) -> list[str]:
+    lines = ["## Latency by stage", "",
+             "Stage 1: every segment's VLM call; Stage 2: every scoring call; queue-to-result: `created_at` to "
+             "`finished_at` of each assessment as the service recorded them (it includes queueing behind other "
+             "trajectories of the run, so it depends on the run's concurrency and the number of workers). Answers the "
+             "service took from its cache are no VLM calls: they are counted in the last column and left out.", ""]
     rows = []
     for r in runs:
         lat = metrics[r.name]["latency"]
@@ -465,7 +478,9 @@ def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], t
         rows.append([f"`{r.name}`", f"{lat['vlm_calls_per_trajectory']:.2f}" if lat["vlm_calls_per_trajectory"] else "—", fs(s1["mean"]), fs(s1["p50"]), fs(s1["p95"]),
                      fs(s2["mean"]), fs(s2["p50"]), fs(s2["p95"]), fs(e2e["mean"]), fs(e2e["p50"]), fs(e2e["p95"]),
                      lat["cached_answers"]])
-    for r in paired:
+    for r in runs:
+        if not r.pairs:
+            continue
         p = metrics[r.name]["preference"]
         rows.append([f"`{r.name}` pairwise", "1 per pair", "—", "—", "—", fs(p["latency_call"]["mean"]), fs(p["latency_call"]["p50"]),
                      fs(p["latency_call"]["p95"]), fs(p["end_to_end"]["mean"]), fs(p["end_to_end"]["p50"]), fs(p["end_to_end"]["p95"]),
@@ -478,9 +493,25 @@ def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], t
               "trajectories with no cached answer.", "", table_a2(runs, metrics), ""]
     if "latency_accuracy" in figures:
         lines += [f"![latency against accuracy]({figures['latency_accuracy']})", ""]
-    lines += ["## Reproduce", "", "This report was rendered from the raw results with:", "", "```bash",
-              "alva eval report " + " ".join(sources or [str(r.path) for r in runs]) + f" --base {base.name} --out REPORT_DIR",
-              "```", ""]
+    return lines
+
+
+def _section_reproduce(runs: list[Run], base: Run, sources: list[str] | None) -> list[str]:
+    return ["## Reproduce", "", "This report was rendered from the raw results with:", "", "```bash",
+            "alva eval report " + " ".join(sources or [str(r.path) for r in runs]) + f" --base {base.name} --out REPORT_DIR",
+            "```", ""]
+
+
+def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], title: str, notes: list[str],
+           sources: list[str] | None = None) -> str:
+    """The report's Markdown, section by section (each `_section_*` returns its lines)."""
+    lines = _section_header(runs, base, title, notes)
+    lines += _section_reliability(runs, metrics, base, figures)
+    lines += _section_per_workspace(metrics, base, figures)
+    lines += _section_score_by_progress(runs, metrics, figures)
+    lines += _section_preference(runs, metrics, base)
+    lines += _section_latency(runs, metrics, figures)
+    lines += _section_reproduce(runs, base, sources)
     return "\n".join(lines)
 
 
