@@ -244,10 +244,6 @@ class RunSummary:
         return ", ".join(parts)
 
 
-class _Abort(Exception):
-    pass
-
-
 def _wait_final(get: Callable[[float], dict | None], timeout_s: float, stop: threading.Event, poll_s: float) -> dict | None | str:
     """Poll until final; the final body, None on 404, or 'timeout' / 'stopped'."""
     deadline = time.monotonic() + timeout_s
@@ -284,6 +280,87 @@ def _pool_run(items: list, work: Callable[[Any], None], concurrency: int, stop: 
             raise
 
 
+@dataclass(frozen=True)
+class _Task:
+    """What differs between the two resumable modes of a run: assessments and comparisons."""
+
+    what: str  # "assessment" or "comparison", for messages
+    key: Callable[[Any], str]  # an item -> its key in the run folder (trajectory id, pair key)
+    post: Callable[[Any, threading.Event], dict]  # submit an item; the 202 body
+    get: Callable[[str, float, threading.Event], dict | None]  # (id, wait_s, stop) -> the body, None on 404
+    add_pending: Callable[[str, str], None]  # (key, id): note an accepted submission
+    record: Callable[..., dict]  # (item, id, body, status, submitted_at, wall_s, extra) -> its result line
+    add_record: Callable[[dict], None]  # append a result line
+    on_unknown: Callable[[str, str], None]  # (key, id): a pending id the service no longer knows
+
+
+def _run_resumable(task: _Task, todo: list, pending: dict[str, str], redo: set[str], summary: RunSummary,
+                   concurrency: int, timeout_s: float, poll_s: float, bar_args: dict) -> None:
+    """Bring every item of `todo` to a final status: poll again the ones accepted earlier
+    (`pending`: key -> id, except the keys in `redo`, whose earlier result is being retried),
+    submit the rest, append each final body as a result line; counts go to `summary`."""
+    from tqdm import tqdm
+
+    stop = threading.Event()
+    lock = threading.Lock()
+
+    def finish(item, rid: str | None, body: dict | None, submitted_at: str, began: float, **extra) -> None:
+        status = body["status"] if body else extra.pop("status")
+        wall_s = round(time.monotonic() - began, 3)
+        task.add_record(task.record(item, rid, body, status, submitted_at, wall_s, extra))
+        with lock:
+            summary.statuses[status] += 1
+
+    def wait(rid: str) -> dict | None | str:
+        return _wait_final(lambda w: task.get(rid, w, stop), timeout_s, stop, poll_s)
+
+    def resume(key: str, rid: str) -> dict | str | None:
+        """The final body of an earlier submission, or None when the service no longer knows it."""
+        body = wait(rid)
+        if body is None:
+            task.on_unknown(key, rid)
+        else:
+            with lock:
+                summary.resumed += 1
+        return body
+
+    def work(item) -> None:
+        if stop.is_set():
+            return
+        key = task.key(item)
+        began = time.monotonic()
+        submitted_at = now()
+        rid = None if key in redo else pending.get(key)
+        with _guarded(summary, stop, lock, key):
+            body = resume(key, rid) if rid else None
+            if body is None:
+                try:
+                    accepted = task.post(item, stop)
+                except Refused as exc:
+                    finish(item, None, None, submitted_at, began, status="rejected", error=exc.detail, http_status=exc.status)
+                    return
+                rid = accepted["id"]
+                task.add_pending(key, rid)
+                with lock:
+                    summary.submitted += 1
+                body = wait(rid)
+                if body is None:
+                    raise Unreachable(f"{task.what} {rid} of {key} vanished right after it was accepted")
+            if body == "timeout":
+                with lock:
+                    summary.timed_out += 1
+                return
+            if body == "stopped":
+                return
+            finish(item, rid, body, submitted_at, began)
+
+    with tqdm(total=summary.total, initial=summary.already_done, **bar_args) as bar:
+        try:
+            _pool_run(todo, work, concurrency, stop, bar)
+        except KeyboardInterrupt:
+            summary.aborted = "interrupted: rerun the same command to resume"
+
+
 def run_assessments(
     dataset: Dataset,
     out: Path | str,
@@ -310,84 +387,46 @@ def run_assessments(
 
 def _run_assessments(store, dataset, client, config, concurrency, timeout_s, retry_failed, progress, poll_s, log,
                      extra_options) -> RunSummary:
-    from tqdm import tqdm
-
     _, notices = store.init(dataset, config, client.url)
     for n in notices:
         log(n)
     results = store.results()
-    pending = store.pending()
-    summary = RunSummary(total=len(dataset))
     retry = ("failed", "rejected") if retry_failed else ()
     todo = [e for e in dataset if e["id"] not in results or results[e["id"]]["status"] in retry]
-    summary.already_done = len(dataset) - len(todo)
-    stop = threading.Event()
-    lock = threading.Lock()
+    summary = RunSummary(total=len(dataset), already_done=len(dataset) - len(todo))
     options = {**(extra_options or {}), **config.options()}
 
-    def finish(entry: dict, aid: str | None, body: dict | None, submitted_at: str, began: float, **extra) -> None:
-        status = body["status"] if body else extra.pop("status")
-        record = {
+    def post(entry: dict, stop: threading.Event) -> dict:
+        metadata = {"eval": {"dataset": dataset.name, "trajectory": entry["id"], "run": config.name}}
+        return client.post_assess(dataset.path(entry), {**options, "metadata": metadata}, stop)
+
+    def record(entry: dict, aid: str | None, body: dict | None, status: str, submitted_at: str, wall_s: float,
+               extra: dict) -> dict:
+        return {
             "id": entry["id"],
             "assessment_id": aid,
             "status": status,
             "score": body.get("score") if body else None,
             "label": label_of(entry),
             "submitted_at": submitted_at,
-            "wall_s": round(time.monotonic() - began, 3),
+            "wall_s": wall_s,
             **extra,
             "result": body,
         }
-        store.add_result(record)
-        with lock:
-            summary.statuses[status] += 1
 
-    def work(entry: dict) -> None:
-        if stop.is_set():
-            return
-        tid = entry["id"]
-        began = time.monotonic()
-        submitted_at = now()
-        aid = pending.get(tid)
-        if aid and tid in results and results[tid]["status"] in retry:
-            aid = None  # --retry-failed: a fresh assessment
-        with _guarded(summary, stop, lock, tid):
-            body = None
-            if aid:
-                body = _wait_final(lambda w: client.get_assess(aid, w, stop), timeout_s, stop, poll_s)
-                if body is None:
-                    log(f"{tid}: assessment {aid} is unknown to the service (expired?); submitting again")
-                    aid = None
-                else:
-                    with lock:
-                        summary.resumed += 1
-            if not aid:
-                metadata = {"eval": {"dataset": dataset.name, "trajectory": tid, "run": config.name}}
-                try:
-                    accepted = client.post_assess(dataset.path(entry), {**options, "metadata": metadata}, stop)
-                except Refused as exc:
-                    finish(entry, None, None, submitted_at, began, status="rejected", error=exc.detail, http_status=exc.status)
-                    return
-                aid = accepted["id"]
-                store.add_pending(tid, aid)
-                with lock:
-                    summary.submitted += 1
-                body = _wait_final(lambda w: client.get_assess(aid, w, stop), timeout_s, stop, poll_s)
-                if body is None:
-                    raise Unreachable(f"assessment {aid} of {tid} vanished right after it was accepted")
-            if body == "timeout":
-                with lock:
-                    summary.timed_out += 1
-                return
-            if body == "stopped":
-                return
-            finish(entry, aid, body, submitted_at, began)
-
-    with tqdm(total=len(dataset), initial=summary.already_done, unit="traj", desc=config.name, disable=not progress) as bar:
-        try:
-            _pool_run(todo, work, concurrency, stop, bar)
-        except KeyboardInterrupt:
-            summary.aborted = "interrupted: rerun the same command to resume"
+    task = _Task(
+        what="assessment",
+        key=lambda entry: entry["id"],
+        post=post,
+        get=client.get_assess,
+        add_pending=store.add_pending,
+        record=record,
+        add_record=store.add_result,
+        on_unknown=lambda tid, aid: log(f"{tid}: assessment {aid} is unknown to the service (expired?); submitting again"),
+    )
+    redo = {e["id"] for e in todo if e["id"] in results}
+    _run_resumable(task, todo, store.pending(), redo, summary, concurrency, timeout_s, poll_s,
+                   dict(unit="traj", desc=config.name, disable=not progress))
     return summary
 
 
@@ -465,84 +504,49 @@ def run_pairs(
 
 def _run_pairs(store, client, concurrency, timeout_s, seed, opponents, retry_failed, progress, poll_s,
                log) -> RunSummary:
-    from tqdm import tqdm
-
     records = store.results()
     pairs = select_pairs(records.values(), seed, opponents)
     done = store.pairs()
-    pending = store.pairs_pending()
     retry = ("failed", "rejected") if retry_failed else ()
     todo = [p for p in pairs if pair_key(*p) not in done or done[pair_key(*p)]["status"] in retry]
     summary = RunSummary(total=len(pairs), already_done=len(pairs) - len(todo))
-    stop = threading.Event()
-    lock = threading.Lock()
     name = store.info().get("name")
 
-    def finish(a: str, b: str, cid: str | None, body: dict | None, began: float, **extra) -> None:
-        status = body["status"] if body else extra.pop("status")
-        store.add_pair(
-            {
-                "pair": pair_key(a, b),
-                "a": a,
-                "b": b,
-                "a_assessment": records[a]["assessment_id"],
-                "b_assessment": records[b]["assessment_id"],
-                "comparison_id": cid,
-                "status": status,
-                "preferred": body.get("preferred") if body else None,
-                "label_a": records[a]["label"],
-                "label_b": records[b]["label"],
-                "wall_s": round(time.monotonic() - began, 3),
-                **extra,
-                "result": body,
-            }
-        )
-        with lock:
-            summary.statuses[status] += 1
-
-    def work(pair: tuple[str, str]) -> None:
-        if stop.is_set():
-            return
+    def post(pair: tuple[str, str], stop: threading.Event) -> dict:
         a, b = pair
-        key = pair_key(a, b)
-        began = time.monotonic()
-        cid = pending.get(key)
-        if cid and key in done and done[key]["status"] in retry:
-            cid = None
-        with _guarded(summary, stop, lock, key):
-            body = None
-            if cid:
-                body = _wait_final(lambda w: client.get_compare(cid, w, stop), timeout_s, stop, poll_s)
-                if body is None:
-                    cid = None
-                else:
-                    with lock:
-                        summary.resumed += 1
-            if not cid:
-                metadata = {"eval": {"run": name, "a": a, "b": b}}
-                try:
-                    accepted = client.post_compare(records[a]["assessment_id"], records[b]["assessment_id"], metadata, stop)
-                except Refused as exc:
-                    finish(a, b, None, None, began, status="rejected", error=exc.detail, http_status=exc.status)
-                    return
-                cid = accepted["id"]
-                store.add_pair_pending(key, cid)
-                with lock:
-                    summary.submitted += 1
-                body = _wait_final(lambda w: client.get_compare(cid, w, stop), timeout_s, stop, poll_s)
-                if body is None:
-                    raise Unreachable(f"comparison {cid} of {key} vanished right after it was accepted")
-            if body == "timeout":
-                with lock:
-                    summary.timed_out += 1
-                return
-            if body == "stopped":
-                return
-            finish(a, b, cid, body, began)
+        metadata = {"eval": {"run": name, "a": a, "b": b}}
+        return client.post_compare(records[a]["assessment_id"], records[b]["assessment_id"], metadata, stop)
 
-    with tqdm(total=len(pairs), initial=summary.already_done, unit="pair", desc=f"{name} pairs", disable=not progress) as bar:
-        try:
-            _pool_run(todo, work, concurrency, stop, bar)
-        except KeyboardInterrupt:
-            summary.aborted = "interrupted: rerun the same command to resume"
+    def record(pair: tuple[str, str], cid: str | None, body: dict | None, status: str, submitted_at: str,
+               wall_s: float, extra: dict) -> dict:
+        a, b = pair
+        return {
+            "pair": pair_key(a, b),
+            "a": a,
+            "b": b,
+            "a_assessment": records[a]["assessment_id"],
+            "b_assessment": records[b]["assessment_id"],
+            "comparison_id": cid,
+            "status": status,
+            "preferred": body.get("preferred") if body else None,
+            "label_a": records[a]["label"],
+            "label_b": records[b]["label"],
+            "wall_s": wall_s,
+            **extra,
+            "result": body,
+        }
+
+    task = _Task(
+        what="comparison",
+        key=lambda pair: pair_key(*pair),
+        post=post,
+        get=client.get_compare,
+        add_pending=store.add_pair_pending,
+        record=record,
+        add_record=store.add_pair,
+        on_unknown=lambda key, cid: None,  # compared again, silently
+    )
+    redo = {pair_key(*p) for p in todo if pair_key(*p) in done}
+    _run_resumable(task, todo, store.pairs_pending(), redo, summary, concurrency, timeout_s, poll_s,
+                   dict(unit="pair", desc=f"{name} pairs", disable=not progress))
     return summary
