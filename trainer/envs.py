@@ -32,7 +32,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from minigrid.core.world_object import Ball, Box, Key
 from minigrid.envs.babyai.core.roomgrid_level import RoomGridLevel
 from minigrid.envs.babyai.core.verifier import (
     BeforeInstr,
@@ -47,9 +46,6 @@ from minigrid.envs.babyai.core.verifier import (
 # Readable action names, close to ALFRED's; index i is minigrid's action i. minigrid's `done`
 # (a no-op in BabyAI) is left out: an episode ends on success or at the step limit.
 ACTION_NAMES: tuple[str, ...] = ("RotateLeft", "RotateRight", "MoveAhead", "Pickup", "Put", "Toggle")
-
-FRAME_SIZE = 224  # 7 tiles of 32 pixels: the agent's 7x7 view
-
 
 @dataclass(frozen=True)
 class WorkspaceSpec:
@@ -273,12 +269,6 @@ def register_envs() -> None:
 
 
 register_envs()
-
-
-def make_env(workspace: str, **kwargs) -> gym.Env:
-    """`gym.make` of a workspace by short name (`PickupPutNext`) or id (`alva/PickupPutNext-v0`)."""
-    env_id = ENV_IDS.get(workspace, workspace)
-    return gym.make(env_id, **kwargs)
 
 
 def bot_solve(env: BabyAIWorkspaceEnv, task: int, noise: float = 0.0, rng: np.random.Generator | None = None,
