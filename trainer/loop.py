@@ -48,6 +48,22 @@ METRIC_FIELDS = [
 ]
 
 
+# Seeds of the env resets. Training episode u of a run with seed s starts from seed
+# s * TRAIN_SEED_STRIDE + u: a prime stride, so two runs' episode seeds coincide only after
+# 100 003 episodes. Evaluation episode k of a task starts from s * EVAL_SEED_STRIDE + k (fewer
+# than 1000 episodes per task), or, on an env without tasks, from EVAL_SEED_BASE + its index;
+# the greedy-or-sampled evaluation actions draw from a generator seeded s + EVAL_GENERATOR_OFFSET,
+# apart from the training generator.
+TRAIN_SEED_STRIDE = 100_003
+EVAL_SEED_STRIDE = 1000
+EVAL_SEED_BASE = 10_000
+EVAL_GENERATOR_OFFSET = 12345
+# Polling periods: how long collection sleeps while `max_in_flight` episodes are pending, and how
+# often the final drain looks for rewards.
+WAIT_FOR_ROOM_SLEEP_S = 0.02
+DRAIN_POLL_S = 0.1
+
+
 # -- environments ---------------------------------------------------------------------------
 def make_envs(cfg: TrainConfig, n: int, render_rgb: bool) -> list[gym.Env]:
     from . import envs as alva_envs  # registers alva/*
@@ -339,13 +355,13 @@ class Trainer:
         starts = []
         for i, ((t, k), env) in enumerate(zip(jobs, self._eval_envs)):
             if self.num_tasks:
-                starts.append(env.reset(seed=cfg.seed * 1000 + k, options={"task": t}))
+                starts.append(env.reset(seed=cfg.seed * EVAL_SEED_STRIDE + k, options={"task": t}))
             else:
-                starts.append(env.reset(seed=10_000 + i))
+                starts.append(env.reset(seed=EVAL_SEED_BASE + i))
         feats, dirs = self.featurize([obs for obs, _ in starts])
         for i, (obs, info) in enumerate(starts):
             recs[i].start(obs, info, (feats[i], dirs[i]))
-        gen = torch.Generator().manual_seed(cfg.seed + 12345)
+        gen = torch.Generator().manual_seed(cfg.seed + EVAL_GENERATOR_OFFSET)
         while not all(done):
             live = [i for i in range(len(jobs)) if not done[i]]
             acts = self.agent.act(contexts([recs[i] for i in live], cfg.context_len, self.num_actions, self.tokenizer),
@@ -408,67 +424,85 @@ class Trainer:
         return self.elapsed_before + (time.monotonic() - self._t0)
 
     def run(self) -> dict:
+        """Train until `total_env_steps` (or `time_budget_s`); returns the run's summary."""
         cfg = self.cfg
         self._t0 = time.monotonic()
-        bar = None
-        if cfg.progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=cfg.total_env_steps, initial=self.env_steps, unit="step", dynamic_ncols=True,
-                       desc=f"{cfg.evaluator}:{cfg.workspace}")
+        bar = self._progress_bar()
         try:
             self.collect_demos()
             if self.env_steps == 0:  # (also after a resume that stopped while they were labelled)
                 self._await_demo_labels()
-            streamer = self.evaluator if getattr(self.evaluator, "stream", False) else None
-            recs = [EpisodeRecorder(self.spec, self.keep_frames, streamer) for _ in self.envs]
-            for rec in recs:
-                rec.names = self.action_names
-            starts = [env.reset(seed=cfg.seed * 100_003 + self.next_uid + i) for i, env in enumerate(self.envs)]
-            feats, dirs = self.featurize([obs for obs, _ in starts])
-            for i, (rec, (obs, info)) in enumerate(zip(recs, starts)):
-                rec.start(obs, info, (feats[i], dirs[i]))
+            recs = self._start_episodes()
             if self.next_eval <= self.env_steps:
                 row = self._log_eval()
                 self.next_eval = self.env_steps + cfg.eval_every_steps
                 if bar:
                     bar.set_postfix(success=row["success_rate"])
-            row = None
             while self.env_steps < cfg.total_env_steps:
                 if cfg.time_budget_s and self.elapsed() >= cfg.time_budget_s:
                     break
-                self._ingest()
-                if not self.evaluator.can_submit():  # too many in flight: collection waits
-                    self._wait_for_room()
-                    continue
-                self._collect_step(recs)
-                if bar:
-                    bar.update(len(self.envs))
-                if self.since_update >= cfg.iteration_env_steps:  # one training iteration
-                    self.since_update -= cfg.iteration_env_steps
-                    self._update(cfg.update_period)
-                if self.env_steps >= self.next_eval:
-                    row = self._log_eval()
-                    self.next_eval += cfg.eval_every_steps
-                    if bar:
-                        bar.set_postfix(success=row["success_rate"], best=self.best_success,
-                                        pending=self.evaluator.pending(), buffer=self.buffer.num_transitions)
-                if self.env_steps >= self.next_ckpt:
-                    self.save()
-                    self.next_ckpt += cfg.checkpoint_every_steps
+                self._iteration(recs, bar)
             self._drain()
             if self._last_eval_at != (self.env_steps, self.updates):
-                row = self._log_eval()
+                self._log_eval()
             self.save()
-            return {"run_dir": str(self.run_dir), "best_success_rate": self.best_success,
-                    "final_success_rate": self._last_row.get("success_rate"), "env_steps": self.env_steps,
-                    "updates": self.updates, "updates_while_waiting": self.updates_while_waiting,
-                    "stored": self.counts["stored"], "invalid": self.counts["invalid"],
-                    "failed": self.counts["failed"], "rejected": self.counts["rejected"],
-                    "reward_wait_s": round(self.reward_wait_s, 2), "demo_label_s": round(self.demo_label_s, 2)}
+            return self._summary()
         finally:
             if bar:
                 bar.close()
+
+    def _progress_bar(self):
+        if not self.cfg.progress:
+            return None
+        from tqdm import tqdm
+
+        return tqdm(total=self.cfg.total_env_steps, initial=self.env_steps, unit="step", dynamic_ncols=True,
+                    desc=f"{self.cfg.evaluator}:{self.cfg.workspace}")
+
+    def _start_episodes(self) -> list[EpisodeRecorder]:
+        """A recorder per training env, each on a fresh episode."""
+        streamer = self.evaluator if getattr(self.evaluator, "stream", False) else None
+        recs = [EpisodeRecorder(self.spec, self.keep_frames, streamer) for _ in self.envs]
+        for rec in recs:
+            rec.names = self.action_names
+        seed0 = self.cfg.seed * TRAIN_SEED_STRIDE + self.next_uid
+        starts = [env.reset(seed=seed0 + i) for i, env in enumerate(self.envs)]
+        feats, dirs = self.featurize([obs for obs, _ in starts])
+        for i, (rec, (obs, info)) in enumerate(zip(recs, starts)):
+            rec.start(obs, info, (feats[i], dirs[i]))
+        return recs
+
+    def _iteration(self, recs: list[EpisodeRecorder], bar) -> None:
+        """One turn of the loop: take in rewards, step the envs (or wait for room), and update,
+        evaluate and checkpoint when their schedules (in env steps) say so."""
+        cfg = self.cfg
+        self._ingest()
+        if not self.evaluator.can_submit():  # too many in flight: collection waits
+            self._wait_for_room()
+            return
+        self._collect_step(recs)
+        if bar:
+            bar.update(len(self.envs))
+        if self.since_update >= cfg.iteration_env_steps:  # one training iteration
+            self.since_update -= cfg.iteration_env_steps
+            self._update(cfg.update_period)
+        if self.env_steps >= self.next_eval:
+            row = self._log_eval()
+            self.next_eval += cfg.eval_every_steps
+            if bar:
+                bar.set_postfix(success=row["success_rate"], best=self.best_success,
+                                pending=self.evaluator.pending(), buffer=self.buffer.num_transitions)
+        if self.env_steps >= self.next_ckpt:
+            self.save()
+            self.next_ckpt += cfg.checkpoint_every_steps
+
+    def _summary(self) -> dict:
+        return {"run_dir": str(self.run_dir), "best_success_rate": self.best_success,
+                "final_success_rate": self._last_row.get("success_rate"), "env_steps": self.env_steps,
+                "updates": self.updates, "updates_while_waiting": self.updates_while_waiting,
+                "stored": self.counts["stored"], "invalid": self.counts["invalid"],
+                "failed": self.counts["failed"], "rejected": self.counts["rejected"],
+                "reward_wait_s": round(self.reward_wait_s, 2), "demo_label_s": round(self.demo_label_s, 2)}
 
     def _collect_step(self, recs: list[EpisodeRecorder]) -> None:
         """One step of every env with the policy; finished episodes go to the evaluator."""
@@ -507,7 +541,7 @@ class Trainer:
             self._update(1)
             self.updates_while_waiting += self.updates - before
         else:
-            time.sleep(0.02)
+            time.sleep(WAIT_FOR_ROOM_SLEEP_S)
         self.reward_wait_s += time.monotonic() - t0
 
     def _drain(self) -> None:
@@ -515,7 +549,7 @@ class Trainer:
         t0 = time.monotonic()
         self._ingest()
         while self.evaluator.pending() and time.monotonic() - t0 < self.cfg.final_drain_s:
-            time.sleep(0.1)
+            time.sleep(DRAIN_POLL_S)
             self._ingest()
         self.reward_wait_s += time.monotonic() - t0
 

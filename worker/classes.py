@@ -31,6 +31,17 @@ from rq.utils import now
 from rq.worker import WorkerStatus
 
 
+# A job's execution stays in RQ's StartedJobRegistry for this many heartbeats without a renewal:
+# three lets two beats go missing (a slow Redis, a long GC pause) before the job counts as abandoned.
+HEARTBEAT_TTL_BEATS = 3
+# How often the command listener polls its pub/sub channel (RQ: 60 s), i.e. how long a stop
+# request may wait to be noticed by an idle worker.
+PUBSUB_POLL_S = 1
+# A repeat of the first stop signal within this window is one signal (a pool and a terminal both
+# sending it), not a request for a cold shutdown.
+REPEAT_SIGNAL_WINDOW = timedelta(seconds=1)
+
+
 class JobHandedBack(BaseException):
     """Raised inside a running job when its worker is stopped for good: the job goes back to its queue."""
 
@@ -42,11 +53,11 @@ class AlvaWorkerMixin:
         self.pubsub = self.connection.pubsub()
         self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
         self.pubsub_thread = self.pubsub.run_in_thread(
-            sleep_time=1, daemon=True, exception_handler=self._pubsub_exception_handler
+            sleep_time=PUBSUB_POLL_S, daemon=True, exception_handler=self._pubsub_exception_handler
         )
 
     def get_heartbeat_ttl(self, job, working_time: float = 0.0) -> int:
-        return int(self.heartbeat_s * 3)
+        return int(self.heartbeat_s * HEARTBEAT_TTL_BEATS)
 
     def handle_job_success(self, *args, **kwargs):
         super().handle_job_success(*args, **kwargs)
@@ -89,7 +100,7 @@ class AlvaSimpleWorker(AlvaWorkerMixin, SimpleWorker):
 
     def request_force_stop(self, signum, frame):
         # RQ ignores a repeat of the first signal within a second (a pool and a terminal both sending it).
-        if self._shutdown_requested_date and now() - self._shutdown_requested_date < timedelta(seconds=1):
+        if self._shutdown_requested_date and now() - self._shutdown_requested_date < REPEAT_SIGNAL_WINDOW:
             return
         job = self.get_current_job() if self.get_state() == WorkerStatus.BUSY else None
         if job is None:

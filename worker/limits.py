@@ -21,15 +21,22 @@ from redis import Redis
 
 from alva.shared_metrics import LIMIT_WAIT, SharedMetrics
 
+# The rate limit counts the requests started in the last RATE_WINDOW_S seconds: a limit per minute.
+RATE_WINDOW_S = 60
+# Both sorted sets expire this long after their newest entry could matter, so the keys of a scope
+# no worker uses any more leave Redis on their own.
+KEY_TTL_MARGIN_S = 60
+
 ACQUIRE = """
 local inflight, window = KEYS[1], KEYS[2]
 local now, lease, cap, rpm, token = tonumber(ARGV[1]), tonumber(ARGV[2]), tonumber(ARGV[3]), tonumber(ARGV[4]), ARGV[5]
+local window_s, margin_s = tonumber(ARGV[6]), tonumber(ARGV[7])
 redis.call('ZREMRANGEBYSCORE', inflight, '-inf', now)
-redis.call('ZREMRANGEBYSCORE', window, '-inf', now - 60)
+redis.call('ZREMRANGEBYSCORE', window, '-inf', now - window_s)
 if cap > 0 and redis.call('ZCARD', inflight) >= cap then return 'concurrency' end
 if rpm > 0 and redis.call('ZCARD', window) >= rpm then return 'rpm' end
-if cap > 0 then redis.call('ZADD', inflight, now + lease, token); redis.call('EXPIRE', inflight, math.ceil(lease) + 60) end
-if rpm > 0 then redis.call('ZADD', window, now, token); redis.call('EXPIRE', window, 120) end
+if cap > 0 then redis.call('ZADD', inflight, now + lease, token); redis.call('EXPIRE', inflight, math.ceil(lease) + margin_s) end
+if rpm > 0 then redis.call('ZADD', window, now, token); redis.call('EXPIRE', window, window_s + margin_s) end
 return 'ok'
 """
 
@@ -77,7 +84,7 @@ class SharedLimiter:
         while True:
             answer = self._acquire(
                 keys=[self.inflight_key, self.window_key],
-                args=[time.time(), self.lease_s, self.max_concurrency, self.max_rpm, token],
+                args=[time.time(), self.lease_s, self.max_concurrency, self.max_rpm, token, RATE_WINDOW_S, KEY_TTL_MARGIN_S],
             )
             answer = answer.decode() if isinstance(answer, bytes) else answer
             if answer == "ok":

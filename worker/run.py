@@ -23,6 +23,12 @@ from worker.vlm import get_vlm
 
 log = logging.getLogger("alva.worker")
 
+# RQ blocks on the queues for worker_ttl - 15 s, and cleans registries and checks for a stop
+# request only between blocks: 20 s (5 s blocks) keeps both prompt.
+WORKER_TTL_S = 20
+# How often a worker that quit on a Redis error pings Redis before a fresh worker takes over.
+REDIS_RETRY_S = 1.0
+
 
 def run_worker(settings: Settings, burst: bool = False, threads: int = 1) -> None:
     """Serve jobs until stopped (SIGTERM: finish the current job, then exit; a second: hand it back).
@@ -82,7 +88,7 @@ def _serve(make, run, redis: Redis, keys: Keys, label: str, stopping: threading.
                     break
             except RedisError:
                 pass
-            stopping.wait(1.0)
+            stopping.wait(REDIS_RETRY_S)
 
 
 def _make_worker(settings: Settings, redis: Redis, keys: Keys, worker_class):
@@ -92,9 +98,7 @@ def _make_worker(settings: Settings, redis: Redis, keys: Keys, worker_class):
     return worker_class(
         queues, name=name, connection=redis, serializer=JSONSerializer,
         job_monitoring_interval=settings.job_heartbeat_s, maintenance_interval=settings.maintenance_interval_s,
-        # RQ blocks on the queues for worker_ttl - 15 s, and cleans registries and checks for a
-        # stop request only between blocks: 5 s keeps both prompt.
-        worker_ttl=20,
+        worker_ttl=WORKER_TTL_S,
     )
 
 
