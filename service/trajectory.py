@@ -31,8 +31,10 @@ MAX_ACTION_CHARS = 200
 # would make every GET of the assessment fail.
 MAX_METADATA_DEPTH = 32
 IMAGE_FORMATS = {"PNG", "JPEG"}
-# Pillow's own bomb guard is replaced by our explicit pixel limit, checked before decoding.
-Image.MAX_IMAGE_PIXELS = None
+# Pillow's own bomb guard (Image.MAX_IMAGE_PIXELS, about 89 M pixels: a warning, an error past
+# twice that) is left as it is, process-wide: our explicit per-frame limit (ALVA_MAX_FRAME_PIXELS,
+# 16.8 M by default) is checked from the header before anything is decoded, and an image past
+# Pillow's limit is refused as too large, like one past ours (`_open_image`).
 
 
 class Options(BaseModel):
@@ -207,6 +209,17 @@ def check_frame_count(n: int, settings: Settings, field: str) -> None:
 PASSTHROUGH_MODES = {"RGB", "L"}
 
 
+def _open_image(data: bytes, field: str, settings: Settings) -> Image.Image:
+    """`Image.open` (the header only), with Pillow's bomb guard answered as our 413."""
+    try:
+        return Image.open(io.BytesIO(data))
+    except Image.DecompressionBombError:
+        raise PayloadTooLarge(
+            f"{field}: the image's size is over the limit of {settings.max_frame_pixels} pixels per frame "
+            "(ALVA_MAX_FRAME_PIXELS) and over Pillow's decompression-bomb limit; downscale the frames"
+        ) from None
+
+
 def read_image(data: bytes, field: str, budget: PixelBudget, settings: Settings) -> Frame:
     """One PNG or JPEG file, checked from its header (format, bytes, size, pixel limits) and
     its chunk or segment structure (complete up to its end marker).
@@ -224,7 +237,7 @@ def read_image(data: bytes, field: str, budget: PixelBudget, settings: Settings)
             "(ALVA_MAX_FRAME_BYTES); send the frame without embedded metadata, or smaller"
         )
     try:
-        image = Image.open(io.BytesIO(data))
+        image = _open_image(data, field, settings)
     except UnidentifiedImageError:
         raise InvalidTrajectory(f"{field}: not a decodable image; send a PNG or JPEG file") from None
     except (OSError, SyntaxError, ValueError) as exc:  # e.g. a text chunk that inflates past Pillow's limit
@@ -237,7 +250,7 @@ def read_image(data: bytes, field: str, budget: PixelBudget, settings: Settings)
         return Frame(data, image.width, image.height)
     with DECODE_BUDGET.hold(image.width * image.height, settings.max_decode_pixels, field):
         try:
-            image = Image.open(io.BytesIO(data))
+            image = _open_image(data, field, settings)
             image.load()
             rgb = np.asarray(image.convert("RGB"))
         except (OSError, SyntaxError, ValueError) as exc:
