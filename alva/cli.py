@@ -210,21 +210,60 @@ def ready(
     typer.echo(f"ready: {body.get('workers')} worker(s), VLM {', '.join(body.get('vlm', []))}")
 
 
+# The optional commands: (name, module, attribute, third-party modules they need, what to install).
+# The module is imported here (it imports only typer at the top); what it needs is looked up
+# without importing it (torch takes seconds), so `alva --help` stays fast.
+OPTIONAL_COMMANDS = [
+    ("train", "trainer.cli", "app", ("torch", "gymnasium", "minigrid"),
+     "the trainer extra is not installed: pip install 'alva[trainer]'"),
+    ("eval", "evaluation.cli", "app", (),
+     "the evaluation package is not installed: install alva from its full source tree (pip install '.[trainer]')"),
+    ("reproduce", "evaluation.cli", "reproduce", (),
+     "the evaluation package is not installed: install alva from its full source tree (pip install '.[trainer]')"),
+]
+
+
+def _missing_module(modules: tuple[str, ...]) -> str | None:
+    import importlib.util
+
+    for name in modules:
+        try:
+            if importlib.util.find_spec(name) is None:
+                return name
+        except (ImportError, ValueError):  # ValueError: blocked in sys.modules
+            return name
+    return None
+
+
+def _mount_unavailable(name: str, message: str) -> None:
+    """A stand-in for a command whose package is missing: it says what to install and exits 2."""
+
+    def unavailable() -> None:
+        typer.echo(f"alva {name}: {message}", err=True)
+        raise typer.Exit(2)
+
+    settings = {"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []}
+    app.command(name, help=f"(unavailable: {message})", context_settings=settings)(unavailable)
+
+
 def _mount_optional_parts() -> None:
-    """`alva train` comes from trainer/, `alva eval` from evaluation/ (heavy imports stay inside their commands)."""
-    try:
-        from trainer.cli import app as train_app
-    except ImportError:
-        pass
-    else:
-        app.add_typer(train_app, name="train")
-    try:
-        from evaluation.cli import app as eval_app
-        from evaluation.cli import reproduce
-    except ImportError:
-        return
-    app.add_typer(eval_app, name="eval")
-    app.command("reproduce")(reproduce)
+    """`alva train` comes from trainer/, `alva eval` and `alva reproduce` from evaluation/ (heavy
+    imports stay inside their commands); a missing one is mounted as a stand-in that says what to install."""
+    import importlib
+
+    for name, module, attr, needs, install in OPTIONAL_COMMANDS:
+        try:
+            part = getattr(importlib.import_module(module), attr)
+        except ImportError as exc:
+            _mount_unavailable(name, f"{install} (no module {exc.name or module!r})")
+            continue
+        missing = _missing_module(needs)
+        if missing:
+            _mount_unavailable(name, f"{install} (no module {missing!r})")
+        elif isinstance(part, typer.Typer):
+            app.add_typer(part, name=name)
+        else:
+            app.command(name)(part)
 
 
 _mount_optional_parts()
