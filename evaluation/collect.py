@@ -134,69 +134,87 @@ def collect(
                 raise ValueError(f"{ws} has {env.num_tasks} tasks; asked for {tasks_per_workspace}")
             wi = list(WORKSPACES).index(ws)
             for task in range(tasks_per_workspace):
-                need = {o: per_outcome for o in OUTCOMES}
-                tries = {o: 0 for o in OUTCOMES}
-                attempt = 0
-                while any(need.values()) and attempt < max_attempts:
-                    wanted = max(OUTCOMES, key=lambda o: (need[o], -tries[o]))
-                    controllers = PREFERRED[wanted]
-                    controller = controllers[(tries[wanted] + task) % len(controllers)]
-                    tries[wanted] += 1
-                    episode_seed = _seed(seed, wi, task, attempt)
-                    run = rollout(env, task, controller, np.random.default_rng(episode_seed))
-                    attempt += 1
-                    info = run["info"]
-                    label = {
-                        "workspace": ws,
-                        "task": task,
-                        "subtasks_done": int(info["subtasks_done"]),
-                        "num_subtasks": len(info["subtasks"]),
-                        "success": bool(info["success"]),
-                    }
-                    got = outcome_of(label)
-                    if need[got] <= 0:
-                        continue
-                    need[got] -= 1
-                    tid = f"{ws}-t{task}-{got}-{per_outcome - need[got] - 1}"
-                    rel = f"trajectories/{tid}.npz"
-                    write_trajectory(out / rel, run["frames"], run["actions"], env.mission)
-                    entries.append(
-                        {
-                            "id": tid,
-                            "file": rel,
-                            **label,
-                            "instruction": env.mission,
-                            "subtasks": list(info["subtasks"]),
-                            "num_actions": len(run["actions"]),
-                            "controller": controller.name,
-                            "noise": controller.noise if not controller.first_subtask_only else None,
-                            "seed": episode_seed,
-                        }
-                    )
-                    bar.update(1)
-                for o, n in need.items():
-                    if n:
-                        warnings.append(f"{ws} task {task}: {n} {o} trajectory(ies) missing after {max_attempts} roll-outs")
-                        bar.update(n)
+                got, missing = _collect_task(out, env, ws, wi, task, per_outcome, seed, max_attempts, bar)
+                entries += got
+                warnings += missing
+    params = {
+        "workspaces": workspaces,
+        "tasks_per_workspace": tasks_per_workspace,
+        "per_outcome": per_outcome,
+        "seed": seed,
+        "max_attempts": max_attempts,
+        "max_steps": max_steps,
+        "tile_size": tile_size,
+    }
+    _write_dataset(out, entries, warnings, name or out.name, params)
+    return entries, warnings
+
+
+def _collect_task(out: Path, env, ws: str, wi: int, task: int, per_outcome: int, seed: int, max_attempts: int,
+                  bar) -> tuple[list[dict], list[str]]:
+    """Roll out controllers on one task until it has `per_outcome` trajectories of every outcome
+    (or `max_attempts` roll-outs); writes them; returns (index entries, warnings)."""
+    entries: list[dict] = []
+    need = {o: per_outcome for o in OUTCOMES}
+    tries = {o: 0 for o in OUTCOMES}
+    attempt = 0
+    while any(need.values()) and attempt < max_attempts:
+        wanted = max(OUTCOMES, key=lambda o: (need[o], -tries[o]))
+        controllers = PREFERRED[wanted]
+        controller = controllers[(tries[wanted] + task) % len(controllers)]
+        tries[wanted] += 1
+        episode_seed = _seed(seed, wi, task, attempt)
+        run = rollout(env, task, controller, np.random.default_rng(episode_seed))
+        attempt += 1
+        info = run["info"]
+        label = {
+            "workspace": ws,
+            "task": task,
+            "subtasks_done": int(info["subtasks_done"]),
+            "num_subtasks": len(info["subtasks"]),
+            "success": bool(info["success"]),
+        }
+        got = outcome_of(label)
+        if need[got] <= 0:
+            continue
+        need[got] -= 1
+        tid = f"{ws}-t{task}-{got}-{per_outcome - need[got] - 1}"
+        rel = f"trajectories/{tid}.npz"
+        write_trajectory(out / rel, run["frames"], run["actions"], env.mission)
+        entries.append(
+            {
+                "id": tid,
+                "file": rel,
+                **label,
+                "instruction": env.mission,
+                "subtasks": list(info["subtasks"]),
+                "num_actions": len(run["actions"]),
+                "controller": controller.name,
+                "noise": controller.noise if not controller.first_subtask_only else None,
+                "seed": episode_seed,
+            }
+        )
+        bar.update(1)
+    warnings = []
+    for o, n in need.items():
+        if n:
+            warnings.append(f"{ws} task {task}: {n} {o} trajectory(ies) missing after {max_attempts} roll-outs")
+            bar.update(n)
+    return entries, warnings
+
+
+def _write_dataset(out: Path, entries: list[dict], warnings: list[str], name: str, params: dict) -> None:
+    """The index (index.jsonl, dataset.json) of a collected data set, and its warnings.txt."""
     info = {
-        "name": name or out.name,
+        "name": name,
         "source": "alva eval collect (BabyAI workspaces of trainer/envs.py)",
         "scene": "gridworld",  # the prompts' options.scene for these trajectories (alva eval run reads it)
-        "params": {
-            "workspaces": workspaces,
-            "tasks_per_workspace": tasks_per_workspace,
-            "per_outcome": per_outcome,
-            "seed": seed,
-            "max_attempts": max_attempts,
-            "max_steps": max_steps,
-            "tile_size": tile_size,
-        },
+        "params": params,
         "count": len(entries),
     }
     write_index(out, entries, info)
     if warnings:
         (out / "warnings.txt").write_text("\n".join(warnings) + "\n")
-    return entries, warnings
 
 
 def describe(entries: list[dict]) -> str:
