@@ -142,10 +142,48 @@ def worker(
     raise typer.Exit(supervisor.wait())
 
 
+# `alva assess` exit codes, for scripts.
+EXIT_DONE, EXIT_REFUSED, EXIT_INVALID, EXIT_FAILED, EXIT_TIMEOUT, EXIT_UNREACHABLE = 0, 1, 3, 4, 5, 6
+Url = typer.Option(None, "--url", envvar="ALVA_URL", show_default="http://127.0.0.1:8000",
+                   help="The service's base URL (ALVA_SERVICE_URL still works, deprecated).")
+
+
+def _url(url: str | None) -> str:
+    import warnings
+
+    from alva.client import default_url
+
+    if url:
+        return url
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        url = default_url()
+    for w in caught:
+        typer.echo(f"alva: {w.message}", err=True)
+    return url
+
+
+def render(result: dict) -> str:
+    """The result of an assessment as `alva assess` prints it."""
+    lines = [f"Assessment {result['id']}  ({result['provider']} / {result['model']}, prompts {result['prompt_version']})"]
+    for s in result["segments"]:
+        latency = f", {s['latency_s']:.2f} s" if s["latency_s"] is not None else ""
+        text = s["summary"] if s["status"] == "done" else s.get("error")
+        lines.append(f"\nSegment {s['index']} (frames {s['frame_start']}-{s['frame_end']}, {s['status']}{latency}):\n{text}")
+    lines.append("")
+    if result["status"] == "done":
+        lines.append(f"Score: {result['score']}  (Stage 2 {result['stage2']['latency_s']:.2f} s)")
+    elif result["status"] == "invalid":
+        lines.append(f"Invalid evaluator output: {result['stage2']['response']!r}")
+    else:
+        lines.append(f"Failed: {result['error']}")
+    return "\n".join(lines)
+
+
 @app.command()
 def assess(
     path: Path = typer.Argument(..., exists=True, help="A .npz, a video, or a folder of frames."),
-    url: str = typer.Option("http://127.0.0.1:8000", envvar="ALVA_SERVICE_URL", help="The service's base URL."),
+    url: Optional[str] = Url,
     actions: Optional[str] = typer.Option(None, help='JSON array of action names, or @file.json (videos, folders).'),
     instruction: Optional[str] = typer.Option(None, help="The instruction (else from the .npz or instruction.txt)."),
     segment_length: Optional[int] = typer.Option(None, help="Frames per segment (default: the service's, 10)."),
@@ -158,9 +196,13 @@ def assess(
 ) -> None:
     """Upload a trajectory, wait with a progress bar, print the summaries and the score.
 
+    PATH is a `.npz` (frames, actions, optional instruction), a video (with --actions and
+    --instruction) or a folder of frame images sorted by name, with `actions.json` and
+    `instruction.txt` beside them unless given as options.
+
     Exit code: 0 done, 1 refused (bad input), 3 invalid evaluator output, 4 failed, 5 timed out, 6 unreachable.
     """
-    import httpx
+    from tqdm import tqdm
 
     from alva import client as c
 
@@ -175,28 +217,48 @@ def assess(
         options["use_timesteps"] = False
     if scene is not None:
         options["scene"] = scene  # checked by the service (422 naming the scenes)
-    headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
-    try:
-        with httpx.Client(base_url=url, headers=headers, timeout=60) as http:
-            accepted = c.submit(http, path, actions, instruction, options)
-            typer.echo(f"accepted {accepted['id']}: {accepted['num_frames']} frames, {accepted['num_segments']} segments", err=True)
-            result = c.wait_for(http, accepted, timeout, progress=sys.stderr.isatty())
-    except c.ClientError as exc:
-        typer.echo(f"alva: {exc}", err=True)
-        raise typer.Exit(exc.code)
-    typer.echo(json.dumps(result, indent=2) if as_json else c.render(result))
-    raise typer.Exit(c.exit_code(result))
+
+    def fail(exc: Exception, code: int):
+        typer.echo(f"alva: {'refused with ' if isinstance(exc, c.Refused) and code == EXIT_REFUSED else ''}{exc}", err=True)
+        raise typer.Exit(code)
+
+    # Few, short retries: a person is waiting at the terminal.
+    with c.Client(_url(url), api_key, attempts=3, backoff_s=0.5, backoff_max_s=5) as alva:
+        try:
+            accepted = alva.submit_path(path, actions, instruction, options)
+        except (c.BadInput, c.Refused, c.AuthError) as exc:
+            fail(exc, EXIT_REFUSED)
+        except c.Unreachable as exc:
+            fail(exc, EXIT_UNREACHABLE)
+        typer.echo(f"accepted {accepted['id']}: {accepted['num_frames']} frames, {accepted['num_segments']} segments", err=True)
+        with tqdm(total=accepted["num_segments"], unit="segment", desc="Stage 1", disable=not sys.stderr.isatty(), leave=False) as bar:
+
+            def progress(record: dict) -> None:
+                done = sum(s["status"] in ("done", "failed") for s in record["segments"])
+                bar.update(done - bar.n)
+                if done == bar.total:
+                    bar.set_description("Stage 2")
+
+            try:
+                result = alva.wait(accepted["id"], timeout, on_update=progress)
+            except c.WaitTimeout:
+                fail(c.WaitTimeout(f"assessment {accepted['id']} is not final after {timeout:.0f} s"), EXIT_TIMEOUT)
+            except c.ClientError as exc:
+                fail(exc, EXIT_UNREACHABLE)
+    typer.echo(json.dumps(result, indent=2) if as_json else render(result))
+    raise typer.Exit({"done": EXIT_DONE, "invalid": EXIT_INVALID}.get(result["status"], EXIT_FAILED))
 
 
 @app.command()
 def ready(
-    url: str = typer.Option("http://127.0.0.1:8000", envvar="ALVA_SERVICE_URL", help="The service's base URL."),
+    url: Optional[str] = Url,
     api_key: Optional[str] = typer.Option(None, envvar="ALVA_API_KEY", help="Bearer token, when the service needs one."),
     timeout: float = typer.Option(5.0, help="Seconds to wait for the answer."),
 ) -> None:
     """Exit 0 when GET /readyz says ready, 1 otherwise (a health check for containers and scripts)."""
     import httpx
 
+    url = _url(url)
     headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
     try:
         response = httpx.get(url.rstrip("/") + "/readyz", headers=headers, timeout=timeout)
