@@ -149,18 +149,9 @@ Url = typer.Option(None, "--url", envvar="ALVA_URL", show_default="http://127.0.
 
 
 def _url(url: str | None) -> str:
-    import warnings
-
     from alva.client import default_url
 
-    if url:
-        return url
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        url = default_url()
-    for w in caught:
-        typer.echo(f"alva: {w.message}", err=True)
-    return url
+    return url or default_url(warn=lambda message: typer.echo(f"alva: {message}", err=True))
 
 
 def render(result: dict) -> str:

@@ -54,12 +54,17 @@ VIDEO_SUFFIXES = {".mp4", ".avi", ".webm", ".mkv", ".mov", ".m4v"}
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
 
 
-def default_url() -> str:
-    """`ALVA_URL`, else the deprecated `ALVA_SERVICE_URL` (with a DeprecationWarning), else http://127.0.0.1:8000."""
+def default_url(warn: Callable[[str], None] | None = None) -> str:
+    """`ALVA_URL`, else the deprecated `ALVA_SERVICE_URL` (with a DeprecationWarning, or `warn(message)`
+    when given, for a command line), else http://127.0.0.1:8000."""
     if os.environ.get(URL_ENV):
         return os.environ[URL_ENV]
     if os.environ.get(DEPRECATED_URL_ENV):
-        warnings.warn(f"{DEPRECATED_URL_ENV} is deprecated; set {URL_ENV} instead", DeprecationWarning, stacklevel=2)
+        message = f"{DEPRECATED_URL_ENV} is deprecated; set {URL_ENV} instead"
+        if warn is not None:
+            warn(message)
+        else:
+            warnings.warn(message, DeprecationWarning, stacklevel=2)
         return os.environ[DEPRECATED_URL_ENV]
     return DEFAULT_URL
 

@@ -26,7 +26,7 @@ app = typer.Typer(
 
 EXIT_OK, EXIT_BAD, EXIT_AUTH, EXIT_PENDING, EXIT_UNREACHABLE, EXIT_INTERRUPTED = 0, 1, 3, 5, 6, 130
 
-Url = typer.Option("http://127.0.0.1:8000", "--url", envvar="ALVA_URL", help="The service's base URL.")
+Url = typer.Option("http://127.0.0.1:8000", "--url", envvar="ALVA_URL", help="The service's base URL (ALVA_URL).")
 ApiKey = typer.Option(None, "--api-key", envvar="ALVA_API_KEY", help="Bearer token, when the service needs one.")
 Concurrency = typer.Option(8, "--concurrency", "-j", min=1, help="Trajectories (or pairs) in flight at once.")
 Timeout = typer.Option(900.0, "--timeout", help="Seconds to wait for one trajectory's result before leaving it pending.")
@@ -161,9 +161,9 @@ def check(dataset: Path = typer.Argument(..., help="A data set folder.")) -> Non
 
 
 def _client(url: str, api_key: Optional[str], concurrency: int):
-    from evaluation.client import ServiceClient
+    from alva.client import Client
 
-    return ServiceClient(url, api_key=api_key, max_connections=concurrency + 4)
+    return Client(url, api_key=api_key, max_connections=concurrency + 4)
 
 
 def _finish(summaries: list, what: str = "trajectories") -> int:

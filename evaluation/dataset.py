@@ -26,6 +26,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from alva.client import BadInput, write_npz
+
 FORMAT = "alva-eval-dataset/1"
 INDEX = "index.jsonl"
 INFO = "dataset.json"
@@ -116,12 +118,11 @@ def load_dataset(root: Path | str, check_files: bool = True) -> Dataset:
 
 
 def write_trajectory(path: Path, frames: np.ndarray, actions: list[str], instruction: str) -> None:
-    """One trajectory in the service's `.npz` format (compressed, no object arrays)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    frames = np.asarray(frames, dtype=np.uint8)
-    if frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) != len(actions) + 1:
-        raise ValueError(f"need frames [T+1,H,W,3] for T actions, got {frames.shape} for {len(actions)} actions")
-    np.savez_compressed(path, frames=frames, actions=np.array(actions, dtype=str), instruction=np.array(instruction))
+    """One trajectory in the service's `.npz` format (alva.client.write_npz's)."""
+    try:
+        write_npz(frames, actions, instruction, path)
+    except BadInput as exc:
+        raise ValueError(str(exc).removeprefix("frames: ")) from None
 
 
 def read_trajectory(path: Path) -> dict[str, Any]:

@@ -361,15 +361,15 @@ class Reproduction:
     def sweep(self, data: Path, url: str) -> None:
         if self.folder.done("sweep"):
             return
+        from alva.client import Client
         from evaluation.cli import sweep_configs
-        from evaluation.client import ServiceClient
         from evaluation.dataset import load_dataset
         from evaluation.runner import RunConfig, run_assessments, run_pairs
 
         plan = self.plan
         ds = load_dataset(data)
         configs = sweep_configs(plan.segment_lengths, plan.base_length, ablations=True)
-        client = ServiceClient(url, api_key=self.api_key, max_connections=self.concurrency + 4)
+        client = Client(url, api_key=self.api_key, max_connections=self.concurrency + 4)
         pending = False
         try:
             for i, config in enumerate(configs, start=1):

@@ -31,11 +31,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from evaluation.client import AuthError, Refused, ServiceClient, Unreachable
+from alva.client import FINAL_STATUSES as FINAL
+from alva.client import AuthError, Client, Refused, Unreachable
 from evaluation.dataset import Dataset, label_of
 
 RUN_FORMAT = "alva-eval-run/1"
-FINAL = ("done", "invalid", "failed")
 
 # The paper's ablation configurations, in the order of its table.
 ABLATIONS: dict[str, tuple[bool, bool]] = {  # name -> (use_actions, use_timesteps)
@@ -287,7 +287,7 @@ def _pool_run(items: list, work: Callable[[Any], None], concurrency: int, stop: 
 def run_assessments(
     dataset: Dataset,
     out: Path | str,
-    client: ServiceClient,
+    client: Client,
     config: RunConfig,
     concurrency: int = 8,
     timeout_s: float = 900.0,
@@ -354,7 +354,7 @@ def _run_assessments(store, dataset, client, config, concurrency, timeout_s, ret
         with _guarded(summary, stop, lock, tid):
             body = None
             if aid:
-                body = _wait_final(lambda w: client.get_assess(aid, w, stop), timeout_s, stop, poll_s)
+                body = _wait_final(lambda w: client.get(aid, w, stop), timeout_s, stop, poll_s)
                 if body is None:
                     log(f"{tid}: assessment {aid} is unknown to the service (expired?); submitting again")
                     aid = None
@@ -364,7 +364,7 @@ def _run_assessments(store, dataset, client, config, concurrency, timeout_s, ret
             if not aid:
                 metadata = {"eval": {"dataset": dataset.name, "trajectory": tid, "run": config.name}}
                 try:
-                    accepted = client.post_assess(dataset.path(entry), {**options, "metadata": metadata}, stop)
+                    accepted = client.submit(dataset.path(entry), options={**options, "metadata": metadata}, stop=stop)
                 except Refused as exc:
                     finish(entry, None, None, submitted_at, began, status="rejected", error=exc.detail, http_status=exc.status)
                     return
@@ -372,7 +372,7 @@ def _run_assessments(store, dataset, client, config, concurrency, timeout_s, ret
                 store.add_pending(tid, aid)
                 with lock:
                     summary.submitted += 1
-                body = _wait_final(lambda w: client.get_assess(aid, w, stop), timeout_s, stop, poll_s)
+                body = _wait_final(lambda w: client.get(aid, w, stop), timeout_s, stop, poll_s)
                 if body is None:
                     raise Unreachable(f"assessment {aid} of {tid} vanished right after it was accepted")
             if body == "timeout":
@@ -444,7 +444,7 @@ def select_pairs(records: Iterable[dict], seed: int = 0, opponents: int | None =
 
 def run_pairs(
     out: Path | str,
-    client: ServiceClient,
+    client: Client,
     concurrency: int = 8,
     timeout_s: float = 600.0,
     seed: int = 0,
@@ -521,7 +521,7 @@ def _run_pairs(store, client, concurrency, timeout_s, seed, opponents, retry_fai
             if not cid:
                 metadata = {"eval": {"run": name, "a": a, "b": b}}
                 try:
-                    accepted = client.post_compare(records[a]["assessment_id"], records[b]["assessment_id"], metadata, stop)
+                    accepted = client.compare(records[a]["assessment_id"], records[b]["assessment_id"], metadata, stop=stop)
                 except Refused as exc:
                     finish(a, b, None, None, began, status="rejected", error=exc.detail, http_status=exc.status)
                     return

@@ -12,7 +12,6 @@ score). Samples are transitions with their context: the last `context_len` steps
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,14 +43,9 @@ class Episode:
         """The `.npz` of the HTTP contract: frames uint8 [T+1,H,W,3], actions [T] str, instruction."""
         if self.frames is None:
             raise ValueError("this episode was collected without RGB frames")
-        buf = io.BytesIO()
-        np.savez_compressed(
-            buf,
-            frames=np.stack(self.frames).astype(np.uint8),
-            actions=np.array(self.action_names, dtype=str),
-            instruction=np.array(self.mission),
-        )
-        return buf.getvalue()
+        from alva.client import write_npz
+
+        return write_npz(self.frames, self.action_names, self.mission)
 
     def compact(self) -> dict:
         """Everything but the frames, as plain arrays (for checkpoints)."""

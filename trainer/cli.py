@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from pathlib import Path
 
 import typer
@@ -61,8 +62,8 @@ def train(
     run_name: str = typer.Option(None, "--run-name", help="run folder name [{evaluator}-{workspace}-s{seed}]"),
     run_dir: Path = typer.Option(None, "--run-dir", help="the run folder itself (overrides --runs-dir/--run-name)"),
     resume: bool = typer.Option(False, "--resume", help="continue the run in the run folder from its checkpoint"),
-    service_url: str = typer.Option(None, "--service-url", envvar="ALVA_SERVICE_URL",
-                                    help="the ALVA API base URL (evaluator alva)"),
+    service_url: str = typer.Option(None, "--service-url", envvar="ALVA_URL",
+                                    help="the ALVA API base URL (evaluator alva; ALVA_SERVICE_URL still works, deprecated)"),
     api_key: str = typer.Option(None, "--api-key", envvar="ALVA_API_KEY", show_envvar=True,
                                 help="bearer token for the API"),
     progress: bool = typer.Option(None, "--progress/--no-progress", help="show a progress bar [config: on]"),
@@ -75,6 +76,10 @@ def train(
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from .config import build_config
 
+    if service_url is None and os.environ.get("ALVA_SERVICE_URL"):  # the deprecated name of ALVA_URL
+        from alva.client import default_url
+
+        service_url = default_url(warn=lambda message: typer.echo(f"warning: {message}", err=True))
     try:
         cfg = build_config(
             str(config) if config else None, overrides or [], evaluator=evaluator, workspace=workspace, preset=preset,

@@ -16,10 +16,12 @@ The interface is small so further baselines plug in beside these:
 trainer stores nothing and counts it).
 
 - `oracle`: the env's ground truth, `score_max` (3) when both sub-tasks are done, else 0.
-- `alva`: the assessment service over HTTP (shared/DESIGN.md): POST /assess with one `.npz`,
+- `alva`: the assessment service through `alva.client.Client`: POST /assess with one `.npz`,
   poll GET /assess/{id}?wait=S. A background thread does the network; a service that is down
   or slow (connection errors, timeouts, 429, 5xx) only delays rewards: the post is retried with
-  back-off and accepted ids are kept and polled until they reach a final status.
+  the client's back-off (scheduled here, one try per pass, so one slow episode never holds up
+  the others) under the same Idempotency-Key, and accepted ids are kept and polled until they
+  reach a final status.
 - `clip`, `r3m`, `roboclip`: the paper's baselines (trainer/baselines/), a pretrained model's
   similarity between the episode and the instruction, computed in a background thread.
 """
@@ -27,13 +29,14 @@ trainer stores nothing and counts it).
 from __future__ import annotations
 
 import collections
-import json
 import logging
-import random
 import threading
 import time
-from dataclasses import dataclass
+import uuid
+from dataclasses import dataclass, field
 from typing import Protocol
+
+from alva.client import FINAL_STATUSES, AuthError, Client, Refused, Unreachable
 
 from .buffer import Episode
 
@@ -115,6 +118,7 @@ class _Item:
     id: str | None = None  # set once the service accepted it (202)
     attempts: int = 0
     next_try: float = 0.0
+    key: str = field(default_factory=lambda: uuid.uuid4().hex)  # its Idempotency-Key, the same on every retry
 
 
 @dataclass
@@ -128,6 +132,7 @@ class _Stream:
     failed: bool = False  # the service refused the stream: the episode goes as one upload
     attempts: int = 0
     next_try: float = 0.0
+    key: str = field(default_factory=lambda: uuid.uuid4().hex)  # Idempotency-Key of its opening
 
 
 class AlvaEvaluator:
@@ -146,8 +151,6 @@ class AlvaEvaluator:
                  options: dict | None = None, poll_wait_s: float = 2.0, poll_interval_s: float = 0.2,
                  request_timeout_s: float = 60.0, backoff_s: float = 1.0, backoff_max_s: float = 30.0,
                  transport=None, stream: bool = False):
-        import httpx
-
         self.stream = stream
         self._streams: dict[int, _Stream] = {}
         self._next_token = 0
@@ -157,12 +160,9 @@ class AlvaEvaluator:
         self.options = dict(options or {})
         self.poll_wait_s = poll_wait_s
         self.poll_interval_s = poll_interval_s
-        self.backoff_s = backoff_s
-        self.backoff_max_s = backoff_max_s
-        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
-        self._client = httpx.Client(
-            headers=headers, timeout=httpx.Timeout(request_timeout_s + poll_wait_s), transport=transport
-        )
+        # One try per request: the network thread schedules the retries itself (`next_try`).
+        self._client = Client(self.url, api_key, attempts=1, backoff_s=backoff_s, backoff_max_s=backoff_max_s,
+                              request_timeout_s=request_timeout_s + poll_wait_s, transport=transport)
         self._lock = threading.Lock()
         self._to_post: collections.deque[_Item] = collections.deque()
         self._accepted: collections.OrderedDict[str, _Item] = collections.OrderedDict()
@@ -269,11 +269,10 @@ class AlvaEvaluator:
             raise EvaluatorError(self._fatal)
 
     def _backoff(self, attempts: int, retry_after: float | None = None) -> float:
-        wait = min(self.backoff_max_s, self.backoff_s * 2 ** max(0, attempts - 1))
-        wait *= 0.5 + random.random()  # jitter
-        if retry_after is not None:
-            wait = max(wait, min(retry_after, self.backoff_max_s))
-        return wait
+        return self._client.backoff.delay(attempts - 1, retry_after)
+
+    def _refused_key(self, exc: AuthError) -> None:
+        self._fatal = f"the service refused the API key ({exc.status}): {exc.detail}"
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -295,8 +294,6 @@ class AlvaEvaluator:
             item.episode.frames = None  # the frames live on only in the npz until it is accepted
 
     def _post_some(self) -> bool:
-        import httpx
-
         with self._lock:
             item = self._to_post[0] if self._to_post else None
             full = len(self._accepted) >= self.max_in_flight
@@ -304,42 +301,31 @@ class AlvaEvaluator:
             return False
         with self._lock:
             self._encode(item)
-        files = {"trajectory": (f"episode-{item.episode.uid}.npz", item.npz, "application/octet-stream")}
         options = dict(self.options)
         options["metadata"] = {**options.get("metadata", {}), **item.episode.meta, "uid": item.episode.uid}
-        retry_after = None
         try:
-            resp = self._client.post(f"{self.url}/assess", files=files, data={"options": json.dumps(options)})
-        except httpx.HTTPError as exc:
-            problem = f"{type(exc).__name__}: {exc}"
-        else:
-            if resp.status_code == 202:
-                rid = resp.json()["id"]
-                with self._lock:
-                    self._to_post.popleft()
-                    item.id, item.npz = rid, None
-                    self._accepted[rid] = item
-                return True
-            if resp.status_code in (401, 403):
-                self._fatal = f"the service refused the API key ({resp.status_code}): {_detail(resp)}"
-                return False
-            if resp.status_code == 429 or resp.status_code >= 500:
-                problem = f"HTTP {resp.status_code}: {_detail(resp)}"
-                retry_after = _retry_after(resp)
-            else:  # 413, 415, 422: this episode can never be accepted
-                with self._lock:
-                    self._to_post.popleft()
-                    self._results.append(Result(item.episode, None, "rejected",
-                                                f"HTTP {resp.status_code}: {_detail(resp)}",
-                                                time.monotonic() - item.submitted_at))
-                log.warning("episode %s rejected: HTTP %s %s", item.episode.uid, resp.status_code, _detail(resp))
-                return True
-        item.attempts += 1
-        item.next_try = time.monotonic() + self._backoff(item.attempts, retry_after)
+            rid = self._client.submit(item.npz, options=options, idempotency_key=item.key)["id"]
+        except AuthError as exc:
+            self._refused_key(exc)
+            return False
+        except Refused as exc:  # 413, 415, 422: this episode can never be accepted
+            with self._lock:
+                self._to_post.popleft()
+                self._results.append(Result(item.episode, None, "rejected", str(exc), time.monotonic() - item.submitted_at))
+            log.warning("episode %s rejected: %s", item.episode.uid, exc)
+            return True
+        except Unreachable as exc:
+            item.attempts += 1
+            item.next_try = time.monotonic() + self._backoff(item.attempts, exc.retry_after)
+            with self._lock:
+                self._counts["post_retries"] += 1
+            log.warning("POST /assess failed (%s); retrying in %.1fs", exc, item.next_try - time.monotonic())
+            return False
         with self._lock:
-            self._counts["post_retries"] += 1
-        log.warning("POST /assess failed (%s); retrying in %.1fs", problem, item.next_try - time.monotonic())
-        return False
+            self._to_post.popleft()
+            item.id, item.npz = rid, None
+            self._accepted[rid] = item
+        return True
 
     def _poll_some(self) -> bool:
         """GET every accepted id once (wait=0); when none finished, long-poll the oldest."""
@@ -365,9 +351,6 @@ class AlvaEvaluator:
 
     def _stream_some(self) -> bool:
         """One request for each stream with work to do: open, append its steps, or close."""
-        import cv2
-        import httpx
-
         with self._lock:
             now = time.monotonic()
             todo = [(t, s) for t, s in self._streams.items() if now >= s.next_try and (s.steps or s.episode or s.failed)]
@@ -375,47 +358,35 @@ class AlvaEvaluator:
         for token, stream in todo:
             try:
                 if stream.id is None:
-                    resp = self._client.post(f"{self.url}/assess/stream", json={"instruction": stream.mission, "options": self.options})
-                    ok = resp.status_code == 201
-                    if ok:
-                        stream.id = resp.json()["id"]
+                    stream.id = self._client.open_stream(stream.mission, self.options, idempotency_key=stream.key)["id"]
                 elif stream.steps:
                     with self._lock:
                         batch = stream.steps[:64]
-                    files = [("frames", (f"{i}.png", cv2.imencode(".png", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))[1].tobytes(), "image/png"))
-                             for i, (_, f) in enumerate(batch)]
-                    actions = [a for a, _ in batch if a is not None]
-                    resp = self._client.post(f"{self.url}/assess/{stream.id}/steps", files=files, data={"actions": json.dumps(actions)})
-                    ok = resp.status_code == 200
-                    if ok:
-                        with self._lock:
-                            del stream.steps[: len(batch)]
+                    self._client.append_steps(stream.id, [f for _, f in batch], [a for a, _ in batch if a is not None])
+                    with self._lock:
+                        del stream.steps[: len(batch)]
                 elif stream.episode is not None:
-                    resp = self._client.post(f"{self.url}/assess/{stream.id}/close")
-                    ok = resp.status_code == 202
-                    if ok:
-                        with self._lock:
-                            self._streams.pop(token, None)
-                            self._accepted[stream.id] = _Item(stream.episode, None, time.monotonic(), id=stream.id)
-                            self._counts["streamed"] += 1
+                    self._client.close_stream(stream.id)
+                    with self._lock:
+                        self._streams.pop(token, None)
+                        self._accepted[stream.id] = _Item(stream.episode, None, time.monotonic(), id=stream.id)
+                        self._counts["streamed"] += 1
                 else:
                     continue
-            except httpx.HTTPError as exc:
-                resp, ok = None, False
-                log.warning("stream request failed (%s: %s); retrying", type(exc).__name__, exc)
-            busy |= ok
-            if ok:
-                stream.attempts = 0
-                continue
-            if resp is not None and resp.status_code in (401, 403):
-                self._fatal = f"the service refused the API key ({resp.status_code}): {_detail(resp)}"
+            except AuthError as exc:
+                self._refused_key(exc)
                 return False
-            if resp is not None and 400 <= resp.status_code < 500 and resp.status_code != 429:
-                self._fall_back(token, stream, f"HTTP {resp.status_code}: {_detail(resp)}")
+            except Refused as exc:
+                self._fall_back(token, stream, str(exc))
                 busy = True
                 continue
-            stream.attempts += 1
-            stream.next_try = time.monotonic() + self._backoff(stream.attempts, _retry_after(resp) if resp is not None else None)
+            except Unreachable as exc:  # includes 429: too many open streams, retry after Retry-After
+                log.warning("stream request failed (%s); retrying", exc)
+                stream.attempts += 1
+                stream.next_try = time.monotonic() + self._backoff(stream.attempts, exc.retry_after)
+                continue
+            busy = True
+            stream.attempts = 0
         return busy
 
     def _fall_back(self, token: int, stream: _Stream, why: str) -> None:
@@ -430,39 +401,36 @@ class AlvaEvaluator:
 
     def _get(self, rid: str, wait: float) -> str:
         """One GET /assess/{rid}: 'final', 'pending' or 'error'."""
-        import httpx
-
         with self._lock:
             item = self._accepted.get(rid)
         if item is None:
             return "pending"
         try:
-            resp = self._client.get(f"{self.url}/assess/{rid}", params={"wait": wait})
-        except httpx.HTTPError as exc:
-            self._poll_error(item, f"{type(exc).__name__}: {exc}")
+            body = self._client.get(rid, wait)
+        except AuthError as exc:
+            self._refused_key(exc)
             return "error"
-        if resp.status_code == 200:
-            body = resp.json()
-            status = body.get("status")
-            if status not in ("done", "invalid", "failed"):
-                return "pending"
-            reward = float(body["score"]) if status == "done" else None
-            detail = None
-            if status == "invalid":
-                detail = f"stage 2 answered {((body.get('stage2') or {}).get('response'))!r}"
-            elif status == "failed":
-                detail = str(body.get("error"))
-            self._finish(rid, Result(item.episode, reward, status, detail, time.monotonic() - item.submitted_at))
-            return "final"
-        if resp.status_code == 404:
+        except Unreachable as exc:
+            self._poll_error(item, str(exc), exc.retry_after)
+            return "error"
+        except Refused as exc:
+            self._poll_error(item, str(exc))
+            return "error"
+        if body is None:
             self._finish(rid, Result(item.episode, None, "failed", f"assessment {rid} is gone (404)",
                                      time.monotonic() - item.submitted_at))
             return "final"
-        if resp.status_code in (401, 403):
-            self._fatal = f"the service refused the API key ({resp.status_code}): {_detail(resp)}"
-            return "error"
-        self._poll_error(item, f"HTTP {resp.status_code}: {_detail(resp)}", _retry_after(resp))
-        return "error"
+        status = body.get("status")
+        if status not in FINAL_STATUSES:
+            return "pending"
+        reward = float(body["score"]) if status == "done" else None
+        detail = None
+        if status == "invalid":
+            detail = f"stage 2 answered {((body.get('stage2') or {}).get('response'))!r}"
+        elif status == "failed":
+            detail = str(body.get("error"))
+        self._finish(rid, Result(item.episode, reward, status, detail, time.monotonic() - item.submitted_at))
+        return "final"
 
     def _finish(self, rid: str, result: Result) -> None:
         with self._lock:
@@ -481,20 +449,6 @@ class AlvaEvaluator:
             for it in self._accepted.values():  # the service is unwell: back off on all of them
                 it.next_try = max(it.next_try, now + delay)
         log.warning("GET /assess failed (%s); retrying in %.1fs", problem, delay)
-
-
-def _detail(resp) -> str:
-    try:
-        return str(resp.json().get("detail"))
-    except Exception:  # noqa: BLE001
-        return resp.text[:200]
-
-
-def _retry_after(resp) -> float | None:
-    try:
-        return float(resp.headers.get("Retry-After"))
-    except (TypeError, ValueError):
-        return None
 
 
 def make_evaluator(cfg) -> Evaluator:

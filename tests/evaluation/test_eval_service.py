@@ -20,7 +20,7 @@ import pytest
 from redis import Redis
 
 from eval_helpers import make_dataset, tags
-from evaluation.client import ServiceClient
+from alva.client import Client as ServiceClient
 from evaluation.dataset import load_dataset
 from evaluation.metrics import evaluative_metrics, implied_preference_metrics, preference_metrics
 from evaluation.report import build_report
