@@ -337,7 +337,7 @@ class Client:
             files = [("video", _file_part(video, "video.mp4", "video/mp4"))]
         else:
             files = [("trajectory", _file_part(trajectory, "trajectory.npz", "application/octet-stream"))]
-        if (video is not None or frames is not None) and actions is None:
+        if (video is not None or isinstance(frames, (list, tuple))) and actions is None:
             raise BadInput("actions: give the T action names for T+1 frames")
         if actions is not None:
             data["actions"] = actions if isinstance(actions, str) else json.dumps(list(actions))

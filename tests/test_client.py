@@ -69,9 +69,11 @@ def test_every_submit_form_wait_image_and_compare(alva_stack, fake_vlm, tmp_path
             alva.segment_image(accepted["npz path"]["id"], 9)
         assert missing.value.status == 404 and "3 segments" in missing.value.detail
 
-        comparison = alva.compare(accepted["npz path"]["id"], accepted["video"]["id"], metadata={"pair": 1})
+        fake_vlm.stage2_reply = "A"  # the preference prompt's answer (every assessment above is final)
+        comparison = alva.compare(accepted["npz path"]["id"], accepted["frames array"]["id"], metadata={"pair": 1})
         compared = alva.wait_compare(comparison["id"], timeout_s=120, poll_s=1)
         assert compared["status"] in FINAL_STATUSES and compared["status"] == "done", compared
+        assert compared["preferred"] in ("a", "b") and compared["a"] == accepted["npz path"]["id"]
 
         assert alva.get("0" * 32) is None
         with pytest.raises(Refused) as bad:  # the service's 422 names the field
@@ -89,7 +91,7 @@ def test_stream_open_append_close_wait(alva_stack, fake_vlm):
         assert state["num_frames"] == 9, state
         alva.close_stream(opened["id"])
         result = alva.wait(opened["id"], timeout_s=120, poll_s=1)
-    assert result["status"] == "done" and result["num_frames"] == 9 and len(result["segments"]) == 2
+    assert result["status"] == "done" and result["num_frames"] == 9 and len(result["segments"]) == 3  # 0-3, 3-6, 6-8
 
 
 class _DropFirstAnswer(httpx.HTTPTransport):
@@ -134,7 +136,7 @@ def test_the_stream_cap_429_is_retried_after_retry_after(alva_stack):
             once.open_stream("two")
         assert "HTTP 429" in str(capped.value) and "ALVA_MAX_OPEN_STREAMS" in str(capped.value)
         assert capped.value.retry_after is not None and capped.value.retry_after >= 1
-        once.append_steps(first["id"], make_frames(1), [])
+        once.append_steps(first["id"], make_frames(2), ["MoveAhead"])
         threading.Timer(0.3, lambda: once.close_stream(first["id"])).start()  # frees the slot while `patient` waits
         started = time.monotonic()
         second = patient.open_stream("two")
