@@ -7,7 +7,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import NoReturn, Optional
 
 import typer
 
@@ -209,8 +209,9 @@ def assess(
     if scene is not None:
         options["scene"] = scene  # checked by the service (422 naming the scenes)
 
-    def fail(exc: Exception, code: int):
-        typer.echo(f"alva: {'refused with ' if isinstance(exc, c.Refused) and code == EXIT_REFUSED else ''}{exc}", err=True)
+    def fail(exc: Exception, code: int) -> NoReturn:
+        refused = isinstance(exc, (c.Refused, c.AuthError)) and code == EXIT_REFUSED
+        typer.echo(f"alva: {'refused with ' if refused else ''}{exc}", err=True)
         raise typer.Exit(code)
 
     # Few, short retries: a person is waiting at the terminal.
