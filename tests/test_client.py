@@ -14,11 +14,19 @@ import httpx
 import numpy as np
 import pytest
 from PIL import Image
+from support import ROOT, action_names, make_frames, png_bytes
 
 from alva.client import (
-    FINAL_STATUSES, AuthError, BadInput, Client, Refused, Unreachable, WaitTimeout, default_url, write_npz,
+    FINAL_STATUSES,
+    AuthError,
+    BadInput,
+    Client,
+    Refused,
+    Unreachable,
+    WaitTimeout,
+    default_url,
+    write_npz,
 )
-from support import ROOT, action_names, make_frames, png_bytes
 
 EXAMPLES = ROOT / "examples"
 
@@ -122,6 +130,27 @@ def test_a_retry_after_a_lost_answer_creates_one_assessment_and_auth_errors(alva
         assert alva.counts["retries"] == 1 and len(set(transport.keys)) == 1 and len(transport.keys) == 2
         assert accepted["id"] == transport.lost[0]["id"]  # the retry got the first answer again
         assert alva.wait(accepted["id"], timeout_s=120, poll_s=1)["status"] == "done"
+
+    # The trainer's evaluator retries on its own schedule, with the episode's one key.
+    from trainer.buffer import Episode
+    from trainer.evaluators import AlvaEvaluator
+
+    transport = _DropFirstAnswer()
+    ev = AlvaEvaluator(stack.url, api_key="right-key", transport=transport, backoff_s=0.01, backoff_max_s=0.05,
+                       poll_wait_s=1, poll_interval_s=0.01, options={"scene": "gridworld"})
+    try:
+        ev.submit(Episode(uid=5, mission="go to the key", feats=np.zeros((4, 7, 7, 3), np.uint8),
+                          direction=np.zeros(4, np.int8), actions=np.zeros(3, np.int64),
+                          action_names=["MoveAhead"] * 3, frames=list(make_frames(4))))
+        deadline, results = time.monotonic() + 60, []
+        while not results and time.monotonic() < deadline:
+            results = ev.poll()
+            time.sleep(0.05)
+    finally:
+        ev.close()
+    assert [(r.status, r.reward) for r in results] == [("done", 3.0)]
+    assert len(transport.keys) == 2 and len(set(transport.keys)) == 1 and ev.stats()["post_retries"] == 1
+
     for key in (None, "wrong-key"):
         with Client(stack.url, key) as alva, pytest.raises(AuthError) as refused:
             alva.submit(frames=make_frames(4), actions=action_names(3), instruction="go")

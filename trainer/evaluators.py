@@ -36,7 +36,14 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from alva.client import FINAL_STATUSES, AuthError, Client, Refused, Unreachable
+from alva.client import (
+    FINAL_STATUSES,
+    AuthError,
+    BadInput,
+    Client,
+    Refused,
+    Unreachable,
+)
 
 from .buffer import Episode
 
@@ -299,8 +306,14 @@ class AlvaEvaluator:
             full = len(self._accepted) >= self.max_in_flight
         if item is None or full or time.monotonic() < item.next_try:
             return False
-        with self._lock:
-            self._encode(item)
+        try:
+            with self._lock:
+                self._encode(item)
+        except BadInput as exc:  # frames and actions that disagree: the service would refuse it too
+            with self._lock:
+                self._to_post.popleft()
+                self._results.append(Result(item.episode, None, "rejected", str(exc), time.monotonic() - item.submitted_at))
+            return True
         options = dict(self.options)
         options["metadata"] = {**options.get("metadata", {}), **item.episode.meta, "uid": item.episode.uid}
         try:
