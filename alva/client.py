@@ -139,9 +139,11 @@ class Backoff:
 
 
 # --- the .npz format ------------------------------------------------------------------------
-def write_npz(frames, actions: Sequence[str], instruction: str | None = None, path: Path | str | None = None) -> bytes:
+def write_npz(frames, actions: Sequence[str], instruction: str | None = None, path: Path | str | None = None,
+              compress: bool = True) -> bytes:
     """A trajectory in the service's `.npz` format: frames uint8 [T+1,H,W,3], actions [T] str,
-    instruction (optional); compressed, no object arrays. Written to `path` too when given."""
+    instruction (optional); no object arrays; compressed unless `compress=False`. Written to
+    `path` too when given."""
     frames = np.asarray(np.stack(frames) if isinstance(frames, (list, tuple)) else frames, dtype=np.uint8)
     if frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) != len(actions) + 1:
         raise BadInput(f"frames: need uint8 [T+1,H,W,3] for T actions, got {frames.shape} for {len(actions)} actions")
@@ -149,7 +151,7 @@ def write_npz(frames, actions: Sequence[str], instruction: str | None = None, pa
     if instruction is not None:
         arrays["instruction"] = np.array(instruction)
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    (np.savez_compressed if compress else np.savez)(buf, **arrays)
     data = buf.getvalue()
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)

@@ -34,6 +34,7 @@ from PIL import Image
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
 
+from alva.client import FINAL_STATUSES, write_npz  # noqa: E402
 from alva.processes import Supervisor, descendants  # noqa: E402
 from alva.redis_server import EmbeddedRedis, free_port  # noqa: E402
 
@@ -73,9 +74,7 @@ def trajectory(seed: int, actions: int = 50) -> tuple[np.ndarray, list[str], str
 
 
 def npz(frames, actions, instruction) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, frames=frames, actions=np.array(actions, dtype=str), instruction=np.array(instruction))
-    return buf.getvalue()
+    return write_npz(frames, actions, instruction, compress=False)  # uncompressed, as the figures were measured
 
 
 def jpegs(frames) -> list[bytes]:
@@ -189,7 +188,7 @@ def wait_final(client: httpx.Client, aid: str, timeout: float = 300) -> dict:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         result = client.get(f"/assess/{aid}", params={"wait": 30}, timeout=40).json()
-        if result["status"] in ("done", "invalid", "failed"):
+        if result["status"] in FINAL_STATUSES:
             return result
     raise RuntimeError(f"{aid} not final after {timeout} s")
 

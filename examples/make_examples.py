@@ -20,6 +20,8 @@ import minigrid  # noqa: F401  (registers the BabyAI environments)
 import numpy as np
 from minigrid.utils.baby_ai_bot import BabyAIBot
 
+from alva.client import write_npz
+
 OUT = Path(__file__).resolve().parent
 SIZE = 224
 # minigrid's actions 0..6 (left, right, forward, pickup, drop, toggle, done), named as in ALFRED.
@@ -100,12 +102,7 @@ def main() -> None:
     for name, env_id, seed, policy, max_actions in EPISODES:
         frames, actions, instruction, success = play(env_id, seed, policy, max_actions)
         assert success == (policy == "bot"), f"{name}: the {policy} policy was expected to {'succeed' if policy == 'bot' else 'fail'}"
-        np.savez_compressed(
-            OUT / f"{name}.npz",
-            frames=frames,
-            actions=np.array(actions, dtype=np.str_),
-            instruction=np.array(instruction, dtype=np.str_),
-        )
+        write_npz(frames, actions, instruction, OUT / f"{name}.npz")
         if name == FRAMES_FOLDER_OF:
             write_frames_folder(OUT / f"{name}_frames", frames, actions, instruction)
         if name == VIDEO_OF:
