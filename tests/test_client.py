@@ -258,3 +258,19 @@ def test_the_url_comes_from_alva_url_and_the_old_name_warns(monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert Client().url == "http://127.0.0.1:8200"
+
+
+def test_alva_assess_reads_the_old_url_variable_with_a_warning(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from alva.redis_server import free_port
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ALVA_")}
+    env["ALVA_SERVICE_URL"] = f"http://127.0.0.1:{free_port()}"  # nothing listens there
+    run = subprocess.run([sys.executable, "-m", "alva", "assess", str(EXAMPLES / "pickup_ball.npz")],
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert run.returncode == 6, run.stderr
+    assert "ALVA_SERVICE_URL is deprecated; set ALVA_URL instead" in run.stderr
+    assert env["ALVA_SERVICE_URL"] in run.stderr and "cannot be reached" in run.stderr
