@@ -31,11 +31,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from evaluation.client import AuthError, Refused, ServiceClient, Unreachable
+from alva.client import FINAL_STATUSES as FINAL
+from alva.client import AuthError, Client, Refused, Unreachable
 from evaluation.dataset import Dataset, label_of
 
 RUN_FORMAT = "alva-eval-run/1"
-FINAL = ("done", "invalid", "failed")
 
 # The paper's ablation configurations, in the order of its table.
 ABLATIONS: dict[str, tuple[bool, bool]] = {  # name -> (use_actions, use_timesteps)
@@ -364,7 +364,7 @@ def _run_resumable(task: _Task, todo: list, pending: dict[str, str], redo: set[s
 def run_assessments(
     dataset: Dataset,
     out: Path | str,
-    client: ServiceClient,
+    client: Client,
     config: RunConfig,
     concurrency: int = 8,
     timeout_s: float = 900.0,
@@ -398,7 +398,7 @@ def _run_assessments(store, dataset, client, config, concurrency, timeout_s, ret
 
     def post(entry: dict, stop: threading.Event) -> dict:
         metadata = {"eval": {"dataset": dataset.name, "trajectory": entry["id"], "run": config.name}}
-        return client.post_assess(dataset.path(entry), {**options, "metadata": metadata}, stop)
+        return client.submit(dataset.path(entry), options={**options, "metadata": metadata}, stop=stop)
 
     def record(entry: dict, aid: str | None, body: dict | None, status: str, submitted_at: str, wall_s: float,
                extra: dict) -> dict:
@@ -418,7 +418,7 @@ def _run_assessments(store, dataset, client, config, concurrency, timeout_s, ret
         what="assessment",
         key=lambda entry: entry["id"],
         post=post,
-        get=client.get_assess,
+        get=client.get,
         add_pending=store.add_pending,
         record=record,
         add_record=store.add_result,
@@ -483,7 +483,7 @@ def select_pairs(records: Iterable[dict], seed: int = 0, opponents: int | None =
 
 def run_pairs(
     out: Path | str,
-    client: ServiceClient,
+    client: Client,
     concurrency: int = 8,
     timeout_s: float = 600.0,
     seed: int = 0,
@@ -515,7 +515,7 @@ def _run_pairs(store, client, concurrency, timeout_s, seed, opponents, retry_fai
     def post(pair: tuple[str, str], stop: threading.Event) -> dict:
         a, b = pair
         metadata = {"eval": {"run": name, "a": a, "b": b}}
-        return client.post_compare(records[a]["assessment_id"], records[b]["assessment_id"], metadata, stop)
+        return client.compare(records[a]["assessment_id"], records[b]["assessment_id"], metadata, stop=stop)
 
     def record(pair: tuple[str, str], cid: str | None, body: dict | None, status: str, submitted_at: str,
                wall_s: float, extra: dict) -> dict:
