@@ -1,4 +1,4 @@
-"""The segment rule of shared/DESIGN.md.
+"""The segment rule (docs/design.md, "Segments").
 
 `segment_length` F counts frames. Consecutive segments share their boundary frame, so every
 transition (I_t, u_t, I_{t+1}) lies in exactly one segment: segment k covers frames
@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 
 class Segment(NamedTuple):
-    index: int
+    index: int  # type: ignore[assignment]  # shadows tuple.index on purpose: segments are read as `seg.index`
     frame_start: int  # first frame, inclusive
     frame_end: int  # last frame, inclusive; actions frame_start .. frame_end-1 lie inside
 

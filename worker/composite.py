@@ -98,7 +98,8 @@ def encode_image(image: np.ndarray, fmt: str) -> bytes:
 
 
 def decode_frames(encoded: Sequence[bytes]) -> list[np.ndarray]:
-    frames = [cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR) for b in encoded]
-    if any(f is None for f in frames):
+    decoded = [cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR) for b in encoded]
+    frames = [f for f in decoded if f is not None]
+    if len(frames) != len(decoded):
         raise ValueError("a stored frame could not be decoded")
     return frames

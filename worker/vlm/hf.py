@@ -39,7 +39,7 @@ class HFVLM:
 
     @classmethod
     def from_settings(cls, settings: Settings) -> "HFVLM":
-        return cls(settings.vlm_model, device=settings.hf_device, temperature=settings.vlm_temperature)
+        return cls(settings.vlm_model or "", device=settings.hf_device, temperature=settings.vlm_temperature)
 
     def complete(self, prompt: str, images: Sequence[bytes], max_tokens: int) -> str:
         try:
