@@ -1,6 +1,8 @@
 """The one settings class: every `ALVA_*` environment variable, its default and why.
 
-The README's configuration table mirrors this file; keep the two together.
+README.md's configuration table has one row per field (`ALVA_<FIELD>`, its default, its meaning):
+add the row with the field; tests/test_settings_table.py fails naming any row missing, extra or with
+another default.
 """
 
 from __future__ import annotations
