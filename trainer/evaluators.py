@@ -16,7 +16,7 @@ The interface is small so further baselines plug in beside these:
 trainer stores nothing and counts it).
 
 - `oracle`: the env's ground truth, `score_max` (3) when both sub-tasks are done, else 0.
-- `alva`: the assessment service over HTTP (shared/DESIGN.md): POST /assess with one `.npz`,
+- `alva`: the assessment service over HTTP (docs/design.md): POST /assess with one `.npz`,
   poll GET /assess/{id}?wait=S. A background thread does the network; a service that is down
   or slow (connection errors, timeouts, 429, 5xx) only delays rewards: the post is retried with
   back-off and accepted ids are kept and polled until they reach a final status.
