@@ -64,7 +64,7 @@ class Supervisor:
     def stop(self) -> None:
         """TERM, TERM again, KILL: every child is gone within grace_s."""
         deadline = time.monotonic() + self.grace_s
-        for attempt, until in ((0, deadline - self.grace_s / 2), (1, deadline)):
+        for until in (deadline - self.grace_s / 2, deadline):  # the first TERM, then the second
             for _, process in self.children:
                 if process.poll() is None:
                     process.send_signal(signal.SIGTERM)

@@ -30,7 +30,10 @@ class Settings(BaseSettings):
     )
     job_timeout_s: int = Field(600, description="RQ job timeout for one Stage-1 or Stage-2 job.")
     job_retries: int = Field(
-        2, ge=0, description="Re-runs of a job whose worker died or was stopped mid-job (not of a VLM that keeps failing)."
+        2,
+        ge=0,
+        description="Re-runs of a job whose worker died or was stopped mid-job "
+        "(not of a VLM that keeps failing).",
     )
     job_heartbeat_s: int = Field(
         10, ge=1, description="Heartbeat of a running job; a job silent for 3 heartbeats is abandoned and re-queued."
@@ -118,7 +121,8 @@ class Settings(BaseSettings):
     )
     stream_idle_s: int = Field(
         600, ge=1, description="An open stream with no append for this long (10 min: a trainer appends every step, "
-        "so its client is gone) expires: it ends `failed` with the reason, its frames are deleted, and an append gets 410.",
+        "so its client is gone) expires: it ends `failed` with the reason, its frames are deleted, "
+        "and an append gets 410.",
     )
     max_open_streams: int = Field(
         1000, ge=1, description="Most streams open at once under one key prefix; one more gets 429 with Retry-After "

@@ -86,7 +86,10 @@ def _looks_like_path(model: str) -> bool:
 
 def _why(model: str) -> str:
     if Path(model).is_dir():
-        return "the folder does not hold a transformers image-text-to-text model and its processor (save both with save_pretrained)"
+        return (
+            "the folder does not hold a transformers image-text-to-text model and its processor "
+            "(save both with save_pretrained)"
+        )
     if _looks_like_path(model):
         return "no such folder"
     return (
