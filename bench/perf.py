@@ -380,24 +380,42 @@ def cache(b: Bench) -> dict:
 WORKLOADS = {"latency": latency, "throughput": throughput, "post": post_time, "streaming": streaming, "cache": cache}
 
 
+def _row(workload: str, figure: str, measured: str, limit: str, met: bool | str) -> str:
+    """One row of the figures table; `met` a bool (yes/no) or a text such as "—"."""
+    shown = ("yes" if met else "no") if isinstance(met, bool) else met
+    return f"| {workload} | {figure} | {measured} | {limit} | {shown} |"
+
+
 def markdown(rows: list[dict]) -> str:
     lines = ["| workload | figure | measured | limit | met |", "|---|---|---|---|---|"]
     for r in rows:
         if r["name"] == "latency":
-            lines.append(f"| latency (6 segments, W={r['workers']}, L1={r['l1_s']} s, L2={r['l2_s']} s) | p50 / p95 | {r['p50_s']} / {r['p95_s']} s | p50 ≤ {r['limit_s']} s | {'yes' if r['p50_s'] <= r['limit_s'] else 'no'} |")
-            lines.append(f"| latency | speedup over the sequential reference ({r['sequential_reference_s']} s) | {r['speedup']}× | ≥ 4.5× | {'yes' if r['speedup'] >= 4.5 else 'no'} |")
+            lines.append(_row(f"latency (6 segments, W={r['workers']}, L1={r['l1_s']} s, L2={r['l2_s']} s)", "p50 / p95",
+                              f"{r['p50_s']} / {r['p95_s']} s", f"p50 ≤ {r['limit_s']} s", r["p50_s"] <= r["limit_s"]))
+            lines.append(_row("latency", f"speedup over the sequential reference ({r['sequential_reference_s']} s)",
+                              f"{r['speedup']}×", "≥ 4.5×", r["speedup"] >= 4.5))
         elif r["name"] == "throughput":
-            lines.append(f"| throughput ({r['trajectories']} × 50 actions, W={r['workers']}, L1={r['l1_s']} s) | VLM calls/s | {r['calls_per_s']} ({r['share_of_limit']:.0%} of W/L1) | ≥ 85% of {r['limit_calls_per_s']} | {'yes' if r['share_of_limit'] >= 0.85 else 'no'} |")
-            lines.append(f"| throughput | workers' resident memory | {r['workers_rss_mb']} MB | ≤ 3072 MB | {'yes' if r['workers_rss_mb'] <= 3072 else 'no'} |")
+            lines.append(_row(f"throughput ({r['trajectories']} × 50 actions, W={r['workers']}, L1={r['l1_s']} s)",
+                              "VLM calls/s", f"{r['calls_per_s']} ({r['share_of_limit']:.0%} of W/L1)",
+                              f"≥ 85% of {r['limit_calls_per_s']}", r["share_of_limit"] >= 0.85))
+            lines.append(_row("throughput", "workers' resident memory", f"{r['workers_rss_mb']} MB", "≤ 3072 MB",
+                              r["workers_rss_mb"] <= 3072))
         elif r["name"] == "post":
-            lines.append(f"| POST of {r['frames']} JPEG frames, {r['clients']} clients, {r['api_processes']} API process(es) | p50 / p99 | {r['p50_ms']} / {r['p99_ms']} ms | 25 / 100 ms | {'yes' if r['met'] else 'no'} |")
-            lines.append(f"| POST, one client at a time | p50 (service time) | {r['serial_p50_ms']} ms | (16 clients × this / {os.cpu_count()} cores = {r['queueing_bound_ms']} ms) | — |")
+            lines.append(_row(f"POST of {r['frames']} JPEG frames, {r['clients']} clients, {r['api_processes']} API "
+                              "process(es)", "p50 / p99", f"{r['p50_ms']} / {r['p99_ms']} ms", "25 / 100 ms",
+                              bool(r["met"])))
+            lines.append(_row("POST, one client at a time", "p50 (service time)", f"{r['serial_p50_ms']} ms",
+                              f"(16 clients × this / {os.cpu_count()} cores = {r['queueing_bound_ms']} ms)", "—"))
         elif r["name"] == "streaming":
             for n, v in r["close_to_result_p50_s"].items():
-                lines.append(f"| streaming, {n} actions (a step every {r['step_s']} s, W={r['workers']}) | close to result p50 | {v} s | ≤ {r['limit_s']} s | {'yes' if v <= r['limit_s'] else 'no'} |")
+                lines.append(_row(f"streaming, {n} actions (a step every {r['step_s']} s, W={r['workers']})",
+                                  "close to result p50", f"{v} s", f"≤ {r['limit_s']} s", v <= r["limit_s"]))
         elif r["name"] == "cache":
-            lines.append(f"| cache: identical trajectory resubmitted | VLM calls | {r['vlm_calls_on_resubmit']:.0f} | 0 | {'yes' if r['vlm_calls_on_resubmit'] == 0 else 'no'} |")
-            lines.append(f"| cache | POST to done p50 (accepted to done) | {r['post_to_done_p50_ms']} ms ({r['accepted_to_done_p50_ms']} ms) | ≤ 50 ms | {'yes' if r['met'] else 'no'} |")
+            lines.append(_row("cache: identical trajectory resubmitted", "VLM calls",
+                              f"{r['vlm_calls_on_resubmit']:.0f}", "0", r["vlm_calls_on_resubmit"] == 0))
+            lines.append(_row("cache", "POST to done p50 (accepted to done)",
+                              f"{r['post_to_done_p50_ms']} ms ({r['accepted_to_done_p50_ms']} ms)", "≤ 50 ms",
+                              bool(r["met"])))
     return "\n".join(lines)
 
 

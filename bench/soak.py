@@ -156,7 +156,7 @@ class Soak:
 
     def post(self, client: httpx.Client, index: int) -> str | None:
         npz = npz_bytes(make_frames(12, seed=index), action_names(11), f"trajectory {index}: pick up the ball")
-        for attempt in range(120):  # ~1 min of retries at most, then the trajectory is given up
+        for _attempt in range(120):  # ~1 min of retries at most, then the trajectory is given up
             try:
                 r = client.post("/assess", files={"trajectory": ("t.npz", npz)}, data={"options": '{"cache": false}'})
                 if r.status_code == 202:

@@ -58,7 +58,7 @@ def binary_metrics(records: list[dict], success_score: int = SUCCESS_SCORE) -> d
     c = confusion(records, success_score)
     tp, fp, fn, tn = c["tp"], c["fp"], c["fn"], c["tn"]
     n_scored = tp + fp + fn + tn
-    by_progress: dict[int, dict] = {}
+    by_progress: dict[int, list] = {}
     for r in records:
         if r["status"] != "done":
             continue
@@ -260,7 +260,7 @@ def preference_verdicts(pairs: list[dict]) -> dict[str, dict]:
     for p in pairs:
         if p["status"] in ("failed", "rejected"):
             continue
-        for side, other in (("a", "b"), ("b", "a")):
+        for side in ("a", "b"):
             v = out.setdefault(p[side], {"label": p[f"label_{side}"], "won": 0, "lost": 0, "invalid": 0})
             if p["status"] != "done":
                 v["invalid"] += 1

@@ -206,7 +206,7 @@ def train_cli_options() -> set[str]:
     return {opt for p in command.params for opt in getattr(p, "opts", [])}
 
 
-def baselines_available() -> Callable[[Path], dict[str, str]] | None:
+def baselines_available() -> Callable[[Path], dict[str, Path]] | None:
     """`trainer.baselines.write_tiny_models`, when the baselines are installed; else None."""
     try:
         from trainer.baselines import write_tiny_models  # type: ignore[import-not-found,unused-ignore]  # optional part
@@ -350,7 +350,8 @@ class Reproduction:
                     if self.folder.done("train-" + run_name("oracle", ws, s))]
             if not runs:
                 raise ReproduceError("no finished oracle run to collect from (see the train-oracle failures above)")
-            self.say(f"collecting {plan.per_workspace} trajectories per workspace from the policies of {len(runs)} oracle runs")
+            self.say(f"collecting {plan.per_workspace} trajectories per workspace "
+                     f"from the policies of {len(runs)} oracle runs")
             entries, warnings = collect_from_checkpoints(data, runs, plan.per_workspace, plan.seed, plan.max_stages,
                                                          self.progress, name="reproduce", tasks=plan.tasks)
         for w in warnings:
@@ -426,7 +427,8 @@ class Reproduction:
                     self.say("step 3/5 sweep")
                     if url is not None:  # None only when neither the sweep nor an alva run is left to do
                         self.sweep(data, url)
-                    self.say(f"step 4/5 train: {len(others)} runs of {', '.join(e for e in evaluators if e != 'oracle') or 'no other evaluator'}")
+                    trained = ", ".join(e for e in evaluators if e != "oracle") or "no other evaluator"
+                    self.say(f"step 4/5 train: {len(others)} runs of {trained}")
                     self.train(others, url, models, options)
             finally:
                 self.say("step 5/5 report")

@@ -60,7 +60,7 @@ def plot_each_run(runs, path: Path) -> None:
     evaluators = sorted({r.evaluator for r in runs})
     colours = {e: f"C{i}" for i, e in enumerate(evaluators)}
     fig, axes = plt.subplots(1, len(workspaces), figsize=(4.2 * len(workspaces), 3.4), squeeze=False)
-    for ax, ws in zip(axes[0], workspaces):
+    for ax, ws in zip(axes[0], workspaces, strict=True):
         for r in sorted((r for r in runs if r.workspace == ws), key=lambda r: (r.evaluator, r.seed)):
             x, y = r.series()
             if len(x):
@@ -98,7 +98,7 @@ def table2_section(repro, evaluators: list[str], figdir: Path, summary: dict) ->
         got = [c for c in cells if c]
         avg = _pm(100 * np.mean([c["mean"] for c in got]), 100 * np.mean([c["std"] for c in got])) if got else "—"
         rows.append([ev] + shown + [avg])
-        summary.setdefault("table2", {})[ev] = {ws: {k: c[k] for k in ("mean", "std", "n")} for ws, c in zip(workspaces, cells) if c}
+        summary.setdefault("table2", {})[ev] = {ws: {k: c[k] for k in ("mean", "std", "n")} for ws, c in zip(workspaces, cells, strict=True) if c}
     lines += ["**This run**: maximum task-completion rate (%) over the evaluation points of each run, mean ± std over "
               "seeds (n = seeds); *average*: the mean of the workspaces' means ± the mean of their stds, as the paper's "
               "Average column.", "", _table(["evaluator"] + workspaces + ["average"], rows), ""]
@@ -117,7 +117,7 @@ def table2_section(repro, evaluators: list[str], figdir: Path, summary: dict) ->
     lines += ["![learning curves: mean ± std over seeds](figures/training_curves.png)", "",
               "![every training run](figures/training_runs.png)", ""]
     detail = []
-    for (ev, ws), c in sorted(table.items()):
+    for _key, c in sorted(table.items()):
         for r in c["runs"]:
             last = r["last"]
             marker = folder.done("train-" + Path(r["path"]).name) or {}
@@ -191,15 +191,18 @@ def eval_sections(repro, summary: dict, banner: list[str]) -> tuple[list[str], l
         t4 = [f"`{base.name}`, the fully integrated input. Evaluative: predicted success ⇔ score 3. Preference-based: "
               "predicted success ⇔ the trajectory was preferred in every valid comparison it took part in (pairs of one "
               "instruction drawn without the labels, "
-              f"{pc['comparisons_per_trajectory'] or 0:.1f} comparisons per trajectory; definition in docs/evaluation.md). "
+              f"{pc['comparisons_per_trajectory'] or 0:.1f} comparisons per trajectory; "
+              "definition in docs/evaluation.md). "
               f"Mean ± std over workspaces. The paper: {paper.TABLE4_SOURCE}.", "",
               _side_by_side(mine4, paper.TABLE4, {"preference": "preference-based", "evaluative": "evaluative"},
                             "feedback type"), "",
-              f"Pooled: preference-based accuracy {_pc(pc['overall']['accuracy'])}, precision {_pc(pc['overall']['precision'])}, "
+              f"Pooled: preference-based accuracy {_pc(pc['overall']['accuracy'])}, "
+              f"precision {_pc(pc['overall']['precision'])}, "
               f"recall {_pc(pc['overall']['recall'])}, F1 {_pc(pc['overall']['f1'])}; evaluative accuracy "
               f"{_pc(bm['evaluative']['overall']['accuracy'])}, F1 {_pc(bm['evaluative']['overall']['f1'])}.", "",
-              f"Extra (not in the paper): pairwise accuracy on the {pref['pairs']} pairs of different progress: preference "
-              f"{_pc(pref['accuracy'])}, the evaluative scores on the same pairs {_pc(bm['implied_preference']['accuracy'])} "
+              f"Extra (not in the paper): pairwise accuracy on the {pref['pairs']} pairs of different progress: "
+              f"preference {_pc(pref['accuracy'])}, "
+              f"the evaluative scores on the same pairs {_pc(bm['implied_preference']['accuracy'])} "
               "(ties count as wrong).", ""]
         summary["table4"] = mine4
     else:
@@ -229,7 +232,8 @@ def eval_sections(repro, summary: dict, banner: list[str]) -> tuple[list[str], l
            _table(["F", "Acc. (%)", "Prec. (%)", "Rec. (%)", "F1 (%)"], rows), ""]
     if (repro.report_dir / "eval/figures/segment_length.png").exists():
         seg += ["![segment length](eval/figures/segment_length.png)", ""]
-    seg += ["Every configuration in full (confusion matrices, invalid shares, latencies): [eval/report.md](eval/report.md).", ""]
+    seg += ["Every configuration in full (confusion matrices, invalid shares, latencies): "
+            "[eval/report.md](eval/report.md).", ""]
     return t3, t4, ta2, seg
 
 
@@ -304,7 +308,8 @@ def write_report(repro, evaluators: list[str]) -> Path:
     wall = _wall(repro)
     lines = ["# ALVA: reproduction of the paper's protocol" + (" (smoke run, simulated VLM)" if plan.smoke else ""), ""]
     lines += banner + ([""] if banner else [])
-    lines += [f"Written {summary['written_at']}. Workspaces: {', '.join(plan.workspaces)}; seeds {', '.join(map(str, plan.seeds))}; "
+    lines += [f"Written {summary['written_at']}. Workspaces: {', '.join(plan.workspaces)}; "
+              f"seeds {', '.join(map(str, plan.seeds))}; "
               f"training preset `{plan.preset}`; evaluators run: {', '.join(evaluators)}. Wall time: this invocation "
               f"{wall['this_s']:.0f} s, all invocations {wall['total_s']:.0f} s.", ""]
 

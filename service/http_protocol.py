@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+from typing import Any
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
@@ -36,7 +37,7 @@ class HeadTimeoutMixin:
 
     transport: asyncio.Transport
     loop: asyncio.AbstractEventLoop
-    cycle: object | None
+    cycle: Any  # the base protocol's RequestResponseCycle (h11 and httptools each have their own class), or None
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -45,7 +46,7 @@ class HeadTimeoutMixin:
         self._head_bytes = False  # part of a head arrived since the timer was armed
 
     def _waiting_for_head(self) -> bool:
-        return self.cycle is None or self.cycle.response_complete  # type: ignore[attr-defined]
+        return self.cycle is None or self.cycle.response_complete
 
     def _arm_head_timer(self) -> None:
         self._cancel_head_timer()

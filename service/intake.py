@@ -55,9 +55,11 @@ def _text_field(form: FormData, name: str) -> str | None:
     values = form.getlist(name)
     if len(values) > 1:
         raise InvalidTrajectory(f"{name}: given {len(values)} times; send it once")
-    if values and not isinstance(values[0], str):
+    if not values:
+        return None
+    if not isinstance(values[0], str):
         raise InvalidTrajectory(f"{name}: expected a text field, got a file part")
-    return values[0] if values else None
+    return values[0]
 
 
 def from_form(form: FormData, settings: Settings) -> Trajectory:

@@ -49,7 +49,8 @@ class Options(BaseModel):
     )
     scene: Literal[SCENES] = Field(  # type: ignore[valid-type]
         DEFAULT_SCENE,
-        description="Which setting the prompts describe (prompts/scene_<name>.txt): household (the paper's) or gridworld (BabyAI).",
+        description="Which setting the prompts describe (prompts/scene_<name>.txt): "
+        "household (the paper's) or gridworld (BabyAI).",
     )
     cache: bool = Field(True, description="Reuse cached VLM answers for identical inputs (false: ask the VLM afresh).")
     metadata: Any = Field(None, description="Any JSON; echoed back in the result.")
@@ -398,7 +399,8 @@ class NpzUpload:
         for name, header in self.headers.items():  # within the limits: do the members hold what they declare?
             if header.member.file_size != header.data_offset + header.nbytes:
                 raise InvalidTrajectory(
-                    f"{field}.{name}: its .npy header declares {list(header.shape)} {header.dtype} ({header.nbytes} bytes), "
+                    f"{field}.{name}: its .npy header declares {list(header.shape)} {header.dtype} "
+                    f"({header.nbytes} bytes), "
                     f"the member holds {header.member.file_size - header.data_offset} bytes of data; save it again"
                 )
 

@@ -86,7 +86,7 @@ def train(
         )
     except (ValueError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2)
+        raise typer.Exit(2) from None
 
     from .evaluators import EvaluatorError
     from .loop import train as run_training
@@ -95,13 +95,13 @@ def train(
         result = run_training(cfg, run_dir=str(run_dir) if run_dir else None, resume=resume)
     except KeyboardInterrupt:
         typer.echo("interrupted: checkpoint written; continue with --resume", err=True)
-        raise typer.Exit(130)
+        raise typer.Exit(130) from None
     except EvaluatorError as exc:
         typer.echo(f"evaluator error: {exc}", err=True)
-        raise typer.Exit(3)
+        raise typer.Exit(3) from None
     except (ValueError, FileExistsError, FileNotFoundError) as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1)
+        raise typer.Exit(1) from None
     typer.echo(json.dumps(result))
 
 
@@ -124,6 +124,6 @@ def report(
                            preamble=preamble.read_text().rstrip() + "\n\n" if preamble else "")
     except FileNotFoundError as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1)
+        raise typer.Exit(1) from None
     typer.echo(res["table"])
     typer.echo(f"wrote {res['png']} and {res['report']}")

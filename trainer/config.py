@@ -66,7 +66,8 @@ class TrainConfig(IQLConfig):
     # (not the paper's protocol: a slow evaluator would then get more updates per env step)
 
     # --- observations ----------------------------------------------------------------------
-    obs: str = "symbolic"  # symbolic: the env's grid | rgb: frozen ResNet-18 features (paper) | cnn: small CNN on a downsampled frame
+    # symbolic: the env's grid | rgb: frozen ResNet-18 features (paper) | cnn: small CNN on a downsampled frame
+    obs: str = "symbolic"
     encoder_weights: str | None = None  # obs=rgb: a torchvision-format ResNet-18 state dict (.pth), required
     rgb_size: int = 56  # obs=cnn: side of the downsampled frame
     hash_buckets: int = 256  # extra token ids for mission words outside BabyAI's vocabulary
@@ -76,7 +77,8 @@ class TrainConfig(IQLConfig):
     learning_starts: int = 1_000  # transitions in the buffer before the first update
     demos_per_task: int = 10  # bot demonstrations per task put in the buffer before training
     demo_noise: float = 0.1  # probability of a random action in a bot demo (the bot recovers)
-    demo_reward: str = "evaluator"  # evaluator: labelled by this run's evaluator (paper) | max: score_max | oracle: ground truth (oracle runs only)
+    # evaluator: labelled by this run's evaluator (paper) | max: score_max | oracle: ground truth (oracle runs only)
+    demo_reward: str = "evaluator"
     keep_demos: bool = True  # eviction never drops demonstrations
     sample_temperature: float = 1.0  # exploration: sample from softmax(logits / T)
 

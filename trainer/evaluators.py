@@ -168,7 +168,7 @@ class AlvaEvaluator:
         self._accepted: collections.OrderedDict[str, _Item] = collections.OrderedDict()
         self._results: list[Result] = []
         self._fatal: str | None = None
-        self._counts = collections.Counter()
+        self._counts: collections.Counter[str] = collections.Counter()
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread = threading.Thread(target=self._run, name="alva-evaluator", daemon=True)
@@ -190,7 +190,8 @@ class AlvaEvaluator:
             if stream is not None and not stream.failed:
                 stream.episode = episode
             else:
-                self._streams.pop(episode.stream, None)
+                if episode.stream is not None:
+                    self._streams.pop(episode.stream, None)
                 self._to_post.append(_Item(episode, None, time.monotonic()))
             self._counts["submitted"] += 1
         self._wake.set()

@@ -40,7 +40,7 @@ def td_target(reward: torch.Tensor, done: torch.Tensor, next_v: torch.Tensor, ga
 @torch.no_grad()
 def polyak_update(target: nn.Module, source: nn.Module, rate: float) -> None:
     """θ' ← (1 - ρ) θ' + ρ θ."""
-    for tp, sp in zip(target.parameters(), source.parameters()):
+    for tp, sp in zip(target.parameters(), source.parameters(), strict=True):
         tp.mul_(1.0 - rate).add_(sp, alpha=rate)
 
 
@@ -85,14 +85,16 @@ class IQLAgent(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.num_actions = num_actions
-        common = dict(context_len=cfg.context_len, mission_len=cfg.mission_max_len, step_dim=cfg.step_dim,
-                      hidden=cfg.hidden, dropout=cfg.dropout)
-        self.critic = Net(spec, num_actions, vocab_size, {"q1": num_actions, "q2": num_actions, "v": 1}, **common)
+
+        def net(heads: dict[str, int]) -> Net:
+            return Net(spec, num_actions, vocab_size, heads, context_len=cfg.context_len,
+                       mission_len=cfg.mission_max_len, step_dim=cfg.step_dim, hidden=cfg.hidden, dropout=cfg.dropout)
+
+        self.critic = net({"q1": num_actions, "q2": num_actions, "v": 1})
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False).eval()
-        self.policy = Net(spec, num_actions, vocab_size, {"logits": num_actions}, **common)
-        opt = dict(lr=cfg.lr, weight_decay=cfg.weight_decay)
-        self.opt_critic = torch.optim.AdamW(self.critic.parameters(), **opt)
-        self.opt_policy = torch.optim.AdamW(self.policy.parameters(), **opt)
+        self.policy = net({"logits": num_actions})
+        self.opt_critic = torch.optim.AdamW(self.critic.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.opt_policy = torch.optim.AdamW(self.policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
 
     def train(self, mode: bool = True) -> IQLAgent:
         super().train(mode)

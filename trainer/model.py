@@ -39,6 +39,9 @@ def grid_sizes(spec: FeatureSpec) -> tuple[int, ...]:
 
 
 class StepEncoder(nn.Module):
+    limits: torch.Tensor  # buffers of the grid encoder (register_buffer), declared for the type checker
+    offsets: torch.Tensor
+
     def __init__(self, spec: FeatureSpec, num_actions: int, dim: int):
         super().__init__()
         self.spec = spec

@@ -14,6 +14,7 @@ import json
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -46,7 +47,7 @@ def short_ws(workspace: str) -> str:
     return workspace.split("/")[-1].removesuffix("-v0")
 
 
-def find_runs(paths: list[str | Path]) -> list[Run]:
+def find_runs(paths: Sequence[str | Path]) -> list[Run]:
     """Run folders (holding metrics.csv), given directly or anywhere below the given folders."""
     found: list[Path] = []
     for p in map(Path, paths):
@@ -124,7 +125,7 @@ def plot_curves(runs: list[Run], out: Path, metric: str = "success_rate") -> Pat
     workspaces = _order({r.workspace for r in runs})
     evaluators = sorted({r.evaluator for r in runs})
     fig, axes = plt.subplots(1, len(workspaces), figsize=(4.2 * len(workspaces), 3.4), squeeze=False)
-    for ax, ws in zip(axes[0], workspaces):
+    for ax, ws in zip(axes[0], workspaces, strict=True):
         for ev in evaluators:
             rs = [r for r in runs if r.workspace == ws and r.evaluator == ev]
             series = [r.series(metric) for r in rs]
@@ -152,9 +153,12 @@ def plot_curves(runs: list[Run], out: Path, metric: str = "success_rate") -> Pat
 
 def random_baseline(workspace: str, episodes_per_task: int = 20, seed: int = 0) -> float:
     """Task-completion rate of a uniformly random policy on a workspace's fixed tasks."""
+    from gymnasium import spaces
+
     from .envs import BabyAIWorkspaceEnv
 
     env = BabyAIWorkspaceEnv(workspace, render_rgb=False)
+    assert isinstance(env.action_space, spaces.Discrete)  # gymnasium types it as any Space
     rng = np.random.default_rng(seed)
     wins = 0
     for task in range(env.num_tasks):
@@ -167,7 +171,7 @@ def random_baseline(workspace: str, episodes_per_task: int = 20, seed: int = 0) 
     return wins / (env.num_tasks * episodes_per_task)
 
 
-def write_report(paths: list[str | Path], out_dir: str | Path, metric: str = "success_rate",
+def write_report(paths: Sequence[str | Path], out_dir: str | Path, metric: str = "success_rate",
                  baseline: bool = False, title: str = "Training report", report_name: str = "report.md",
                  preamble: str = "") -> dict:
     runs = find_runs(paths)
@@ -189,9 +193,10 @@ def write_report(paths: list[str | Path], out_dir: str | Path, metric: str = "su
         for r in c["runs"]:
             last = r["last"]
             detail.append(
-                f"| {Path(r['path']).name} | {ev} | {ws} | {r['seed']} | {100 * r['best']:.0f}% | {r['at_env_steps']} | "
-                f"{r['at_time_s']:.0f} | {100 * r['final']:.0f}% | {last.get('env_steps', '')} | {last.get('updates', '')} | "
-                f"{last.get('stored', '')} | {last.get('invalid', '')} | {last.get('failed', '')} | {last.get('time_s', '')} |")
+                f"| {Path(r['path']).name} | {ev} | {ws} | {r['seed']} | {100 * r['best']:.0f}% | "
+                f"{r['at_env_steps']} | {r['at_time_s']:.0f} | {100 * r['final']:.0f}% | "
+                f"{last.get('env_steps', '')} | {last.get('updates', '')} | {last.get('stored', '')} | "
+                f"{last.get('invalid', '')} | {last.get('failed', '')} | {last.get('time_s', '')} |")
     (out / "table.md").write_text(md)
     text = (f"# {title}\n\n{preamble}Maximum task-completion rate (%) over the evaluation points, mean ± std over "
             f"seeds.\n\n{md}\n![learning curves]({png.name})\n\n## Runs\n\n" + "\n".join(detail) + "\n")

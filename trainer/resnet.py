@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -93,8 +94,12 @@ def load_torchvision_state(path: str | Path) -> dict[str, torch.Tensor]:
 
 def _fold(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> nn.Conv2d:
     """conv followed by eval-mode BN as one conv with a bias: w' = w·γ/σ, b' = β − μ·γ/σ."""
+    assert bn.running_mean is not None and bn.running_var is not None  # BatchNorm2d tracks them by default
     scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
-    fused = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding, bias=True)
+    # torch's stubs type kernel_size/stride/padding as tuple[int, ...] (padding also str); a Conv2d's are 2-tuples
+    kernel, stride, padding = cast("tuple[tuple[int, int], ...]", (conv.kernel_size, conv.stride, conv.padding))
+    fused = nn.Conv2d(conv.in_channels, conv.out_channels, kernel, stride, padding, bias=True)
+    assert fused.bias is not None  # bias=True
     fused.weight.data = conv.weight.data * scale[:, None, None, None]
     fused.bias.data = bn.bias.data - bn.running_mean * scale
     return fused
@@ -104,7 +109,9 @@ class _FoldedBlock(nn.Module):
     def __init__(self, b: BasicBlock):
         super().__init__()
         self.conv1, self.conv2 = _fold(b.conv1, b.bn1), _fold(b.conv2, b.bn2)
-        self.downsample = _fold(b.downsample[0], b.downsample[1]) if b.downsample is not None else None
+        # indexing an nn.Sequential is typed Module: BasicBlock's downsample is (Conv2d, BatchNorm2d)
+        self.downsample = (_fold(cast(nn.Conv2d, b.downsample[0]), cast(nn.BatchNorm2d, b.downsample[1]))
+                           if b.downsample is not None else None)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         identity = x if self.downsample is None else self.downsample(x)
@@ -118,6 +125,9 @@ class FrozenResNet18(nn.Module):
     and normalised with ImageNet's mean and std, as torchvision's weights expect.
     """
 
+    mean: torch.Tensor  # buffers (register_buffer), declared for the type checker
+    std: torch.Tensor
+
     def __init__(self, state: dict[str, torch.Tensor], batch_size: int = 64):
         super().__init__()
         net = ResNet18()
@@ -125,14 +135,15 @@ class FrozenResNet18(nn.Module):
         net.eval()
         with torch.no_grad():
             self.stem = _fold(net.conv1, net.bn1)
-            self.blocks = nn.Sequential(*[_FoldedBlock(b) for layer in (net.layer1, net.layer2, net.layer3, net.layer4)
+            self.blocks = nn.Sequential(*[_FoldedBlock(cast(BasicBlock, b)) for layer in (net.layer1, net.layer2, net.layer3, net.layer4)
                                           for b in layer])
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.batch_size = batch_size
         self.weights_sha256: str | None = None
         self.requires_grad_(False).eval()
-        self.to(memory_format=torch.channels_last)  # ~10% faster convolutions on CPU
+        # ~10% faster convolutions on CPU; Module.to accepts memory_format, torch's stubs omit it
+        self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
     @classmethod
     def from_file(cls, path: str | Path, batch_size: int = 64) -> FrozenResNet18:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from typing import Sequence
+from typing import Sequence, cast
 
 from redis import Redis
 
@@ -41,7 +41,8 @@ class AnswerCache:
         if not self.enabled or not use:
             self.metrics.inc(CACHE_LOOKUPS, stage=stage, result="bypass")
             return None, None
-        answer, image = self.redis.hmget(key, "answer", "image")
+        # the client is built without decode_responses, so redis-py returns bytes (its stubs also allow str)
+        answer, image = cast("list[bytes | None]", self.redis.hmget(key, "answer", "image"))
         self.metrics.inc(CACHE_LOOKUPS, stage=stage, result="hit" if answer is not None else "miss")
         return (answer.decode() if answer is not None else None), image
 

@@ -47,8 +47,8 @@ def main() -> None:
         x = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div(255)
         enc.encode(frames)  # warm-up
         with torch.inference_mode():
-            plain_ms = best_ms_per_frame(lambda: plain.features(x), n)
-        print(f"| {n} | {best_ms_per_frame(lambda: enc.encode(frames), n):.1f} | {plain_ms:.1f} |")
+            plain_ms = best_ms_per_frame(lambda x=x: plain.features(x), n)
+        print(f"| {n} | {best_ms_per_frame(lambda frames=frames: enc.encode(frames), n):.1f} | {plain_ms:.1f} |")
 
 
 if __name__ == "__main__":

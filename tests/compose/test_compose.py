@@ -103,7 +103,7 @@ class Engine:
             wait_until(self._answers, 60, 0.5, "dockerd to answer")
         except BaseException:
             self.stop()
-            raise AssertionError(f"dockerd did not start:\n{(root / 'dockerd.log').read_text()[-3000:]}")
+            raise AssertionError(f"dockerd did not start:\n{(root / 'dockerd.log').read_text()[-3000:]}") from None
 
     def _answers(self) -> bool:
         assert self.proc.poll() is None, f"dockerd exited {self.proc.returncode}:\n{(self.root / 'dockerd.log').read_text()[-3000:]}"
@@ -170,12 +170,14 @@ def override_file(config: dict, ports: dict[str, int], base: str, torch_index: s
   redis:
     network_mode: host
     command: {y(redis_cmd)}
-    healthcheck: {{test: ["CMD", "redis-cli", "-p", {y(str(ports['redis']))}, "ping"], interval: 1s, timeout: 3s, retries: 30}}
+    healthcheck: {{test: ["CMD", "redis-cli", "-p", {y(str(ports['redis']))}, "ping"],
+                   interval: 1s, timeout: 3s, retries: 30}}
   api:
 {common}{build}    command: {y(set_port(rewired("api"), ports["api"]))}
     environment: {{ALVA_REDIS_URL: {y(redis_url)}}}
     ports: !reset []
-    healthcheck: {{test: ["CMD", "alva", "ready", "--url", {y(api_url)}], interval: 2s, timeout: 6s, retries: 60, start_period: 2s}}
+    healthcheck: {{test: ["CMD", "alva", "ready", "--url", {y(api_url)}],
+                   interval: 2s, timeout: 6s, retries: 60, start_period: 2s}}
   worker:
 {common}{build}    environment: {{ALVA_REDIS_URL: {y(redis_url)}}}
   trainer:
@@ -274,7 +276,8 @@ def stack(tmp_path_factory):
         if saved.exists():
             engine.docker("load", "-i", str(saved), timeout=900)
             base = base_image.BASE_TAG
-            log(f"engine up, images of the last run loaded from {saved} as build cache ({time.monotonic() - started:.0f} s)")
+            log(f"engine up, images of the last run loaded from {saved} as build cache "
+                f"({time.monotonic() - started:.0f} s)")
         else:
             base = base_image.build_base(["docker"], engine.env, tmp / "base")
             log(f"engine up, base image {base} built ({time.monotonic() - started:.0f} s)")
@@ -405,7 +408,7 @@ def test_trainer_closed_loop_stores_rewards_in_its_volume(stack):
     assert lines[0].startswith("1000 ") and lines[0].endswith("/metrics.csv"), listing
     assert lines[1].startswith("1000 ") and lines[1].endswith("/checkpoint.pt"), listing
     header = stack.compose("run", "--rm", "--no-deps", "-T", "trainer", "sh", "-c", "head -n 1 /runs/*/metrics.csv").stdout
-    row = dict(zip(header.strip().split(","), lines[-1].split(",")))
+    row = dict(zip(header.strip().split(","), lines[-1].split(","), strict=True))
     assert int(row["stored"]) == result["stored"], (row, result)
     assert len(stack.vlm.stage_calls(2)) >= result["stored"]
 

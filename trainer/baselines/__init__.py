@@ -129,13 +129,15 @@ class BaselineEvaluator:
             t0 = time.monotonic()
             try:
                 rewards: list = self.scorer.score([j.episode.mission for j in batch], [j.frames for j in batch])
+                if len(rewards) != len(batch):  # a scorer bug: fail the batch rather than drop episodes
+                    raise ValueError(f"the scorer returned {len(rewards)} rewards for {len(batch)} episodes")
                 problem = None
             except Exception as exc:
                 log.exception("%s evaluator: the model failed on a batch of %d", self.name, len(batch))
                 rewards, problem = [None] * len(batch), f"{type(exc).__name__}: {exc}"
             now = time.monotonic()
             results = []
-            for job, r in zip(batch, rewards):
+            for job, r in zip(batch, rewards, strict=True):
                 if r is None or not math.isfinite(r):
                     results.append(Result(job.episode, None, "failed", problem or f"non-finite similarity {r}",
                                           now - job.submitted_at))

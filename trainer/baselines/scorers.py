@@ -64,7 +64,7 @@ class _TextCache:
         if new:
             if len(self.cache) + len(new) > _CACHE_MAX:
                 self.cache.clear()
-            self.cache.update(zip(new, self.embed(new)))
+            self.cache.update(zip(new, self.embed(new), strict=True))
         return torch.stack([self.cache[m] for m in missions])
 
 
@@ -74,6 +74,10 @@ class Scorer:
     name = ""
     source = ""  # the hub name or path it was loaded from
     tiny_random = False  # loaded from write_tiny_models' output: its rewards are noise
+
+    def __init__(self, source: str | None) -> None:
+        """Loads the model from `source`, a hub name or a folder (None only for r3m, which refuses it clearly)."""
+        raise NotImplementedError
 
     def frame_indices(self, n: int) -> list[int]:
         """Of an episode's n frames (I_0 .. I_T), the ones `score` reads, in order."""
@@ -277,7 +281,7 @@ SCORERS: dict[str, type[Scorer]] = {"clip": ClipScorer, "r3m": R3MScorer, "roboc
 def load_scorer(evaluator: str, source: str | None) -> Scorer:
     """The scorer of one baseline, its weights loaded from `source` (default: DEFAULT_MODELS)."""
     source = source or DEFAULT_MODELS[evaluator]
-    scorer = SCORERS[evaluator](source)  # type: ignore[arg-type]  # None: only r3m, which refuses it clearly
+    scorer = SCORERS[evaluator](source)
     scorer.source = source or ""
     scorer.tiny_random = is_tiny_random(source)
     if scorer.tiny_random:
