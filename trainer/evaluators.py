@@ -16,7 +16,7 @@ The interface is small so further baselines plug in beside these:
 trainer stores nothing and counts it).
 
 - `oracle`: the env's ground truth, `score_max` (3) when both sub-tasks are done, else 0.
-- `alva`: the assessment service through `alva.client.Client`: POST /assess with one `.npz`,
+- `alva`: the assessment service (docs/design.md) through `alva.client.Client`: POST /assess with one `.npz`,
   poll GET /assess/{id}?wait=S. A background thread does the network; a service that is down
   or slow (connection errors, timeouts, 429, 5xx) only delays rewards: the post is retried with
   the client's back-off (scheduled here, one try per pass, so one slow episode never holds up
@@ -175,7 +175,7 @@ class AlvaEvaluator:
         self._accepted: collections.OrderedDict[str, _Item] = collections.OrderedDict()
         self._results: list[Result] = []
         self._fatal: str | None = None
-        self._counts = collections.Counter()
+        self._counts: collections.Counter[str] = collections.Counter()
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread = threading.Thread(target=self._run, name="alva-evaluator", daemon=True)
@@ -197,7 +197,8 @@ class AlvaEvaluator:
             if stream is not None and not stream.failed:
                 stream.episode = episode
             else:
-                self._streams.pop(episode.stream, None)
+                if episode.stream is not None:
+                    self._streams.pop(episode.stream, None)
                 self._to_post.append(_Item(episode, None, time.monotonic()))
             self._counts["submitted"] += 1
         self._wake.set()

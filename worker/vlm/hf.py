@@ -39,7 +39,7 @@ class HFVLM:
 
     @classmethod
     def from_settings(cls, settings: Settings) -> "HFVLM":
-        return cls(settings.vlm_model, device=settings.hf_device, temperature=settings.vlm_temperature)
+        return cls(settings.vlm_model or "", device=settings.hf_device, temperature=settings.vlm_temperature)
 
     def complete(self, prompt: str, images: Sequence[bytes], max_tokens: int) -> str:
         try:
@@ -86,7 +86,10 @@ def _looks_like_path(model: str) -> bool:
 
 def _why(model: str) -> str:
     if Path(model).is_dir():
-        return "the folder does not hold a transformers image-text-to-text model and its processor (save both with save_pretrained)"
+        return (
+            "the folder does not hold a transformers image-text-to-text model and its processor "
+            "(save both with save_pretrained)"
+        )
     if _looks_like_path(model):
         return "no such folder"
     return (
