@@ -17,6 +17,7 @@ from rq.registry import StartedJobRegistry
 from rq.serializers import JSONSerializer
 
 from alva.shared_metrics import SharedMetrics
+from alva import records
 from alva.store import Keys
 
 REGISTRY = CollectorRegistry()
@@ -87,8 +88,8 @@ class QueueCollector:
                 depth.add_metric([stage], queue.count)
                 running.add_metric([stage], StartedJobRegistry(queue=queue).count)
             workers.add_metric([], Worker.count(queue=Queue(self.keys.stage1_queue, connection=self.redis)))
-            for status, count in self.redis.hgetall(self.keys.final_stats).items():
-                final.add_metric([status.decode()], int(count))
+            for status, count in records.final_counts(self.redis, self.keys).items():
+                final.add_metric([status], count)
             shared = list(SharedMetrics(self.redis, self.keys.prefix).collect())
         except RedisError:
             return  # /metrics stays up when Redis is down; /readyz reports it

@@ -1,13 +1,9 @@
 """Creating an assessment: frames and record written, and all its jobs enqueued, in one transaction.
 
-One Stage-1 job per segment and one Stage-2 job that depends on all of them (allow_failure, so a
-failed segment ends the assessment as `failed`). Everything goes into a single MULTI/EXEC: if
-Redis is unreachable, nothing is written; once EXEC succeeds, nothing accepted can be lost.
-
-Every key this writes expires after ALVA_DATA_TTL_S, RQ's own per-job keys included: the jobs
-carry it as their `ttl` (a job still queued then is dropped with its assessment), and the
-deferred Stage-2 job's hash and the dependency sets RQ keeps for it (`rq:job:<id>:dependents`,
-`rq:job:<id>:dependencies`) are given it here, since RQ creates them without one.
+What is written, and the job graph (one Stage-1 job per segment and a Stage-2 job depending on
+all of them, with Retry and the data TTL on every key), is alva/records.py's. Here: it all goes
+into a single MULTI/EXEC: if Redis is unreachable, nothing is written; once EXEC succeeds,
+nothing accepted can be lost.
 
 A request with an `Idempotency-Key` header is created once: the key's first response is stored,
 in the same transaction as the record, and returned again for a retry with the same key.
@@ -24,89 +20,13 @@ from dataclasses import dataclass
 
 from redis import Redis
 from redis.exceptions import RedisError, WatchError
-from rq import Queue, Retry
-from rq.callbacks import Callback
-from rq.job import Dependency, Job, JobStatus
-from rq.serializers import JSONSerializer
 
-from alva.segments import Segment, split_segments
+from alva import records
+from alva.segments import split_segments
 from alva.settings import Settings
-from alva.store import Keys, utcnow
+from alva.store import Keys
 from service.errors import AlvaError, InvalidTrajectory, QueueUnavailable
 from service.trajectory import Options, Trajectory
-
-# Jobs are named by import path, so the API never imports the workers' code (or torch).
-STAGE1_FUNC = "worker.jobs.summarise_segment"
-STAGE2_FUNC = "worker.jobs.score_assessment"
-STAGE1_FAILURE = "worker.jobs.on_segment_failure"
-STAGE2_FAILURE = "worker.jobs.on_stage2_failure"
-
-
-def _job_args(redis: Redis, settings: Settings) -> dict:
-    ttl = settings.data_ttl_s
-    return dict(
-        connection=redis,
-        serializer=JSONSerializer,
-        timeout=settings.job_timeout_s,
-        ttl=ttl,  # most time queued: the assessment's record is gone after it anyway
-        result_ttl=ttl,
-        failure_ttl=ttl,
-        # Re-runs a job whose worker died or handed it back; the failure callbacks cancel the
-        # retry for any other error, so a VLM that keeps failing is not asked again.
-        retry=Retry(max=settings.job_retries) if settings.job_retries else None,
-    )
-
-
-def stage1_job(redis: Redis, settings: Settings, aid: str, segment: Segment) -> Job:
-    keys = Keys(settings.key_prefix)
-    return Job.create(
-        STAGE1_FUNC,
-        args=[aid, segment.index],
-        id=keys.stage1_job_id(aid, segment.index),
-        description=f"stage 1 of {aid}: segment {segment.index} (frames {segment.frame_start}-{segment.frame_end})",
-        on_failure=Callback(STAGE1_FAILURE),
-        **_job_args(redis, settings),
-    )
-
-
-def stage2_job(redis: Redis, settings: Settings, aid: str, num_segments: int) -> Job:
-    keys = Keys(settings.key_prefix)
-    stage1_ids = [keys.stage1_job_id(aid, k) for k in range(num_segments)]
-    return Job.create(
-        STAGE2_FUNC,
-        args=[aid, stage1_ids],
-        id=keys.stage2_job_id(aid),
-        description=f"stage 2 of {aid}: score {num_segments} summaries",
-        depends_on=Dependency(jobs=stage1_ids, allow_failure=True),
-        on_failure=Callback(STAGE2_FAILURE),
-        origin=keys.stage2_queue,
-        **_job_args(redis, settings),
-    )
-
-
-def queues(redis: Redis, settings: Settings) -> tuple[Queue, Queue]:
-    keys = Keys(settings.key_prefix)
-    return tuple(Queue(name, connection=redis, serializer=JSONSerializer) for name in (keys.stage1_queue, keys.stage2_queue))
-
-
-def defer_on_new_parents(pipe, job: Job, queue: Queue) -> None:
-    """Register `job` as deferred on parents created in this same transaction.
-
-    The parents cannot have run yet, which is what RQ's setup_dependencies would find out with
-    WATCH; doing it by hand keeps the whole write in one MULTI/EXEC.
-    """
-    job.set_status(JobStatus.DEFERRED, pipeline=pipe)
-    job.register_dependency(pipeline=pipe)
-    job.save(pipeline=pipe)
-    pipe.sadd(queue.redis_queues_keys, queue.key)
-    # RQ's SADDs leave these sets without a TTL; a parent that has already finished (a streamed
-    # segment) never deletes its set, so without this they outlived the assessment. The job's
-    # own hash gets its `ttl` here too, as RQ's enqueue would give it (a job never run expires).
-    ttl = job.ttl or job.result_ttl
-    for parent_id in job._dependency_ids:
-        pipe.expire(Job.dependents_key_for(parent_id), ttl)
-    pipe.expire(job.dependencies_key, ttl)
-    pipe.expire(job.key, ttl)
 
 
 @contextmanager
@@ -193,24 +113,14 @@ def create_once(redis: Redis, settings: Settings, idempotency: Idempotency | Non
 
 
 def new_meta(aid: str, instruction: str, options: Options, frame_size: list[int]) -> dict:
-    return {
-        "id": aid,
-        "instruction": instruction,
-        "actions": [],
-        "num_frames": 0,
-        "frame_size": frame_size,
-        "segments": [],
-        "options": options.model_dump(exclude={"metadata"}),
-        "metadata": options.metadata,
-        "created_at": utcnow(),
-    }
+    """The record's meta for checked options (their `metadata` kept apart, as GET shows it)."""
+    return records.new_meta(aid, instruction, options.model_dump(exclude={"metadata"}), options.metadata, frame_size)
 
 
 def create_assessment(redis: Redis, settings: Settings, trajectory: Trajectory,
                       idempotency_key: str | None = None) -> tuple[dict, bool]:
     """Store a checked trajectory and enqueue its jobs; returns (the 202 body, replayed)."""
     aid = uuid.uuid4().hex
-    keys = Keys(settings.key_prefix)
     segments = split_segments(len(trajectory.frames), trajectory.options.segment_length)
     first = trajectory.frames[0]
     meta = new_meta(aid, trajectory.instruction, trajectory.options, [first.width, first.height]) | {
@@ -223,19 +133,9 @@ def create_assessment(redis: Redis, settings: Settings, trajectory: Trajectory,
         idempotency_key, settings, "assess", trajectory.instruction, json.dumps(trajectory.actions),
         json.dumps(trajectory.options.model_dump(), sort_keys=True), *encoded,
     )
-    ttl = settings.data_ttl_s
-    stage1, stage2 = queues(redis, settings)
-    stage1_jobs = [stage1_job(redis, settings, aid, s) for s in segments]
-    final_job = stage2_job(redis, settings, aid, len(segments))
 
     def write(pipe) -> dict:
-        pipe.hset(keys.assessment(aid), mapping={"meta": json.dumps(meta), "status": "queued"})
-        pipe.rpush(keys.frames(aid), *encoded)
-        pipe.expire(keys.assessment(aid), ttl)
-        pipe.expire(keys.frames(aid), ttl)
-        defer_on_new_parents(pipe, final_job, stage2)
-        for job in stage1_jobs:
-            stage1.enqueue_job(job, pipeline=pipe)
+        records.write_assessment(pipe, redis, settings, meta, encoded, segments)
         return {
             "id": aid,
             "status": "queued",

@@ -18,10 +18,11 @@ from rq.exceptions import AbandonedJobError, NoSuchJobError
 from rq.job import Job, JobStatus
 from rq.serializers import JSONSerializer
 
+from alva import records
 from alva.logs import current_assessment
 from alva.settings import get_settings
 from alva.shared_metrics import STAGE_DURATION, VLM_CALL_DURATION, SharedMetrics
-from alva.store import Keys, utcnow
+from alva.store import Keys
 from prompts import DEFAULT_SCENE
 from worker.cache import AnswerCache
 from worker.classes import JobHandedBack
@@ -29,24 +30,6 @@ from worker.composite import COMPOSITE_VERSION, build_composite, decode_frames, 
 from worker.prompts import prompt_version, stage1_prompt, stage2_prompt
 from worker.scoring import parse_score
 from worker.vlm import get_vlm
-
-# Moves an assessment from queued to running, but never back from a final status.
-MARK_RUNNING = """
-if redis.call('HGET', KEYS[1], 'status') == 'queued' then
-  redis.call('HSET', KEYS[1], 'status', 'running', 'provider', ARGV[1], 'model', ARGV[2], 'prompt_version', ARGV[3])
-end
-"""
-
-# Writes a final status once: a Stage-2 job run again (its worker died after finishing) changes nothing.
-FINALIZE = """
-local status = redis.call('HGET', KEYS[1], 'status')
-if status == 'done' or status == 'invalid' or status == 'failed' then return 0 end
-redis.call('HSET', KEYS[1], 'status', ARGV[1], 'result', ARGV[2])
-redis.call('HINCRBY', KEYS[2], ARGV[1], 1)
-redis.call('PUBLISH', KEYS[3], ARGV[1])
-return 1
-"""
-
 
 log = logging.getLogger("alva.worker")
 
@@ -94,10 +77,10 @@ def _context() -> tuple[Redis, Keys, int]:
 
 
 def _meta(redis: Redis, keys: Keys, aid: str) -> dict:
-    raw = redis.hget(keys.assessment(aid), "meta")
-    if raw is None:
+    meta = records.read_meta(redis, keys, aid)
+    if meta is None:
         raise LookupError(f"assessment {aid} is gone from Redis (expired or deleted)")
-    return json.loads(raw)
+    return meta
 
 
 def summarise_segment(assessment_id: str, index: int) -> dict:
@@ -113,12 +96,10 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
     start, end = meta["segments"][index]
     options = meta["options"]
     vlm = get_vlm()
-    seg_key = keys.segment(assessment_id, index)
-    redis.eval(MARK_RUNNING, 1, keys.assessment(assessment_id), vlm.provider, vlm.model, prompt_version())
-    redis.hset(seg_key, mapping={"status": "running", "started_at": utcnow(), "image_format": settings.composite_format})
-    redis.expire(seg_key, ttl)
+    records.mark_assessment_running(redis, keys, assessment_id, vlm.provider, vlm.model, prompt_version())
+    records.segment_started(redis, keys, assessment_id, index, settings.composite_format, ttl)
 
-    encoded = redis.lrange(keys.frames(assessment_id), start, end)
+    encoded = records.read_frames(redis, keys, assessment_id, start, end)
     if not encoded:
         raise LookupError(f"assessment {assessment_id}: its frames are gone (an expired stream, or expired data)")
     timesteps = list(range(start, end + 1)) if options["use_timesteps"] else None
@@ -126,7 +107,7 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
 
     def composite() -> list[bytes]:  # on a cache miss only; stored at once, for debugging a slow call
         image = encode_image(build_composite(decode_frames(encoded), timesteps, settings.composite_max_side), settings.composite_format)
-        redis.set(keys.image(assessment_id, index), image, ex=ttl)
+        records.store_composite(redis, keys, assessment_id, index, image, ttl)
         return [image]
 
     prompt = stage1_prompt(
@@ -144,10 +125,8 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
         options.get("cache", True),
     )
     if cached:
-        redis.set(keys.image(assessment_id, index), image, ex=ttl)
-    redis.hset(seg_key, mapping={
-        "status": "done", "summary": summary, "latency_s": latency, "cached": int(cached), "finished_at": utcnow(),
-    })
+        records.store_composite(redis, keys, assessment_id, index, image, ttl)
+    records.segment_done(redis, keys, assessment_id, index, summary, latency, cached)
     log.info("segment %d (frames %d-%d) summarised in %.2f s%s", index, start, end, latency, " (cached)" if cached else "")
     return {"summary": summary, "latency_s": latency, "cached": cached}
 
@@ -174,8 +153,8 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
             start, end = meta["segments"][k]
             summaries.append((start, end, job.return_value()["summary"]))
         else:
-            reason = redis.hget(keys.segment(assessment_id, k), "error")
-            failures.append(f"segment {k}: {reason.decode() if reason else f'Stage-1 job ended {status}'}")
+            reason = records.segment_error(redis, keys, assessment_id, k)
+            failures.append(f"segment {k}: {reason or f'Stage-1 job ended {status}'}")
     if failures:
         return finalize(redis, keys, assessment_id, "failed", vlm=vlm, error="Stage 1 failed: " + "; ".join(failures))
 
@@ -198,35 +177,29 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
 
 def finalize(redis: Redis, keys: Keys, aid: str, status: str, vlm=None, **result) -> dict:
     """Write the final status and result, count it, and wake whoever waits on it."""
-    result = {
-        "score": None,
-        "stage2": None,
-        "error": None,
-        **result,
-        "provider": vlm.provider if vlm else None,
-        "model": vlm.model if vlm else None,
-        "prompt_version": _safe_prompt_version(),
-        "finished_at": utcnow(),
-    }
-    if not redis.eval(FINALIZE, 3, keys.assessment(aid), keys.final_stats, keys.done_channel(aid), status, json.dumps(result)):
+    result, wrote = records.finalize_assessment(
+        redis, keys, aid, status, provider=vlm.provider if vlm else None, model=vlm.model if vlm else None,
+        prompt_version=safe_prompt_version(), **result,
+    )
+    if not wrote:
         log.warning("assessment %s was already final; this %s result is dropped", aid, status)
         return {"status": status, **result}
     log.info("assessment %s %s (score %s)", aid, status, result["score"], extra={"error": result["error"]})
     return {"status": status, **result}
 
 
-def _safe_prompt_version() -> str | None:
+def safe_prompt_version() -> str | None:
     try:
         return prompt_version()
     except OSError:  # unreadable templates must not keep an assessment from ending
         return None
 
 
-def _reason(exc_type, exc_value) -> str:
+def failure_reason(exc_type, exc_value) -> str:
     return f"{getattr(exc_type, '__name__', exc_type)}: {exc_value}"
 
 
-def _will_run_again(job: Job, exc_type) -> bool:
+def will_run_again(job: Job, exc_type) -> bool:
     """A job whose worker died or handed it back keeps its retry; any other failure is final."""
     if exc_type in (AbandonedJobError, JobHandedBack) and job.retries_left:
         return True
@@ -237,23 +210,23 @@ def _will_run_again(job: Job, exc_type) -> bool:
 def on_segment_failure(job: Job, connection: Redis, exc_type, exc_value, traceback) -> None:
     """Stage-1 failure callback: record why; Stage 2 (allow_failure) then ends the assessment."""
     aid, index = job.args
-    keys = Keys(get_settings().key_prefix)
-    if _will_run_again(job, exc_type):
-        log.warning("segment %d of %s: %s; it goes back to the queue", index, aid, _reason(exc_type, exc_value))
-        connection.hset(keys.segment(aid, index), "status", "queued")
+    settings = get_settings()
+    keys = Keys(settings.key_prefix)
+    if will_run_again(job, exc_type):
+        log.warning("segment %d of %s: %s; it goes back to the queue", index, aid, failure_reason(exc_type, exc_value))
+        records.segment_handed_back(connection, keys, aid, index, settings.data_ttl_s)
     else:
-        connection.hset(keys.segment(aid, index), mapping={"status": "failed", "error": _reason(exc_type, exc_value)})
-    connection.expire(keys.segment(aid, index), get_settings().data_ttl_s)  # it may not have existed before
+        records.segment_failed(connection, keys, aid, index, failure_reason(exc_type, exc_value), settings.data_ttl_s)
 
 
 def on_stage2_failure(job: Job, connection: Redis, exc_type, exc_value, traceback) -> None:
     aid = job.args[0]
-    if _will_run_again(job, exc_type):
-        log.warning("stage 2 of %s: %s; it goes back to the queue", aid, _reason(exc_type, exc_value))
+    if will_run_again(job, exc_type):
+        log.warning("stage 2 of %s: %s; it goes back to the queue", aid, failure_reason(exc_type, exc_value))
         return
     settings = get_settings()
     try:
         vlm = get_vlm()
     except Exception:  # the provider itself may be what failed to load
         vlm = None
-    finalize(connection, Keys(settings.key_prefix), aid, "failed", vlm=vlm, error="Stage 2 failed: " + _reason(exc_type, exc_value))
+    finalize(connection, Keys(settings.key_prefix), aid, "failed", vlm=vlm, error="Stage 2 failed: " + failure_reason(exc_type, exc_value))

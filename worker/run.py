@@ -15,6 +15,7 @@ from rq import Queue
 from rq.worker import WorkerStatus
 from rq.serializers import JSONSerializer
 
+from alva import records
 from alva.logs import configure_logging
 from alva.settings import Settings
 from alva.store import Keys
@@ -64,13 +65,13 @@ def _serve(make, run, redis: Redis, keys: Keys, label: str, stopping: threading.
         if slot is not None:
             slot["worker"] = worker
         try:
-            redis.hset(keys.worker_vlms, worker.name, label)
+            records.register_worker_vlm(redis, keys, worker.name, label)
             run(worker)
         except RedisError as exc:
             log.warning("worker %s lost Redis: %s", worker.name, exc)
         finally:
             try:
-                redis.hdel(keys.worker_vlms, worker.name)
+                records.unregister_worker_vlm(redis, keys, worker.name)
             except RedisError:
                 pass
         if stopping.is_set():
@@ -125,7 +126,7 @@ def _run_threads(make, threads: int, redis: Redis, keys: Keys, label: str, burst
                     job.started_job_registry.remove_executions(job)
                     Queue(job.origin, connection=redis, serializer=JSONSerializer).enqueue_job(job, at_front=True)
                 worker.register_death()
-                redis.hdel(keys.worker_vlms, worker.name)
+                records.unregister_worker_vlm(redis, keys, worker.name)
         except RedisError as exc:  # Redis gone too: the jobs are found abandoned and re-run later
             log.error("cold shut down without handing jobs back: %s", exc)
         os._exit(0)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import re
 
@@ -11,7 +10,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
 from starlette.formparsers import MultiPartException
 
-from alva.store import assemble
+from alva import records
 from prompts import SCENES
 from service.deps import AsyncRedisDep, KeysDep, RedisDep, SettingsDep, WaitersDep
 from service.errors import InvalidTrajectory, NotFound, PayloadTooLarge, UnsupportedMediaType
@@ -129,18 +128,6 @@ async def post_assess(
     return accepted
 
 
-async def _load(async_redis, keys, aid: str) -> dict | None:
-    record = await async_redis.hgetall(keys.assessment(aid))
-    if not record:
-        return None
-    num_segments = len(json.loads(record[b"meta"])["segments"])
-    async with async_redis.pipeline(transaction=False) as pipe:
-        for k in range(num_segments):
-            pipe.hgetall(keys.segment(aid, k))
-        segments = await pipe.execute()
-    return assemble(record, segments)
-
-
 def not_found(aid: str) -> NotFound:
     return NotFound(f"no assessment with id {aid!r}: it never existed or has expired (ALVA_DATA_TTL_S)")
 
@@ -158,7 +145,7 @@ async def get_assessment(
     if not ID_PATTERN.match(assessment_id):
         raise not_found(assessment_id)
     result = await long_poll(
-        waiters, keys.done_channel(assessment_id), lambda: _load(async_redis, keys, assessment_id), min(wait, settings.max_wait_s)
+        waiters, keys.done_channel(assessment_id), lambda: records.load_assessment(async_redis, keys, assessment_id), min(wait, settings.max_wait_s)
     )
     if result is None:
         raise not_found(assessment_id)
@@ -176,15 +163,11 @@ async def get_segment_image(
     """The composite image of segment `index`, exactly as it was sent to the VLM."""
     if not ID_PATTERN.match(assessment_id):
         raise not_found(assessment_id)
-    meta = await async_redis.hget(keys.assessment(assessment_id), "meta")
-    if meta is None:
+    num_segments, image, media = await records.load_segment_image(async_redis, keys, assessment_id, index)
+    if num_segments is None:
         raise not_found(assessment_id)
-    num_segments = len(json.loads(meta)["segments"])
     if index >= num_segments:
         raise NotFound(f"segment {index}: this assessment has {num_segments} segments (0 to {num_segments - 1})")
-    image = await async_redis.get(keys.image(assessment_id, index))
     if image is None:
         raise NotFound(f"segment {index}: its composite is built when its Stage-1 job starts; try again later")
-    fmt = await async_redis.hget(keys.segment(assessment_id, index), "image_format")
-    media = "image/png" if fmt == b"png" else "image/jpeg"
     return Response(content=image, media_type=media)

@@ -15,12 +15,9 @@ from typing import Any, Literal
 
 from fastapi import APIRouter, Header, Query, Response
 from pydantic import BaseModel, ConfigDict, Field
-from rq import Queue
-from rq.callbacks import Callback
-from rq.job import Job
-from rq.serializers import JSONSerializer
 
-from alva.store import Keys, utcnow
+from alva import records
+from alva.store import Keys
 from service.deps import AsyncRedisDep, KeysDep, RedisDep, SettingsDep, WaitersDep
 from service.errors import AlvaError, InvalidTrajectory, NotFound
 from service.schemas import ErrorOut
@@ -30,11 +27,6 @@ from service.waiters import long_poll
 
 router = APIRouter(tags=["comparisons"])
 ID_PATTERN = re.compile(r"^[0-9a-f]{32}$")
-
-# Named by import path, so the API never imports the workers' code.
-COMPARE_FUNC = "worker.compare.compare_pair"
-COMPARE_FAILURE = "worker.compare.on_compare_failure"
-
 
 class NotReady(AlvaError):
     """A referenced assessment has no complete set of Stage-1 summaries (yet, or ever)."""
@@ -88,32 +80,24 @@ _POST_ERRORS = {
 }
 
 
-def _text(value) -> str | None:
-    return value.decode() if isinstance(value, bytes) else value
-
-
 def _check_summaries(redis, keys: Keys, field: str, aid: str) -> dict:
     """The assessment's meta, once every segment has its summary; 404 / 409 otherwise."""
     if not ID_PATTERN.match(aid):
         raise NotFound(f"{field}: no assessment with id {aid!r} (ids are 32 hex digits, from POST /assess)")
-    raw, status = redis.hmget(keys.assessment(aid), "meta", "status")
-    if raw is None:
+    progress = records.read_progress(redis, keys, aid)
+    if progress is None:
         raise NotFound(f"{field}: no assessment with id {aid!r}: it never existed or has expired (ALVA_DATA_TTL_S)")
-    meta = json.loads(raw)
-    if _text(status) == "open" or not meta["segments"]:
+    meta, segments = progress.meta, progress.segments
+    if progress.status == records.OPEN or not meta["segments"]:
         raise NotReady(f"{field}: assessment {aid} is an open stream; close it (POST /assess/{aid}/close) and retry once its segments are summarised")
-    with redis.pipeline(transaction=False) as pipe:
-        for k in range(len(meta["segments"])):
-            pipe.hmget(keys.segment(aid, k), "status", "error")
-        segments = pipe.execute()
-    failed = [(k, _text(err)) for k, (status, err) in enumerate(segments) if _text(status) == "failed"]
+    failed = [(k, err) for k, (status, err) in enumerate(segments) if status == "failed"]
     if failed:
         k, err = failed[0]
         raise NotReady(
             f"{field}: assessment {aid} has a failed segment ({k}: {err}); its summaries will never be ready, "
             "so it cannot be compared"
         )
-    done = sum(_text(status) == "done" for status, _ in segments)
+    done = sum(status == "done" for status, _ in segments)
     if done < len(segments):
         raise NotReady(
             f"{field}: assessment {aid} has {done} of {len(segments)} segment summaries; retry once "
@@ -151,34 +135,10 @@ def post_compare(
                 f"({meta_a['options'].get(option)!r}); compare two assessments made with the same {option}"
             )
     cid = uuid.uuid4().hex
-    meta = {
-        "id": cid,
-        "a": body.a,
-        "b": body.b,
-        "instruction": meta_a["instruction"],
-        "metadata": body.metadata,
-        "created_at": utcnow(),
-    }
-    ttl = settings.data_ttl_s
-    queue = Queue(keys.stage2_queue, connection=redis, serializer=JSONSerializer)
-    job = Job.create(
-        COMPARE_FUNC,
-        args=[cid],
-        id=keys.compare_job_id(cid),
-        description=f"compare {body.a} (A) with {body.b} (B)",
-        on_failure=Callback(COMPARE_FAILURE),
-        connection=redis,
-        serializer=JSONSerializer,
-        timeout=settings.job_timeout_s,
-        ttl=ttl,
-        result_ttl=ttl,
-        failure_ttl=ttl,
-    )
+    meta = records.new_comparison_meta(cid, body.a, body.b, meta_a["instruction"], body.metadata)
 
     def write(pipe) -> dict:
-        pipe.hset(keys.comparison(cid), mapping={"meta": json.dumps(meta), "status": "queued"})
-        pipe.expire(keys.comparison(cid), ttl)
-        queue.enqueue_job(job, pipeline=pipe)
+        records.write_comparison(pipe, redis, settings, meta)
         return {"id": cid, "status": "queued", "a": body.a, "b": body.b}
 
     accepted, _ = create_once(redis, settings, idempotency, write)
@@ -186,38 +146,8 @@ def post_compare(
     return accepted
 
 
-def assemble_comparison(record: dict) -> dict:
-    """The public JSON of a comparison (the GET /compare/{id} body) from its raw Redis hash."""
-    text = {_text(k): _text(v) for k, v in record.items()}
-    meta = json.loads(text["meta"])
-    result = json.loads(text["result"]) if text.get("result") else {}
-    status = text.get("status", "queued")
-    return {
-        "id": meta["id"],
-        "status": status,
-        "preferred": result.get("preferred") if status == "done" else None,
-        "a": meta["a"],
-        "b": meta["b"],
-        "response": result.get("response"),
-        "latency_s": result.get("latency_s"),
-        "error": result.get("error"),
-        "provider": result.get("provider") or text.get("provider"),
-        "model": result.get("model") or text.get("model"),
-        "prompt_version": result.get("prompt_version") or text.get("prompt_version"),
-        "instruction": meta["instruction"],
-        "metadata": meta.get("metadata"),
-        "created_at": meta["created_at"],
-        "finished_at": result.get("finished_at"),
-    }
-
-
 def _not_found(cid: str) -> NotFound:
     return NotFound(f"no comparison with id {cid!r}: it never existed or has expired (ALVA_DATA_TTL_S)")
-
-
-async def _load(async_redis, keys: Keys, cid: str) -> dict | None:
-    record = await async_redis.hgetall(keys.comparison(cid))
-    return assemble_comparison(record) if record else None
 
 
 @router.get("/compare/{comparison_id}", response_model=ComparisonOut, responses={404: {"model": ErrorOut}, 401: {"model": ErrorOut}})
@@ -233,7 +163,7 @@ async def get_comparison(
     if not ID_PATTERN.match(comparison_id):
         raise _not_found(comparison_id)
     result = await long_poll(
-        waiters, keys.comparison_done_channel(comparison_id), lambda: _load(async_redis, keys, comparison_id),
+        waiters, keys.comparison_done_channel(comparison_id), lambda: records.load_comparison(async_redis, keys, comparison_id),
         min(wait, settings.max_wait_s),
     )
     if result is None:

@@ -8,6 +8,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from redis.exceptions import RedisError
 from rq import Queue, Worker
 
+from alva import records
 from service.deps import KeysDep, RedisDep, require_api_key
 from service.metrics import REGISTRY
 
@@ -28,7 +29,7 @@ def readyz(redis: RedisDep, keys: KeysDep) -> JSONResponse:
         redis.ping()
         live = {w.name for w in Worker.all(queue=Queue(keys.stage1_queue, connection=redis))}
         workers = sorted(live)
-        vlms = sorted({v.decode() for name, v in redis.hgetall(keys.worker_vlms).items() if name.decode() in live})
+        vlms = records.worker_vlms(redis, keys, live)
         if not workers:
             problems.append("no worker is registered: start one with `alva worker`")
         elif not vlms:
