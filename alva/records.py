@@ -277,6 +277,17 @@ def final_counts(redis: Redis, keys: Keys) -> dict[str, int]:
     return {_text(status): int(count) for status, count in redis.hgetall(keys.final_stats).items()}
 
 
+def all_statuses(redis: Redis, keys: Keys) -> dict[str, str]:
+    """Every stored assessment's status, by id (a SCAN of the whole prefix: for audits such as
+    bench/soak.py, not for a request path)."""
+    statuses = {}
+    for key in redis.scan_iter(match=keys.assessment("*"), count=1000):
+        aid = _text(key)[len(keys.assessment("")):]
+        if ":" not in aid:  # not a frames or segment key
+            statuses[aid] = _text(redis.hget(key, "status")) or "?"
+    return statuses
+
+
 # --- streams ---------------------------------------------------------------------------------------
 
 SWEEP_BATCH = 100  # streams expired per script call at most, so the script stays short

@@ -226,13 +226,12 @@ class Soak:
     def count(self, wall_s: float) -> dict:
         from redis import Redis
 
-        r = Redis.from_url(self.redis.url)
-        records = {}
-        for key in r.scan_iter(match=f"{self.prefix}:a:*", count=1000):
-            parts = key.decode().split(":")
-            if len(parts) == 3:
-                records[parts[2]] = (r.hget(key, "status") or b"?").decode()
-        stats = {k.decode(): int(v) for k, v in r.hgetall(f"{self.prefix}:stats:final").items()}
+        from alva import records as alva_records
+        from alva.store import Keys
+
+        r, keys = Redis.from_url(self.redis.url), Keys(self.prefix)
+        records = alva_records.all_statuses(r, keys)
+        stats = alva_records.final_counts(r, keys)
         seen = Counter(self.results.values())
         lost = sorted(set(self.accepted) - set(records))
         stuck = sorted(aid for aid, s in records.items() if s not in FINAL_STATUSES)
