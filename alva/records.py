@@ -68,17 +68,17 @@ def _decode_hash(raw: dict) -> dict[str, str]:
 
 def _job_args(redis: Redis, settings: Settings) -> dict:
     ttl = settings.data_ttl_s
-    return dict(
-        connection=redis,
-        serializer=JSONSerializer,
-        timeout=settings.job_timeout_s,
-        ttl=ttl,  # most time queued: the record is gone after it anyway
-        result_ttl=ttl,
-        failure_ttl=ttl,
+    return {
+        "connection": redis,
+        "serializer": JSONSerializer,
+        "timeout": settings.job_timeout_s,
+        "ttl": ttl,  # most time queued: the record is gone after it anyway
+        "result_ttl": ttl,
+        "failure_ttl": ttl,
         # Re-runs a job whose worker died or handed it back; the failure callbacks cancel the
         # retry for any other error, so a VLM that keeps failing is not asked again.
-        retry=Retry(max=settings.job_retries) if settings.job_retries else None,
-    )
+        "retry": Retry(max=settings.job_retries) if settings.job_retries else None,
+    }
 
 
 def stage1_job(redis: Redis, settings: Settings, aid: str, segment: Segment) -> Job:

@@ -16,8 +16,8 @@ from rq import Queue, Worker
 from rq.registry import StartedJobRegistry
 from rq.serializers import JSONSerializer
 
-from alva.shared_metrics import SharedMetrics
 from alva import records
+from alva.shared_metrics import SharedMetrics
 from alva.store import Keys
 
 REGISTRY = CollectorRegistry()

@@ -5,8 +5,9 @@ import signal
 import sys
 import time
 
-from alva.processes import Supervisor
 from support import action_names, make_frames, npz_bytes, wait_until
+
+from alva.processes import Supervisor
 
 
 def test_cold_stop_during_a_comparison_hands_it_back(alva_stack, fake_vlm):
