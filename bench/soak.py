@@ -6,7 +6,7 @@ assessment is counted: the final statuses must add up to the number accepted, no
     python bench/soak.py --trajectories 150 --clients 12  # the bounded form tests/reliability runs
 
 Starts, on loopback only: a redis-server with the compose file's persistence (append-only file,
-fsync every second), the fake OpenAI-compatible VLM of the tests (tests/fakevlm.py), `alva serve`
+fsync every second), the fake OpenAI-compatible VLM of the tests (alva/testing/fakevlm.py), `alva serve`
 and W single `alva worker` processes, with a restart policy like compose's `restart:
 unless-stopped` for the workers (a worker that exits is started again). Each client posts a
 trajectory, waits for its result, then posts the next, as a trainer does; a POST that fails on a

@@ -8,7 +8,7 @@ What it runs, from a clean checkout (no model, no network):
    four workspaces x three tasks x {success, partial, failure}; the .npz files are not committed,
    the index is: collecting again with the same seed writes the same trajectories);
 2. a Redis, `alva serve` and `alva worker -n 2`, the workers on the openai provider pointed at the
-   fake OpenAI-compatible server of the tests (tests/fakevlm.py) with the scripted replies below;
+   fake OpenAI-compatible server of the tests (alva/testing/fakevlm.py) with the scripted replies below;
 3. `alva eval sweep ... --segment-lengths 5,10,20` (six configurations, pairwise on the base one);
 4. `alva eval report bench/eval_example/sweep --out bench/eval_example`.
 

@@ -10,7 +10,7 @@ reachable), and runs the project's compose file with an override written here:
   `ports:` mappings are reset, and every server is moved to a free port and bound to 127.0.0.1.
   `docker compose config` is checked before anything starts: a service not on host networking,
   a port mapping or a network of any kind makes the test fail before `up`.
-- The VLM is the fake one of tests/fakevlm.py, on loopback, reached through host networking.
+- The VLM is the fake one of alva/testing/fakevlm.py, on loopback, reached through host networking.
 
 What it checks, in order: the images build and hold every package of pyproject.toml (`alva
 eval` works); `up` and the API's readiness; a curl upload ends `done`; a worker container
@@ -39,13 +39,13 @@ from pathlib import Path
 import base_image
 import httpx
 import pytest
-from fakevlm import FakeVLM
+from alva.testing.fakevlm import FakeVLM
 from support import ROOT, wait_until
 
 pytestmark = [pytest.mark.docker, pytest.mark.timeout(1800)]
 
 SERVICES = ("redis", "api", "worker", "trainer", "dashboard")
-# A closed loop of a few episodes (the fields of trainer/config.py), as tests/test_deployment.py runs it.
+# A closed loop of a few episodes (the fields of trainer/config.py), as tests/compose/test_deployment.py runs it.
 FAST_TRAINING = ["num_envs=2", "demos_per_task=0", "learning_starts=10", "iteration_env_steps=16", "update_period=1",
                  "batch_size=16", "eval_every_steps=1000", 'env_kwargs={"max_steps": 10}', "max_in_flight=4",
                  "poll_wait_s=1", "final_drain_s=60", "segment_length=6"]

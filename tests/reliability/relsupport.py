@@ -8,64 +8,24 @@ unique so that it collides with no other folder's helpers).
 from __future__ import annotations
 
 import json
-import sys
 import time
 
 import httpx
 from redis import Redis
 
-from alva.processes import Supervisor
-from alva.redis_server import free_port
 from alva.store import FINAL_STATUSES
-from support import Stack, action_names, base_env, make_frames, npz_bytes, wait_until
-
-ALVA = [sys.executable, "-m", "alva"]
-
-
-def start_api(supervisor: Supervisor, env: dict, port: int, log=None):
-    return supervisor.start("api", ALVA + ["serve", "--port", str(port), "--log-level", "warning"], env, log=log)
+from alva.testing import ALVA, Stack, auth, base_env, start_api, wait_ready  # noqa: F401 (re-exported)
+from alva.testing import start_stack as start_any_stack
+from support import action_names, make_frames, npz_bytes
 
 
 def start_stack(redis_url: str, fake, workers: int = 1, env: dict | None = None, log=None,
                 separate_workers: bool = False, ready_timeout_s: float = 60) -> Stack:
     """`alva serve` and `alva worker -n N` (or N single `alva worker` processes when
-    `separate_workers`, so one can be killed alone); the caller stops `stack.supervisor`."""
-    stack_env = base_env(redis_url, fake) | (env or {})
-    port = free_port()
-    supervisor = Supervisor(grace_s=10)
-    stack = Stack(f"http://127.0.0.1:{port}", stack_env["ALVA_KEY_PREFIX"], stack_env, supervisor)
-    try:
-        start_api(supervisor, stack_env, port, log)
-        if separate_workers:
-            for i in range(workers):
-                supervisor.start(f"worker {i}", ALVA + ["worker", "-n", "1"], stack_env, log=log)
-        elif workers:
-            supervisor.start("workers", ALVA + ["worker", "-n", str(workers)], stack_env, log=log)
-        wait_ready(stack, workers, ready_timeout_s)
-    except BaseException:
-        supervisor.stop()
-        raise
-    return stack
-
-
-def auth(env: dict) -> dict:
-    return {"Authorization": f"Bearer {env['ALVA_API_KEY']}"} if env.get("ALVA_API_KEY") else {}
-
-
-def wait_ready(stack: Stack, workers: int, timeout_s: float = 60) -> None:
-    def ready():
-        for name, process in stack.supervisor.children:
-            if process.poll() is not None and name == "api":
-                raise AssertionError(f"{name} exited with {process.returncode} while starting")
-        try:
-            if not workers:
-                return httpx.get(stack.url + "/healthz", timeout=1).status_code == 200
-            r = httpx.get(stack.url + "/readyz", timeout=1, headers=auth(stack.env))
-            return r.status_code == 200 and r.json()["workers"] >= workers
-        except httpx.HTTPError:
-            return False
-
-    wait_until(ready, timeout_s, 0.1, "the stack to be ready")
+    `separate_workers`, so one can be killed alone) with the tests' environment; the caller
+    stops `stack.supervisor`."""
+    return start_any_stack(base_env(redis_url, fake) | (env or {}), workers=workers, log=log,
+                           separate_workers=separate_workers, ready_timeout_s=ready_timeout_s)
 
 
 def trajectory(num_frames: int = 12, instruction: str = "pick up the ball", seed: int = 0) -> bytes:

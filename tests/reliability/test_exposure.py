@@ -2,7 +2,7 @@
 beyond loopback by default, and no key appears in a log line, a response or Redis.
 
 (The compose file's side, Redis unpublished and the API and dashboard published on 127.0.0.1
-only, is checked by tests/test_deployment.py::test_compose_file_validates.)
+only, is checked by tests/compose/test_deployment.py::test_compose_file_validates.)
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Hostile input, by hand: no upload crashes the API (no 5xx), none is unpickled or makes it
 exhaust memory, and whatever is accepted still ends in a final status.
 
-tests/test_api_validation.py covers the ordinary refusals (counts, sizes, options, a truncated
+tests/service/test_api_validation.py covers the ordinary refusals (counts, sizes, options, a truncated
 PNG, a simple decompression bomb, object arrays, a declared-size zip bomb, JSON nesting of the
 body). This adds what an attacker would try next. The API runs with its default limits and one
 worker against the fake VLM, so an accepted upload is followed to its final status.

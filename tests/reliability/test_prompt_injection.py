@@ -20,7 +20,7 @@ import json
 import re
 
 import pytest
-from fakevlm import prompt_text
+from alva.testing.fakevlm import prompt_text
 from relsupport import start_stack, wait_final
 from support import action_names, make_frames, npz_bytes, png_bytes
 

@@ -6,15 +6,18 @@ The full soak (1,000 trajectories, 32 clients) is `python bench/soak.py`; see do
 
 from __future__ import annotations
 
+import importlib.util
 import json
-import sys
 
 import pytest
 
 from support import ROOT
 
-sys.path.insert(0, str(ROOT / "bench"))
-from soak import run_soak  # noqa: E402
+# bench/ is scripts, not a package: load bench/soak.py by its path.
+_spec = importlib.util.spec_from_file_location("bench_soak", ROOT / "bench" / "soak.py")
+soak = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(soak)
+run_soak = soak.run_soak
 
 
 @pytest.mark.timeout(280)

@@ -1,6 +1,6 @@
 """A misbehaving VLM never leaves an assessment queued or running, and never makes up a score.
 
-Each case scripts the fake VLM (tests/fakevlm.py: a real HTTP server speaking Chat Completions)
+Each case scripts the fake VLM (alva/testing/fakevlm.py: a real HTTP server speaking Chat Completions)
 with one kind of misbehaviour, submits a two-segment trajectory through the real API and
 workers, and checks the final status, the reason, the number of calls and the time it took
 against the bound the configuration gives:

@@ -2,7 +2,7 @@
 other worker within the configured bound, and the result is the one a run without the fault
 gives (same summaries, same composites, same Stage-2 prompt, same score).
 
-tests/test_worker_shutdown.py covers warm and cold stops and a killed Stage-1 worker's recovery
+tests/worker/test_worker_shutdown.py covers warm and cold stops and a killed Stage-1 worker's recovery
 time; this adds Stage 2 and the comparison with a fault-free run.
 """
 
@@ -18,7 +18,7 @@ from redis import Redis
 from rq.job import Job
 from rq.serializers import JSONSerializer
 
-from fakevlm import default_summary
+from alva.testing.fakevlm import default_summary
 from relsupport import start_stack, submit, trajectory, wait_final
 from support import wait_until
 

@@ -7,7 +7,7 @@ a connection reset, an answer dripped a byte at a time), or at random for a set 
 (`fail_share`, seeded). A request with an `image_url` part is a Stage-1 call; one without is
 Stage 2.
 
-Run alone (for benchmarks and manual tries): `python tests/fakevlm.py --port 8100`.
+Run alone (for benchmarks and manual tries): `python -m alva.testing.fakevlm --port 8100`.
 """
 
 from __future__ import annotations
