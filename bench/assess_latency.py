@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
-import sys
 import tempfile
 import time
 import uuid
@@ -24,40 +22,16 @@ from pathlib import Path
 
 import httpx
 
+from alva.redis_server import EmbeddedRedis
+from alva.testing import FakeVLM, clean_env, start_stack
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
-
-from alva.processes import Supervisor  # noqa: E402
-from alva.redis_server import EmbeddedRedis, free_port  # noqa: E402
-from fakevlm import FakeVLM  # noqa: E402
-
-
-def wait_ready(url: str, workers: int, timeout_s: float = 60) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            r = httpx.get(url + "/readyz", timeout=1)
-            if r.status_code == 200 and r.json()["workers"] >= workers:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
-    raise RuntimeError("the stack did not become ready")
 
 
 def run_one(redis_url: str, fake: FakeVLM, workers: int, trajectory: bytes, repeats: int) -> dict:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("ALVA_")}
-    env.update(
-        ALVA_REDIS_URL=redis_url, ALVA_KEY_PREFIX=f"bench{uuid.uuid4().hex[:8]}", ALVA_VLM_PROVIDER="openai",
-        ALVA_VLM_BASE_URL=fake.base_url, ALVA_VLM_MODEL="fake-vlm",
-    )
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    supervisor = Supervisor(grace_s=10)
-    try:
-        supervisor.start("api", [sys.executable, "-m", "alva", "serve", "--port", str(port), "--log-level", "warning"], env)
-        supervisor.start("workers", [sys.executable, "-m", "alva", "worker", "-n", str(workers)], env | {"PYTHONWARNINGS": "ignore"})
-        wait_ready(url, workers)
+    env = clean_env() | {"ALVA_KEY_PREFIX": f"bench{uuid.uuid4().hex[:8]}", "PYTHONWARNINGS": "ignore"}
+    with start_stack(env, redis_url=redis_url, vlm=fake, workers=workers) as stack:
+        url = stack.url
         times, posts = [], []
         with httpx.Client(base_url=url, timeout=120) as client:
             for _ in range(repeats):
@@ -73,8 +47,6 @@ def run_one(redis_url: str, fake: FakeVLM, workers: int, trajectory: bytes, repe
             "p50_s": round(statistics.median(times), 3), "max_s": round(max(times), 3),
             "post_p50_ms": round(statistics.median(posts) * 1000, 1),
         }
-    finally:
-        supervisor.stop()
 
 
 def main() -> None:

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 import threading
 import time
@@ -29,14 +28,10 @@ import cv2
 import httpx
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
-sys.path.insert(0, str(ROOT / "tests" / "reliability"))
+from alva.testing import action_names, start_stack
+from alva.testing.trajectories import zero_bomb
 
-from alva.processes import Supervisor  # noqa: E402
-from alva.redis_server import EmbeddedRedis, free_port  # noqa: E402
-from support import action_names, base_env, wait_until  # noqa: E402
-from test_hostile_media import zero_bomb  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def peak_rss(pid: int) -> int:
@@ -68,49 +63,36 @@ def main() -> None:
     parser.add_argument("--clients", type=int, default=6)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "decode_memory.json")
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory() as data:
-        redis = EmbeddedRedis(Path(data), persist=False).start()
-        supervisor = Supervisor(grace_s=10)
-        try:
-            env = base_env(redis.url, None)
-            port = free_port()
-            api = supervisor.start("api", [sys.executable, "-m", "alva", "serve", "--port", str(port), "--log-level", "warning"], env)
-            url = f"http://127.0.0.1:{port}"
+    stack = start_stack(workers=0)  # the API alone, on an embedded Redis of its own
+    try:
+        url = stack.url
+        api = stack.supervisor.children[0][1]
+        blob = avi(args.frames)
+        results: dict = {"avi": {"clients": args.clients, "frames": args.frames, "size": "640x480", "bytes": len(blob)}}
+        before = peak_rss(api.pid)
+        codes: list[int] = []
 
-            def up():
-                try:
-                    return httpx.get(url + "/healthz", timeout=1).status_code == 200
-                except httpx.HTTPError:
-                    return False
+        def post():
+            with httpx.Client(base_url=url, timeout=300) as c:
+                r = c.post("/assess", files={"video": ("v.avi", blob, "video/x-msvideo")},
+                           data={"instruction": "go", "actions": json.dumps(action_names(args.frames - 1))})
+                codes.append(r.status_code)
 
-            wait_until(up, 60, 0.1, "the API")
-            blob = avi(args.frames)
-            results: dict = {"avi": {"clients": args.clients, "frames": args.frames, "size": "640x480", "bytes": len(blob)}}
-            before = peak_rss(api.pid)
-            codes: list[int] = []
-
-            def post():
-                with httpx.Client(base_url=url, timeout=300) as c:
-                    r = c.post("/assess", files={"video": ("v.avi", blob, "video/x-msvideo")},
-                               data={"instruction": "go", "actions": json.dumps(action_names(args.frames - 1))})
-                    codes.append(r.status_code)
-
-            began = time.monotonic()
-            threads = [threading.Thread(target=post) for _ in range(args.clients)]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join(600)
-            results["avi"] |= {"answers": sorted(codes), "wall_s": round(time.monotonic() - began, 1),
-                               "api_peak_rss_mb_before": round(before / 2**20), "api_peak_rss_mb_after": round(peak_rss(api.pid) / 2**20)}
-            bomb = zero_bomb()
-            before = peak_rss(api.pid)
-            r = httpx.post(url + "/assess", files={"trajectory": ("t.npz", bomb)}, timeout=300)
-            results["bomb"] = {"bytes": len(bomb), "answer": r.status_code, "detail": r.json()["detail"][:80],
-                               "api_peak_rss_mb_before": round(before / 2**20), "api_peak_rss_mb_after": round(peak_rss(api.pid) / 2**20)}
-        finally:
-            supervisor.stop()
-            redis.stop()
+        began = time.monotonic()
+        threads = [threading.Thread(target=post) for _ in range(args.clients)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(600)
+        results["avi"] |= {"answers": sorted(codes), "wall_s": round(time.monotonic() - began, 1),
+                           "api_peak_rss_mb_before": round(before / 2**20), "api_peak_rss_mb_after": round(peak_rss(api.pid) / 2**20)}
+        bomb = zero_bomb()
+        before = peak_rss(api.pid)
+        r = httpx.post(url + "/assess", files={"trajectory": ("t.npz", bomb)}, timeout=300)
+        results["bomb"] = {"bytes": len(bomb), "answer": r.status_code, "detail": r.json()["detail"][:80],
+                           "api_peak_rss_mb_before": round(before / 2**20), "api_peak_rss_mb_after": round(peak_rss(api.pid) / 2**20)}
+    finally:
+        stack.stop()
     args.out.write_text(json.dumps(results, indent=2) + "\n")
     print(json.dumps(results, indent=2))
 

@@ -24,18 +24,17 @@ import tempfile
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
 import numpy as np
 from PIL import Image
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
+from alva.processes import Supervisor, descendants
+from alva.redis_server import EmbeddedRedis, free_port
+from alva.testing import Stack, clean_env, start_stack
 
-from alva.processes import Supervisor, descendants  # noqa: E402
-from alva.redis_server import EmbeddedRedis, free_port  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 EXAMPLE = ROOT / "examples" / "pickup_key_random.npz"  # 50 actions, 51 frames of 224x224: 6 segments
 # The fake VLM's summaries name only the frame range, so Stage-2 prompts repeat across
@@ -87,13 +86,6 @@ def jpegs(frames) -> list[bytes]:
     return out
 
 
-@dataclass
-class Stack:
-    url: str
-    supervisor: Supervisor
-    workers_pid: int | None
-
-
 class Bench:
     def __init__(self, args):
         self.args = args
@@ -106,7 +98,7 @@ class Bench:
             self.fake.stop()
         self.fake = Supervisor(grace_s=5)
         port = free_port()
-        self.fake.start("fake vlm", [sys.executable, str(ROOT / "tests" / "fakevlm.py"), "--port", str(port),
+        self.fake.start("fake vlm", [sys.executable, "-m", "alva.testing.fakevlm", "--port", str(port),
                                      "--stage1-latency", str(l1), "--stage2-latency", str(l2)], log=open(os.devnull, "w"))
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
@@ -118,39 +110,12 @@ class Bench:
         return f"http://127.0.0.1:{port}/v1"
 
     def stack(self, workers: int, vlm_url: str, env: dict | None = None, api_processes: int = 1) -> Stack:
-        environment = {k: v for k, v in os.environ.items() if not k.startswith("ALVA_")}
-        environment.update(
-            ALVA_REDIS_URL=self.redis.url, ALVA_KEY_PREFIX=f"bench{uuid.uuid4().hex[:8]}", ALVA_VLM_PROVIDER="openai",
-            ALVA_VLM_BASE_URL=vlm_url, ALVA_VLM_MODEL="fake-vlm", ALVA_LOG_LEVEL="WARNING", **(env or {}),
-        )
-        port = free_port()
-        supervisor = Supervisor(grace_s=20)
-        quiet = open(os.devnull, "w")
-        api = [sys.executable, "-m", "alva", "serve", "--port", str(port), "--log-level", "warning"]
-        if api_processes > 1:
-            api += ["--processes", str(api_processes)]
-        supervisor.start("api", api, environment, log=quiet)
-        workers_pid = None
-        if workers:
-            # W workers as P processes x T threads (`alva worker -n P --threads T`).
-            processes = min(self.args.worker_processes, workers)
-            threads = -(-workers // processes)
-            cmd = [sys.executable, "-m", "alva", "worker", "-n", str(processes), "--threads", str(threads)]
-            workers_pid = supervisor.start("workers", cmd, environment, log=quiet).pid
-        url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
-            try:
-                r = httpx.get(url + "/readyz", timeout=2)
-                if (workers and r.status_code == 200 and r.json()["workers"] >= workers) or (not workers and r.status_code in (200, 503)):
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        else:
-            supervisor.stop()
-            raise RuntimeError("the stack did not become ready")
-        return Stack(url, supervisor, workers_pid)
+        """The API and W workers as P processes x T threads (`alva worker -n P --threads T`)."""
+        environment = clean_env() | {"ALVA_KEY_PREFIX": f"bench{uuid.uuid4().hex[:8]}", "ALVA_LOG_LEVEL": "WARNING"} | (env or {})
+        processes = min(self.args.worker_processes, workers) if workers else 0
+        return start_stack(environment, redis_url=self.redis.url, vlm=vlm_url, workers=processes,
+                           worker_threads=-(-workers // processes) if workers else None, api_processes=api_processes,
+                           log=open(os.devnull, "w"), ready_timeout_s=90, grace_s=20)
 
     def close(self):
         if self.fake:
@@ -230,15 +195,15 @@ def throughput(b: Bench) -> dict:
     payloads = [npz(*trajectory(1000 + i)) for i in range(count)]
     stack = b.stack(workers, vlm)
     try:
-        pids = descendants(stack.workers_pid)
+        pids = descendants(stack.pid("workers"))
         with httpx.Client(base_url=stack.url, timeout=120) as client:
             began = time.perf_counter()
             with ThreadPoolExecutor(8) as pool:
                 ids = [a["id"] for a in pool.map(lambda p: post_npz(client, p, NO_CACHE), payloads)]
-            peak_rss = rss_mb([stack.workers_pid, *pids])
+            peak_rss = rss_mb([stack.pid("workers"), *pids])
             results = [wait_final(client, aid, 900) for aid in ids]
             elapsed = time.perf_counter() - began
-            peak_rss = max(peak_rss, rss_mb([stack.workers_pid, *pids]))
+            peak_rss = max(peak_rss, rss_mb([stack.pid("workers"), *pids]))
     finally:
         stack.supervisor.stop()
     calls = sum(len(r["segments"]) + 1 for r in results)

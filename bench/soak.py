@@ -36,16 +36,12 @@ from pathlib import Path
 
 import httpx
 
+from alva.processes import Supervisor
+from alva.redis_server import EmbeddedRedis
+from alva.store import FINAL_STATUSES
+from alva.testing import ALVA, FakeVLM, Fault, action_names, clean_env, make_frames, npz_bytes, start_api, start_stack
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
-
-from alva.processes import Supervisor  # noqa: E402
-from alva.redis_server import EmbeddedRedis, free_port  # noqa: E402
-from alva.store import FINAL_STATUSES  # noqa: E402
-from fakevlm import FakeVLM, Fault  # noqa: E402
-from support import action_names, make_frames, npz_bytes  # noqa: E402
-
-ALVA = [sys.executable, "-m", "alva"]
 FAULTS = {"worker": 0.25, "redis": 0.5, "api": 0.75}  # fault -> share of trajectories accepted before it
 VLM_FAULTS = [Fault(status=503), Fault(status=500), Fault(status=429, retry_after="0.2"), Fault(status=429), Fault(reset=True)]
 
@@ -58,9 +54,8 @@ class Soak:
         self.fake = FakeVLM(stage1_latency_s=vlm_latency_s, stage2_latency_s=vlm_latency_s, seed=seed)
         self.fake.fail_share, self.fake.share_fault = fail_share, VLM_FAULTS
         self.redis: EmbeddedRedis | None = None
-        self.supervisor = Supervisor(grace_s=10)
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
+        self.supervisor = Supervisor(grace_s=10)  # replaced by the stack's own once started
+        self.url = ""
         self.lock = threading.Lock()
         self.next_index = 0
         self.accepted: dict[str, int] = {}  # id -> trajectory index
@@ -73,7 +68,7 @@ class Soak:
 
     # --- processes ------------------------------------------------------------------------
     def env(self) -> dict:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("ALVA_")}
+        env = clean_env()
         env.update(
             ALVA_REDIS_URL=self.redis.url, ALVA_KEY_PREFIX=self.prefix, ALVA_VLM_PROVIDER="openai",
             ALVA_VLM_BASE_URL=self.fake.base_url, ALVA_VLM_MODEL="fake-vlm", ALVA_VLM_TIMEOUT_S="5",
@@ -88,25 +83,11 @@ class Soak:
         self.fake.start()
         self.redis = EmbeddedRedis(self.data_dir / "redis", persist=True).start()
         self.log = open(self.data_dir / "stack.log", "w")
-        self.start_api()
-        for i in range(self.workers):
-            self.supervisor.start(f"worker {i}", ALVA + ["worker", "-n", "1"], self.env(), log=self.log)
-        self.wait_ready()
+        stack = start_stack(self.env(), workers=self.workers, separate_workers=True, log=self.log)
+        self.supervisor, self.url, self.port = stack.supervisor, stack.url, int(stack.url.rsplit(":", 1)[1])
 
     def start_api(self) -> None:
-        self.supervisor.start("api", ALVA + ["serve", "--port", str(self.port), "--log-level", "warning"], self.env(), log=self.log)
-
-    def wait_ready(self, timeout_s: float = 60) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            try:
-                r = httpx.get(self.url + "/readyz", timeout=1)
-                if r.status_code == 200 and r.json()["workers"] >= self.workers:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        raise RuntimeError("the stack did not become ready")
+        start_api(self.supervisor, self.env(), self.port, log=self.log)
 
     def restart_exited_workers(self) -> None:
         for i, (name, process) in enumerate(self.supervisor.children):

@@ -200,7 +200,8 @@ def start_stack(
         elif workers:
             stack.supervisor.start("workers", ALVA + ["worker", "-n", str(workers), *threads], env,
                                    log=output("workers", worker_log or log))
-        wait_ready(stack, workers, ready_timeout_s, f" (see {log_dir})" if log_dir else "", any_exit=True)
+        live = workers * (worker_threads or 1)  # each thread is one RQ worker in /readyz's count
+        wait_ready(stack, live, ready_timeout_s, f" (see {log_dir})" if log_dir else "", any_exit=True)
     except BaseException:
         stack.stop()
         raise

@@ -31,6 +31,7 @@ from redis import Redis
 
 from alva.store import FINAL_STATUSES, Keys
 from relsupport import start_stack, statuses_in_redis, wait_final
+from alva.testing.trajectories import npy, npy_header, zero_bomb
 from support import ROOT, action_names, make_frames, png_bytes, wait_until
 
 SENTINEL = (ROOT / "examples" / "put_ball_next_to_box.mp4").read_bytes()  # 21 frames of 224 x 224
@@ -223,18 +224,6 @@ def test_mov_external_data_reference_is_never_followed(client, stack, redis_url,
 # --- row 8: a .npy header that claims 279 GiB ---------------------------------------------------
 
 
-def npy_header(shape, descr="|u1") -> bytes:
-    buf = io.BytesIO()
-    np.lib.format.write_array_header_1_0(buf, {"shape": shape, "fortran_order": False, "descr": descr})
-    return buf.getvalue()
-
-
-def npy(array) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, array, allow_pickle=False)
-    return buf.getvalue()
-
-
 def test_npy_header_claiming_279_gib_is_refused_from_the_header(client, stack):
     frames_shape = (1000, 10000, 10000, 3)  # 1000 frames of 100 Mpx x 3 bytes: 279 GiB of uint8
     assert np.prod(frames_shape, dtype=np.int64) / 2**30 > 279
@@ -269,36 +258,6 @@ def test_npy_header_claiming_279_gib_is_refused_from_the_header(client, stack):
 
 
 # --- row 9: the zero bomb without an instruction, and concurrent decodes -------------------------
-
-
-def zero_bomb(shape=(16, 4096, 4096, 3), instruction: str | None = None) -> bytes:
-    """frames: uint8 zeros of `shape` (805 MB), deflated to under 1 MB, with 15 actions.
-
-    Built without deflating 805 MB here: after a full flush a deflate stream restarts with an
-    empty window, so one compressed 16 MiB chunk of zeros can be repeated as it is.
-    """
-    header = npy_header(shape)
-    chunk = bytes(16 * 1024 * 1024)
-    total = int(np.prod(shape))
-    assert total % len(chunk) == 0
-    deflate = zlib.compressobj(9, zlib.DEFLATED, -15)
-    head = deflate.compress(header) + deflate.flush(zlib.Z_FULL_FLUSH)
-    piece = deflate.compress(chunk) + deflate.flush(zlib.Z_FULL_FLUSH)
-    data = head + piece * (total // len(chunk)) + deflate.flush(zlib.Z_FINISH)
-    crc = zlib.crc32(header)
-    for _ in range(total // len(chunk)):
-        crc = zlib.crc32(chunk, crc)
-    name, size = b"frames.npy", len(header) + total
-    local = struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, 8, 0, 0x21, crc, len(data), size, len(name), 0) + name
-    central = struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, 8, 0, 0x21, crc, len(data), size,
-                          len(name), 0, 0, 0, 0, 0, 0) + name
-    end = struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, 1, 1, len(central), len(local) + len(data), 0)
-    buf = io.BytesIO(local + data + central + end)
-    with zipfile.ZipFile(buf, "a") as z:
-        z.writestr("actions.npy", npy(np.array(action_names(shape[0] - 1))))
-        if instruction is not None:
-            z.writestr("instruction.npy", npy(np.array(instruction)))
-    return buf.getvalue()
 
 
 BOMB = zero_bomb()
