@@ -151,46 +151,17 @@ class RunFolder:
 def service_stack(env: dict[str, str], workers: int = 2, log_dir: Path | None = None) -> Iterator[str]:
     """Embedded Redis (loopback, no persistence), the API and `workers` worker processes, as
     `alva up` starts them; yields the API's URL and stops everything on the way out."""
-    import httpx
-
-    from alva.processes import Supervisor
-    from alva.redis_server import EmbeddedRedis, free_port
+    from alva.testing.stack import StackError, start_stack
 
     tmp = Path(tempfile.mkdtemp(prefix="alva-reproduce-"))
-    redis = EmbeddedRedis(tmp / "redis", persist=False).start()
-    env = {**env, "ALVA_REDIS_URL": redis.url, "ALVA_KEY_PREFIX": f"repro{os.getpid()}", "PYTHONUNBUFFERED": "1"}
-    supervisor = Supervisor(grace_s=10)
-    logs = []
+    env = {**env, "ALVA_KEY_PREFIX": f"repro{os.getpid()}", "PYTHONUNBUFFERED": "1"}
+    env.pop("ALVA_REDIS_URL", None)  # an embedded Redis of its own, started and stopped with the stack
     try:
-        me = [sys.executable, "-m", "alva"]
-        port = free_port()
-        for name, args in (("api", ["serve", "--port", str(port), "--log-level", "warning"]),
-                           ("workers", ["worker", "-n", str(workers)])):
-            log = open((log_dir or tmp) / f"service-{name}.log", "a")
-            logs.append(log)
-            supervisor.start(name, me + args, env, log=log)
-        url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 90
-        while True:
-            for name, process in supervisor.children:
-                if process.poll() is not None:
-                    raise ReproduceError(f"the service's {name} exited with {process.returncode} while starting "
-                                         f"(see {(log_dir or tmp) / ('service-' + name + '.log')})")
-            try:
-                r = httpx.get(url + "/readyz", timeout=1)
-                if r.status_code == 200 and r.json().get("workers", 0) >= workers:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise ReproduceError("the service did not become ready within 90 s")
-            time.sleep(0.2)
-        yield url
-    finally:
-        supervisor.stop()
-        redis.stop()
-        for log in logs:
-            log.close()
+        stack = start_stack(env, workers=workers, log_dir=log_dir or tmp, ready_timeout_s=90)
+    except StackError as error:
+        raise ReproduceError(f"the service did not start: {error}") from None
+    with stack:
+        yield stack.url
 
 
 # --- the steps --------------------------------------------------------------------------------

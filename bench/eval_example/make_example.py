@@ -39,23 +39,18 @@ import re
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 import traceback
 from pathlib import Path
 
 import cv2
-import httpx
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
 
-from alva.processes import Supervisor  # noqa: E402
-from alva.redis_server import EmbeddedRedis, free_port  # noqa: E402
+from alva.testing import FakeVLM, image_urls, prompt_text, start_stack  # noqa: E402
 from evaluation.dataset import load_dataset, read_trajectory  # noqa: E402
-from fakevlm import FakeVLM, image_urls, prompt_text  # noqa: E402
 from worker.composite import build_composite  # noqa: E402
 
 TAG = re.compile(r"\[traj:([\w-]+)\|([^\]]*)\]")
@@ -177,33 +172,18 @@ def main() -> None:
 
     vlm = SimulatedVLM(dataset)
     fake = FakeVLM(stage1_reply=vlm.safe(vlm.stage1), stage2_reply=vlm.safe(vlm.stage2)).start()
-    tmp = Path(tempfile.mkdtemp(prefix="alva-eval-example-"))
-    redis = EmbeddedRedis(tmp / "redis", persist=False).start()
-    port = free_port()
-    service_env = {**env, "ALVA_REDIS_URL": redis.url, "ALVA_KEY_PREFIX": "example", "ALVA_VLM_PROVIDER": "openai",
-                   "ALVA_VLM_BASE_URL": fake.base_url, "ALVA_VLM_MODEL": "simulated-vlm", "ALVA_VLM_API_KEY": "none"}
-    supervisor = Supervisor(grace_s=10)
+    service_env = {**env, "ALVA_KEY_PREFIX": "example", "ALVA_VLM_PROVIDER": "openai", "ALVA_VLM_BASE_URL": fake.base_url,
+                   "ALVA_VLM_MODEL": "simulated-vlm", "ALVA_VLM_API_KEY": "none"}
+    stack = None
     try:
-        supervisor.start("api", alva + ["serve", "--port", str(port), "--log-level", "warning"], service_env)
-        supervisor.start("workers", alva + ["worker", "-n", "2"], service_env)
-        url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise SystemExit("the service did not become ready")
-            time.sleep(0.2)
+        stack = start_stack(service_env, workers=2)  # with an embedded Redis of its own
+        url = stack.url
         sh(*alva, "eval", "sweep", rel(dataset), "--url", url, "--out", rel(runs), "--segment-lengths", "5,10,20",
            "-j", "4", "--no-report", "--no-progress", env=env)
     finally:
-        supervisor.stop()
+        if stack is not None:
+            stack.stop()
         fake.stop()
-        redis.stop()
-        shutil.rmtree(tmp, ignore_errors=True)
     sh(*alva, "eval", "report", rel(runs), "--out", rel(out), "--title", "ALVA reliability report: example (simulated VLM)",
        "--note", "**This example was produced against a simulated VLM, not a model** "
        "(`bench/eval_example/make_example.py`): it answers from the ground-truth labels with fixed error rates "
