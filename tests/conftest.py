@@ -9,6 +9,7 @@ themselves live in alva.testing (shared with bench/).
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 
@@ -60,3 +61,34 @@ def alva_stack(redis_url, fake_vlm_server):
     yield make
     for stack in started:
         stack.stop()
+
+
+# --- markers: `pytest -m "not slow"` is the quick run (under a minute); CI runs everything ---------
+
+TESTS = Path(__file__).resolve().parent
+# Fixtures that start real processes (API, workers): seconds each, so their tests are slow.
+PROCESS_FIXTURES = {"alva_stack", "eval_stack"}
+# Files measured at more than a couple of seconds a test (`pytest --durations=0`): subprocess
+# stacks of their own, the `alva` command's processes, torch training, the tiny hf model.
+SLOW_FILES = {
+    "service/test_api_validation.py",  # the uvicorn twin of test_api_validation_inprocess.py
+    "service/test_operations.py", "service/test_streaming.py",
+    "alva/test_cli.py",
+    "compose/test_deployment.py",
+    "worker/test_pipeline.py", "worker/test_worker_shutdown.py", "worker/test_hf_pipeline.py",
+    "worker/test_hf_provider.py", "worker/test_cache.py", "worker/test_prompt_protocol.py",
+    "evaluation/test_eval_service.py", "evaluation/test_reproduce.py",
+}
+SLOW_TESTS = {"test_npz_zip_bomb_is_refused_before_loading"}  # deflates 2 GB of zeros to build its bomb
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        path = Path(str(item.fspath)).resolve()
+        rel = path.relative_to(TESTS).as_posix() if path.is_relative_to(TESTS) else ""
+        if rel.startswith("reliability/"):
+            item.add_marker(pytest.mark.reliability)
+            item.add_marker(pytest.mark.slow)
+        if (rel in SLOW_FILES or rel.startswith("trainer/") or item.originalname in SLOW_TESTS
+                or PROCESS_FIXTURES & set(getattr(item, "fixturenames", ()))):
+            item.add_marker(pytest.mark.slow)
