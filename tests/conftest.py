@@ -90,5 +90,6 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.reliability)
             item.add_marker(pytest.mark.slow)
         if (rel in SLOW_FILES or rel.startswith("trainer/") or item.originalname in SLOW_TESTS
+                or item.get_closest_marker("docker")
                 or PROCESS_FIXTURES & set(getattr(item, "fixturenames", ()))):
             item.add_marker(pytest.mark.slow)
