@@ -8,6 +8,7 @@ Every process is started under one `Supervisor` and stopped by `Stack.stop()` (o
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -104,6 +105,7 @@ class Stack:
         self.supervisor.stop()
         if self.redis is not None:
             self.redis.stop()
+            shutil.rmtree(self.redis.data_dir, ignore_errors=True)
         for log in self.logs:
             log.close()
 
