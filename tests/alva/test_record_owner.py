@@ -15,7 +15,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 OWNER = "alva/records.py"
 SCANNED = ("alva", "service", "worker", "trainer", "evaluation", "prompts", "bench")
 # Redis data that is not the record, each with its own owner module (their keys are their own).

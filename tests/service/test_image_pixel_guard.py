@@ -16,7 +16,7 @@ from alva.settings import Settings
 from service.errors import PayloadTooLarge
 from service.trajectory import PixelBudget, read_image
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def png_with_header(width: int, height: int) -> bytes:

@@ -17,7 +17,7 @@ from service.intake import FORM_FIELDS, JSON_FIELDS, from_json
 from service.schemas import AssessForm, AssessJSON, StepsForm, StepsJSON, StreamOpenForm, StreamOpenJSON
 from service.trajectory import Options, parse_options
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SETTINGS = Settings(redis_url="redis://127.0.0.1:1")  # never reached: only the schema is read
 
 

@@ -19,7 +19,7 @@ from pydantic import SecretStr
 
 from alva.settings import Settings
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[2] / "README.md"
 ROW = re.compile(r"^\|\s*`(ALVA_[A-Z0-9_]+)`\s*\|\s*([^|]*?)\s*\|")
 
 
