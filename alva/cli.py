@@ -61,7 +61,10 @@ def up(
     settings = _settings_with(provider)
     _require_provider(settings)
     if settings.api_key is None and not _is_loopback(host):
-        typer.echo(f"alva: ALVA_API_KEY is not set, so the API binds to 127.0.0.1 only (not {host}); set a key to expose it.", err=True)
+        typer.echo(
+            f"alva: ALVA_API_KEY is not set, so the API binds to 127.0.0.1 only (not {host}); set a key to expose it.",
+            err=True,
+        )
         host = "127.0.0.1"
     env = dict(os.environ)
     redis = None
@@ -74,7 +77,9 @@ def up(
         me = [sys.executable, "-m", "alva"]
         supervisor.start("api", me + ["serve", "--host", host, "--port", str(port)], env)
         supervisor.start("workers", me + ["worker", "-n", str(workers)], env)
-        typer.echo(f"alva: API at http://{host}:{port} (docs at /docs), {workers} worker(s), VLM provider {settings.vlm_provider}. Ctrl-C stops.")
+        typer.echo(
+            f"alva: API at http://{host}:{port} (docs at /docs), {workers} worker(s), VLM provider {settings.vlm_provider}. Ctrl-C stops."
+        )
         code = supervisor.wait()
     finally:
         supervisor.stop()
@@ -88,14 +93,18 @@ def serve(
     host: str = typer.Option("127.0.0.1", help="Address to bind."),
     port: int = typer.Option(8000, help="Port to bind."),
     log_level: str = typer.Option("info", help="uvicorn log level."),
-    processes: int = typer.Option(1, "--processes", min=1, help="uvicorn worker processes (request metrics are per process)."),
+    processes: int = typer.Option(
+        1, "--processes", min=1, help="uvicorn worker processes (request metrics are per process)."
+    ),
 ) -> None:
     """Run the HTTP API under uvicorn (needs ALVA_REDIS_URL)."""
     import uvicorn
 
     settings = _settings_with(None)
     if not settings.redis_url:
-        typer.echo("alva: ALVA_REDIS_URL is not set; point it at Redis, or use `alva up` for an embedded one.", err=True)
+        typer.echo(
+            "alva: ALVA_REDIS_URL is not set; point it at Redis, or use `alva up` for an embedded one.", err=True
+        )
         raise typer.Exit(2)
     from alva.logs import configure_logging
 
@@ -105,15 +114,24 @@ def serve(
     # `http=`: uvicorn's own protocol plus a deadline on request heads (ALVA_HEADER_TIMEOUT_S),
     # which uvicorn lacks; bodies have theirs in the app (ALVA_BODY_TIMEOUT_S).
     uvicorn.run(
-        "service.app:create_app", factory=True, host=host, port=port, log_config=None, log_level=log_level,
-        timeout_graceful_shutdown=10, workers=processes, http=protocol_path(),
+        "service.app:create_app",
+        factory=True,
+        host=host,
+        port=port,
+        log_config=None,
+        log_level=log_level,
+        timeout_graceful_shutdown=10,
+        workers=processes,
+        http=protocol_path(),
     )
 
 
 @app.command()
 def worker(
     processes: int = typer.Option(1, "--processes", "-n", min=1, help="Number of worker processes."),
-    threads: int = typer.Option(None, "--threads", "-t", min=1, help="RQ workers per process, in threads (default ALVA_WORKER_THREADS)."),
+    threads: int = typer.Option(
+        None, "--threads", "-t", min=1, help="RQ workers per process, in threads (default ALVA_WORKER_THREADS)."
+    ),
     provider: Optional[str] = Provider,
     burst: bool = typer.Option(False, help="Exit when the queues are empty (one process only)."),
 ) -> None:
@@ -144,8 +162,13 @@ def worker(
 
 # `alva assess` exit codes, for scripts.
 EXIT_DONE, EXIT_REFUSED, EXIT_INVALID, EXIT_FAILED, EXIT_TIMEOUT, EXIT_UNREACHABLE = 0, 1, 3, 4, 5, 6
-Url = typer.Option(None, "--url", envvar="ALVA_URL", show_default="http://127.0.0.1:8000",
-                   help="The service's base URL (ALVA_SERVICE_URL still works, deprecated).")
+Url = typer.Option(
+    None,
+    "--url",
+    envvar="ALVA_URL",
+    show_default="http://127.0.0.1:8000",
+    help="The service's base URL (ALVA_SERVICE_URL still works, deprecated).",
+)
 
 
 def _url(url: str | None) -> str:
@@ -156,11 +179,15 @@ def _url(url: str | None) -> str:
 
 def render(result: dict) -> str:
     """The result of an assessment as `alva assess` prints it."""
-    lines = [f"Assessment {result['id']}  ({result['provider']} / {result['model']}, prompts {result['prompt_version']})"]
+    lines = [
+        f"Assessment {result['id']}  ({result['provider']} / {result['model']}, prompts {result['prompt_version']})"
+    ]
     for s in result["segments"]:
         latency = f", {s['latency_s']:.2f} s" if s["latency_s"] is not None else ""
         text = s["summary"] if s["status"] == "done" else s.get("error")
-        lines.append(f"\nSegment {s['index']} (frames {s['frame_start']}-{s['frame_end']}, {s['status']}{latency}):\n{text}")
+        lines.append(
+            f"\nSegment {s['index']} (frames {s['frame_start']}-{s['frame_end']}, {s['status']}{latency}):\n{text}"
+        )
     lines.append("")
     if result["status"] == "done":
         lines.append(f"Score: {result['score']}  (Stage 2 {result['stage2']['latency_s']:.2f} s)")
@@ -175,14 +202,22 @@ def render(result: dict) -> str:
 def assess(
     path: Path = typer.Argument(..., exists=True, help="A .npz, a video, or a folder of frames."),
     url: Optional[str] = Url,
-    actions: Optional[str] = typer.Option(None, help='JSON array of action names, or @file.json (videos, folders).'),
+    actions: Optional[str] = typer.Option(None, help="JSON array of action names, or @file.json (videos, folders)."),
     instruction: Optional[str] = typer.Option(None, help="The instruction (else from the .npz or instruction.txt)."),
     segment_length: Optional[int] = typer.Option(None, help="Frames per segment (default: the service's, 10)."),
     no_actions: bool = typer.Option(False, "--no-actions", help="Leave the action list out of the prompts."),
-    no_timesteps: bool = typer.Option(False, "--no-timesteps", help="Leave every timestep out: no labels on the composites, no frame indices in the prompts."),
-    scene: Optional[str] = typer.Option(None, help="The setting the prompts describe: household (the service's default) or gridworld."),
+    no_timesteps: bool = typer.Option(
+        False,
+        "--no-timesteps",
+        help="Leave every timestep out: no labels on the composites, no frame indices in the prompts.",
+    ),
+    scene: Optional[str] = typer.Option(
+        None, help="The setting the prompts describe: household (the service's default) or gridworld."
+    ),
     timeout: float = typer.Option(600, help="Seconds to wait for the result."),
-    api_key: Optional[str] = typer.Option(None, envvar="ALVA_API_KEY", help="Bearer token, when the service needs one."),
+    api_key: Optional[str] = typer.Option(
+        None, envvar="ALVA_API_KEY", help="Bearer token, when the service needs one."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the raw result JSON."),
 ) -> None:
     """Upload a trajectory, wait with a progress bar, print the summaries and the score.
@@ -222,8 +257,12 @@ def assess(
             fail(exc, EXIT_REFUSED)
         except c.Unreachable as exc:
             fail(exc, EXIT_UNREACHABLE)
-        typer.echo(f"accepted {accepted['id']}: {accepted['num_frames']} frames, {accepted['num_segments']} segments", err=True)
-        with tqdm(total=accepted["num_segments"], unit="segment", desc="Stage 1", disable=not sys.stderr.isatty(), leave=False) as bar:
+        typer.echo(
+            f"accepted {accepted['id']}: {accepted['num_frames']} frames, {accepted['num_segments']} segments", err=True
+        )
+        with tqdm(
+            total=accepted["num_segments"], unit="segment", desc="Stage 1", disable=not sys.stderr.isatty(), leave=False
+        ) as bar:
 
             def progress(record: dict) -> None:
                 done = sum(s["status"] in ("done", "failed") for s in record["segments"])
@@ -244,7 +283,9 @@ def assess(
 @app.command()
 def ready(
     url: Optional[str] = Url,
-    api_key: Optional[str] = typer.Option(None, envvar="ALVA_API_KEY", help="Bearer token, when the service needs one."),
+    api_key: Optional[str] = typer.Option(
+        None, envvar="ALVA_API_KEY", help="Bearer token, when the service needs one."
+    ),
     timeout: float = typer.Option(5.0, help="Seconds to wait for the answer."),
 ) -> None:
     """Exit 0 when GET /readyz says ready, 1 otherwise (a health check for containers and scripts)."""
@@ -268,12 +309,27 @@ def ready(
 # The module is imported here (it imports only typer at the top); what it needs is looked up
 # without importing it (torch takes seconds), so `alva --help` stays fast.
 OPTIONAL_COMMANDS = [
-    ("train", "trainer.cli", "app", ("torch", "gymnasium", "minigrid"),
-     "the trainer extra is not installed: pip install 'alva[trainer]'"),
-    ("eval", "evaluation.cli", "app", (),
-     "the evaluation package is not installed: install alva from its full source tree (pip install '.[trainer]')"),
-    ("reproduce", "evaluation.cli", "reproduce", (),
-     "the evaluation package is not installed: install alva from its full source tree (pip install '.[trainer]')"),
+    (
+        "train",
+        "trainer.cli",
+        "app",
+        ("torch", "gymnasium", "minigrid"),
+        "the trainer extra is not installed: pip install 'alva[trainer]'",
+    ),
+    (
+        "eval",
+        "evaluation.cli",
+        "app",
+        (),
+        "the evaluation package is not installed: install alva from its full source tree (pip install '.[trainer]')",
+    ),
+    (
+        "reproduce",
+        "evaluation.cli",
+        "reproduce",
+        (),
+        "the evaluation package is not installed: install alva from its full source tree (pip install '.[trainer]')",
+    ),
 ]
 
 

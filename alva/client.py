@@ -42,8 +42,19 @@ import numpy as np
 from alva.store import FINAL_STATUSES
 
 __all__ = [
-    "FINAL_STATUSES", "URL_ENV", "DEFAULT_URL", "Client", "ClientError", "BadInput", "Unreachable", "AuthError",
-    "Refused", "WaitTimeout", "Backoff", "default_url", "write_npz",
+    "FINAL_STATUSES",
+    "URL_ENV",
+    "DEFAULT_URL",
+    "Client",
+    "ClientError",
+    "BadInput",
+    "Unreachable",
+    "AuthError",
+    "Refused",
+    "WaitTimeout",
+    "Backoff",
+    "default_url",
+    "write_npz",
 ]
 
 URL_ENV = "ALVA_URL"
@@ -139,8 +150,13 @@ class Backoff:
 
 
 # --- the .npz format ------------------------------------------------------------------------
-def write_npz(frames, actions: Sequence[str], instruction: str | None = None, path: Path | str | None = None,
-              compress: bool = True) -> bytes:
+def write_npz(
+    frames,
+    actions: Sequence[str],
+    instruction: str | None = None,
+    path: Path | str | None = None,
+    compress: bool = True,
+) -> bytes:
     """A trajectory in the service's `.npz` format: frames uint8 [T+1,H,W,3], actions [T] str,
     instruction (optional); no object arrays; compressed unless `compress=False`. Written to
     `path` too when given."""
@@ -242,8 +258,9 @@ class Client:
         with self._lock:
             self.counts[key] += 1
 
-    def _request(self, method: str, path: str, stop: threading.Event | None = None, replayable: bool = True,
-                 **kwargs) -> httpx.Response:
+    def _request(
+        self, method: str, path: str, stop: threading.Event | None = None, replayable: bool = True, **kwargs
+    ) -> httpx.Response:
         """One request with the back-off policy. A `replayable=False` request (appending steps) is
         retried only when it cannot have been applied: no connection, or a 429/503 answer."""
         stop = stop or self.stop
@@ -274,8 +291,11 @@ class Client:
                         break
                 else:
                     time.sleep(delay)
-        raise Unreachable(f"the service at {self.url} cannot be reached: {method} {path} failed after "
-                          f"{self.attempts} attempt(s): {last}", retry_after)
+        raise Unreachable(
+            f"the service at {self.url} cannot be reached: {method} {path} failed after "
+            f"{self.attempts} attempt(s): {last}",
+            retry_after,
+        )
 
     def _expect(self, response: httpx.Response, *statuses: int) -> dict:
         if response.status_code not in statuses:
@@ -319,7 +339,8 @@ class Client:
             if frames is None or actions is None or instruction is None:
                 raise BadInput("as_json: give frames, actions and instruction")
             body = {
-                "instruction": instruction, "actions": json.loads(actions) if isinstance(actions, str) else list(actions),
+                "instruction": instruction,
+                "actions": json.loads(actions) if isinstance(actions, str) else list(actions),
                 "frames": [base64.b64encode(_image_part(i, f)[1]).decode() for i, f in enumerate(frames)],
             }
             if options:
@@ -331,7 +352,9 @@ class Client:
                 raise BadInput("actions: give the T action names for T+1 frames")
             if isinstance(actions, str):
                 actions = json.loads(actions)
-            files: list = [("trajectory", ("trajectory.npz", write_npz(frames, actions, instruction), "application/octet-stream"))]
+            files: list = [
+                ("trajectory", ("trajectory.npz", write_npz(frames, actions, instruction), "application/octet-stream"))
+            ]
             actions = instruction = None
         elif frames is not None:
             files = [("frames", _image_part(i, f)) for i, f in enumerate(frames)]
@@ -349,8 +372,14 @@ class Client:
             data["options"] = json.dumps(options)
         return self._create("/assess", stop, idempotency_key, files=files, data=data)
 
-    def submit_path(self, path: Path | str, actions: Sequence[str] | str | None = None, instruction: str | None = None,
-                    options: dict | None = None, stop: threading.Event | None = None) -> dict:
+    def submit_path(
+        self,
+        path: Path | str,
+        actions: Sequence[str] | str | None = None,
+        instruction: str | None = None,
+        options: dict | None = None,
+        stop: threading.Event | None = None,
+    ) -> dict:
         """Submit a file as `alva assess PATH` does: a `.npz`, a video (with `actions` and
         `instruction`), or a folder of frame images sorted by name, with `actions.json` and
         `instruction.txt` beside them unless given."""
@@ -379,8 +408,14 @@ class Client:
         (it never existed or has expired)."""
         return self._get(f"/assess/{assessment_id}", wait_s, stop)
 
-    def wait(self, assessment_id: str, timeout_s: float = 600, poll_s: float = 2.0,
-             on_update: Callable[[dict], None] | None = None, stop: threading.Event | None = None) -> dict:
+    def wait(
+        self,
+        assessment_id: str,
+        timeout_s: float = 600,
+        poll_s: float = 2.0,
+        on_update: Callable[[dict], None] | None = None,
+        stop: threading.Event | None = None,
+    ) -> dict:
         """Long-poll until the assessment is final (`FINAL_STATUSES`) and return it.
 
         `on_update(record)` sees every intermediate answer (for a progress bar). A service that
@@ -396,8 +431,13 @@ class Client:
         return response.content
 
     # --- streams ----------------------------------------------------------------------------
-    def open_stream(self, instruction: str, options: dict | None = None, idempotency_key: str | None = None,
-                    stop: threading.Event | None = None) -> dict:
+    def open_stream(
+        self,
+        instruction: str,
+        options: dict | None = None,
+        idempotency_key: str | None = None,
+        stop: threading.Event | None = None,
+    ) -> dict:
         """POST /assess/stream: open a streaming assessment; its state (`id`, ...). 429 (too
         many open streams) is retried after `Retry-After` like any other."""
         body: dict[str, Any] = {"instruction": instruction}
@@ -405,13 +445,21 @@ class Client:
             body["options"] = options
         return self._create("/assess/stream", stop, idempotency_key, status=201, json=body)
 
-    def append_steps(self, stream_id: str, frames: Iterable, actions: Sequence[str], stop: threading.Event | None = None) -> dict:
+    def append_steps(
+        self, stream_id: str, frames: Iterable, actions: Sequence[str], stop: threading.Event | None = None
+    ) -> dict:
         """POST /assess/{id}/steps: append frames (RGB arrays, image bytes or files) and the actions
         that led to them (the first call carries I_0 and one action fewer than frames). Retried
         only when it cannot have been applied."""
         files = [("frames", _image_part(i, f)) for i, f in enumerate(frames)]
-        response = self._request("POST", f"/assess/{stream_id}/steps", stop, replayable=False,
-                                 files=files, data={"actions": json.dumps(list(actions))})
+        response = self._request(
+            "POST",
+            f"/assess/{stream_id}/steps",
+            stop,
+            replayable=False,
+            files=files,
+            data={"actions": json.dumps(list(actions))},
+        )
         return self._expect(response, 200)
 
     def close_stream(self, stream_id: str, stop: threading.Event | None = None) -> dict:
@@ -419,8 +467,14 @@ class Client:
         return self._expect(self._request("POST", f"/assess/{stream_id}/close", stop), 202)
 
     # --- comparisons ------------------------------------------------------------------------
-    def compare(self, a: str, b: str, metadata: Any = None, idempotency_key: str | None = None,
-                stop: threading.Event | None = None) -> dict:
+    def compare(
+        self,
+        a: str,
+        b: str,
+        metadata: Any = None,
+        idempotency_key: str | None = None,
+        stop: threading.Event | None = None,
+    ) -> dict:
         """POST /compare: which of two finished assessments better follows its instruction; the 202 body."""
         return self._create("/compare", stop, idempotency_key, json={"a": a, "b": b, "metadata": metadata})
 
@@ -428,8 +482,9 @@ class Client:
         """GET /compare/{id}, long-polling up to `wait_s`; None on 404."""
         return self._get(f"/compare/{comparison_id}", wait_s, stop)
 
-    def wait_compare(self, comparison_id: str, timeout_s: float = 600, poll_s: float = 2.0,
-                     stop: threading.Event | None = None) -> dict:
+    def wait_compare(
+        self, comparison_id: str, timeout_s: float = 600, poll_s: float = 2.0, stop: threading.Event | None = None
+    ) -> dict:
         """Long-poll until the comparison is final and return it (as `wait`)."""
         return self._wait(f"/compare/{comparison_id}", timeout_s, poll_s, None, stop)
 

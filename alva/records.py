@@ -54,6 +54,7 @@ COMPARE_FAILURE = "worker.compare.on_compare_failure"
 
 # --- decoding ------------------------------------------------------------------------------------
 
+
 def _text(value: Any) -> str | None:
     if value is None:
         return None
@@ -65,6 +66,7 @@ def _decode_hash(raw: dict) -> dict[str, str]:
 
 
 # --- the job graph -------------------------------------------------------------------------------
+
 
 def _job_args(redis: Redis, settings: Settings) -> dict:
     ttl = settings.data_ttl_s
@@ -122,7 +124,9 @@ def compare_job(redis: Redis, settings: Settings, cid: str, a: str, b: str) -> J
 def queues(redis: Redis, settings: Settings) -> tuple[Queue, Queue]:
     """The Stage-1 and Stage-2 queues."""
     keys = Keys(settings.key_prefix)
-    stage1, stage2 = (Queue(name, connection=redis, serializer=JSONSerializer) for name in (keys.stage1_queue, keys.stage2_queue))
+    stage1, stage2 = (
+        Queue(name, connection=redis, serializer=JSONSerializer) for name in (keys.stage1_queue, keys.stage2_queue)
+    )
     return stage1, stage2
 
 
@@ -148,6 +152,7 @@ def defer_on_new_parents(pipe, job: Job, queue: Queue) -> None:
 
 # --- assessments: written by the API ------------------------------------------------------------
 
+
 def new_meta(aid: str, instruction: str, options: dict, metadata: Any, frame_size: list[int]) -> dict:
     """The `meta` of a new assessment (`options` without its `metadata`, which is kept apart)."""
     return {
@@ -163,8 +168,9 @@ def new_meta(aid: str, instruction: str, options: dict, metadata: Any, frame_siz
     }
 
 
-def write_assessment(pipe, redis: Redis, settings: Settings, meta: dict, encoded: list[bytes],
-                     segments: list[Segment]) -> None:
+def write_assessment(
+    pipe, redis: Redis, settings: Settings, meta: dict, encoded: list[bytes], segments: list[Segment]
+) -> None:
     """Queue on a MULTI pipeline: the record, its frames, and its whole job graph."""
     keys, ttl, aid = Keys(settings.key_prefix), settings.data_ttl_s, meta["id"]
     stage1, stage2 = queues(redis, settings)
@@ -282,7 +288,7 @@ def all_statuses(redis: Redis, keys: Keys) -> dict[str, str]:
     bench/soak.py, not for a request path)."""
     statuses = {}
     for key in redis.scan_iter(match=keys.assessment("*"), count=1000):
-        aid = _text(key)[len(keys.assessment("")):]
+        aid = _text(key)[len(keys.assessment("")) :]
         if ":" not in aid:  # not a frames or segment key
             statuses[aid] = _text(redis.hget(key, "status")) or "?"
     return statuses
@@ -314,21 +320,27 @@ end
 """
 
 # Expire this one stream (ARGV[5]) if it is idle, and a batch of the oldest idle ones.
-EXPIRE_IDLE = _SWEEP + """
+EXPIRE_IDLE = (
+    _SWEEP
+    + """
 local score = redis.call('ZSCORE', KEYS[1], ARGV[5])
 if score and tonumber(score) < tonumber(ARGV[2]) then expire_stream(ARGV[5]) expired = expired + 1 end
 return expired
 """
+)
 
 # Sweep, then open a stream unless the cap is reached, replaying an Idempotency-Key's first answer.
 # KEYS[3] the new record, KEYS[4] the idempotency key (or the record again, when none).
 # ARGV[5] now, ARGV[6] cap, ARGV[7] meta, ARGV[8] data TTL, ARGV[9] id, ARGV[10] idempotency record ('' for none).
-OPEN_STREAM = """
+OPEN_STREAM = (
+    """
 if ARGV[10] ~= '' then
   local first = redis.call('GET', KEYS[4])
   if first then return {'replay', first} end
 end
-""" + _SWEEP + """
+"""
+    + _SWEEP
+    + """
 if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[6]) then
   return {'full', redis.call('ZRANGE', KEYS[1], 0, 0, 'WITHSCORES')[2]}
 end
@@ -338,20 +350,29 @@ redis.call('ZADD', KEYS[1], ARGV[5], ARGV[9])
 if ARGV[10] ~= '' then redis.call('SET', KEYS[4], ARGV[10], 'EX', ARGV[8]) end
 return {'opened'}
 """
+)
 
 
 def _expired_result(settings: Settings) -> str:
-    return json.dumps({
-        "score": None, "stage2": None, "provider": None, "model": None, "prompt_version": None,
-        "error": f"stream expired after {settings.stream_idle_s} s without an append (ALVA_STREAM_IDLE_S); its frames "
-                 "were deleted: open a new stream and send the episode again",
-        "finished_at": utcnow(),
-    })
+    return json.dumps(
+        {
+            "score": None,
+            "stage2": None,
+            "provider": None,
+            "model": None,
+            "prompt_version": None,
+            "error": f"stream expired after {settings.stream_idle_s} s without an append (ALVA_STREAM_IDLE_S); its frames "
+            "were deleted: open a new stream and send the episode again",
+            "finished_at": utcnow(),
+        }
+    )
 
 
 def _sweep_args(keys: Keys, settings: Settings, now: float) -> tuple[list[str], list]:
-    return ([keys.open_streams, keys.final_stats],
-            [keys.prefix, now - settings.stream_idle_s, SWEEP_BATCH, _expired_result(settings)])
+    return (
+        [keys.open_streams, keys.final_stats],
+        [keys.prefix, now - settings.stream_idle_s, SWEEP_BATCH, _expired_result(settings)],
+    )
 
 
 def expire_idle(redis: Redis, settings: Settings, aid: str, now: float) -> int:
@@ -361,8 +382,9 @@ def expire_idle(redis: Redis, settings: Settings, aid: str, now: float) -> int:
     return redis.eval(EXPIRE_IDLE, len(keys), *keys, *args, aid)
 
 
-def open_stream_record(redis: Redis, settings: Settings, meta: dict, now: float, idempotency_key: str | None,
-                       first_response: str) -> tuple[str, bytes | None]:
+def open_stream_record(
+    redis: Redis, settings: Settings, meta: dict, now: float, idempotency_key: str | None, first_response: str
+) -> tuple[str, bytes | None]:
     """Sweep idle streams, then create an open record unless ALVA_MAX_OPEN_STREAMS are open.
 
     Returns ("opened", None), ("full", the oldest stream's last-append time) or, when
@@ -372,8 +394,18 @@ def open_stream_record(redis: Redis, settings: Settings, meta: dict, now: float,
     aid = meta["id"]
     sweep_keys, sweep_args = _sweep_args(keys, settings, now)
     script_keys = [*sweep_keys, keys.assessment(aid), idempotency_key or keys.assessment(aid)]
-    answer = redis.eval(OPEN_STREAM, len(script_keys), *script_keys, *sweep_args, now, settings.max_open_streams,
-                        json.dumps(meta), settings.data_ttl_s, aid, first_response if idempotency_key else "")
+    answer = redis.eval(
+        OPEN_STREAM,
+        len(script_keys),
+        *script_keys,
+        *sweep_args,
+        now,
+        settings.max_open_streams,
+        json.dumps(meta),
+        settings.data_ttl_s,
+        aid,
+        first_response if idempotency_key else "",
+    )
     return answer[0].decode(), answer[1] if len(answer) > 1 else None
 
 
@@ -396,8 +428,9 @@ def watch_stream(pipe, keys: Keys, aid: str) -> StreamRecord | None:
     return StreamRecord(json.loads(record[b"meta"]), record[b"status"].decode(), expired)
 
 
-def write_append(pipe, redis: Redis, settings: Settings, meta: dict, encoded: list[bytes], ready: list[Segment],
-                 now: float) -> None:
+def write_append(
+    pipe, redis: Redis, settings: Settings, meta: dict, encoded: list[bytes], ready: list[Segment], now: float
+) -> None:
     """Queue on a MULTI pipeline: the new frames, the grown meta, and the jobs of newly full segments."""
     keys, aid = Keys(settings.key_prefix), meta["id"]
     stage1, _ = queues(redis, settings)
@@ -470,9 +503,16 @@ def store_composite(redis: Redis, keys: Keys, aid: str, index: int, image: bytes
 
 
 def segment_done(redis: Redis, keys: Keys, aid: str, index: int, summary: str, latency_s: float, cached: bool) -> None:
-    redis.hset(keys.segment(aid, index), mapping={
-        "status": "done", "summary": summary, "latency_s": latency_s, "cached": int(cached), "finished_at": utcnow(),
-    })
+    redis.hset(
+        keys.segment(aid, index),
+        mapping={
+            "status": "done",
+            "summary": summary,
+            "latency_s": latency_s,
+            "cached": int(cached),
+            "finished_at": utcnow(),
+        },
+    )
 
 
 def segment_error(redis: Redis, keys: Keys, aid: str, index: int) -> str | None:
@@ -491,22 +531,41 @@ def segment_failed(redis: Redis, keys: Keys, aid: str, index: int, error: str, t
     redis.expire(keys.segment(aid, index), ttl)  # it may not have existed before
 
 
-def _final_result(defaults: dict, fields: dict, provider: str | None, model: str | None,
-                  prompt_version: str | None) -> dict:
-    return {**defaults, **fields, "provider": provider, "model": model, "prompt_version": prompt_version,
-            "finished_at": utcnow()}
+def _final_result(
+    defaults: dict, fields: dict, provider: str | None, model: str | None, prompt_version: str | None
+) -> dict:
+    return {
+        **defaults,
+        **fields,
+        "provider": provider,
+        "model": model,
+        "prompt_version": prompt_version,
+        "finished_at": utcnow(),
+    }
 
 
-def finalize_assessment(redis: Redis, keys: Keys, aid: str, status: str, *, provider: str | None, model: str | None,
-                        prompt_version: str | None, **fields) -> tuple[dict, bool]:
+def finalize_assessment(
+    redis: Redis,
+    keys: Keys,
+    aid: str,
+    status: str,
+    *,
+    provider: str | None,
+    model: str | None,
+    prompt_version: str | None,
+    **fields,
+) -> tuple[dict, bool]:
     """Write the final status and `result` (score, stage2, error) once, count it, and wake whoever
     waits on it. Returns (the result, whether this call wrote it: False if already final)."""
     result = _final_result({"score": None, "stage2": None, "error": None}, fields, provider, model, prompt_version)
-    wrote = redis.eval(FINALIZE, 3, keys.assessment(aid), keys.done_channel(aid), keys.final_stats, status, json.dumps(result))
+    wrote = redis.eval(
+        FINALIZE, 3, keys.assessment(aid), keys.done_channel(aid), keys.final_stats, status, json.dumps(result)
+    )
     return result, bool(wrote)
 
 
 # --- comparisons -----------------------------------------------------------------------------------
+
 
 def new_comparison_meta(cid: str, a: str, b: str, instruction: str, metadata: Any) -> dict:
     return {"id": cid, "a": a, "b": b, "instruction": instruction, "metadata": metadata, "created_at": utcnow()}
@@ -549,8 +608,17 @@ def comparison_handed_back(redis: Redis, keys: Keys, cid: str) -> None:
     redis.eval(HAND_BACK, 1, keys.comparison(cid))
 
 
-def finalize_comparison(redis: Redis, keys: Keys, cid: str, status: str, *, provider: str | None, model: str | None,
-                        prompt_version: str | None, **fields) -> tuple[dict, bool]:
+def finalize_comparison(
+    redis: Redis,
+    keys: Keys,
+    cid: str,
+    status: str,
+    *,
+    provider: str | None,
+    model: str | None,
+    prompt_version: str | None,
+    **fields,
+) -> tuple[dict, bool]:
     """Write the final status and `result` (preferred, response, latency_s, error) once, and wake
     whoever waits on it. Returns (the result, whether this call wrote it)."""
     defaults = {"preferred": None, "response": None, "latency_s": None, "error": None}
@@ -591,6 +659,7 @@ def assemble_comparison(record: dict) -> dict:
 
 
 # --- workers' VLMs (for /readyz) -------------------------------------------------------------------
+
 
 def register_worker_vlm(redis: Redis, keys: Keys, worker_name: str, label: str) -> None:
     redis.hset(keys.worker_vlms, worker_name, label)

@@ -24,7 +24,4 @@ def split_segments(num_frames: int, segment_length: int) -> list[Segment]:
         raise ValueError("segment_length must be at least 2 frames")
     last = num_frames - 1
     step = segment_length - 1
-    return [
-        Segment(k, start, min(start + step, last))
-        for k, start in enumerate(range(0, last, step))
-    ]
+    return [Segment(k, start, min(start + step, last)) for k, start in enumerate(range(0, last, step))]

@@ -32,8 +32,7 @@ class Settings(BaseSettings):
     job_retries: int = Field(
         2,
         ge=0,
-        description="Re-runs of a job whose worker died or was stopped mid-job "
-        "(not of a VLM that keeps failing).",
+        description="Re-runs of a job whose worker died or was stopped mid-job (not of a VLM that keeps failing).",
     )
     job_heartbeat_s: int = Field(
         10, ge=1, description="Heartbeat of a running job; a job silent for 3 heartbeats is abandoned and re-queued."
@@ -42,8 +41,10 @@ class Settings(BaseSettings):
         15, ge=1, description="How often each worker looks for abandoned jobs (RQ's registry cleaning)."
     )
     worker_threads: int = Field(
-        1, ge=1, description="RQ workers per worker process, in threads: VLM calls are I/O-bound, so T threads keep "
-        "T calls in flight for the memory of one process (`hf` wants 1: its model is CPU-bound)."
+        1,
+        ge=1,
+        description="RQ workers per worker process, in threads: VLM calls are I/O-bound, so T threads keep "
+        "T calls in flight for the memory of one process (`hf` wants 1: its model is CPU-bound).",
     )
     worker_class: Literal["simple", "fork"] = Field(
         "simple",
@@ -58,9 +59,7 @@ class Settings(BaseSettings):
     vlm_base_url: str = Field(
         "https://api.openai.com/v1", description="Base URL of an OpenAI-compatible Chat Completions API."
     )
-    vlm_model: str | None = Field(
-        None, description="Model id: the API's model name, or a hub id or folder for `hf`."
-    )
+    vlm_model: str | None = Field(None, description="Model id: the API's model name, or a hub id or folder for `hf`.")
     vlm_api_key: SecretStr | None = Field(
         None,
         validation_alias=AliasChoices("ALVA_VLM_API_KEY", "OPENAI_API_KEY"),
@@ -91,9 +90,7 @@ class Settings(BaseSettings):
     hf_device: str = Field("cpu", description="torch device of the `hf` provider (`cpu`, `cuda`, ...).")
 
     # --- The composite image (Ω) -----------------------------------------------------------
-    composite_max_side: int = Field(
-        1536, ge=64, description="Longest side of a segment's composite image, in pixels."
-    )
+    composite_max_side: int = Field(1536, ge=64, description="Longest side of a segment's composite image, in pixels.")
     composite_format: Literal["jpeg", "png"] = Field("jpeg", description="Encoding of the composite.")
     verify_frames: Literal["header", "decode"] = Field(
         "header",
@@ -106,8 +103,9 @@ class Settings(BaseSettings):
 
     # --- The API ---------------------------------------------------------------------------
     api_key: SecretStr | None = Field(
-        None, description="When set, every route but /healthz needs `Authorization: Bearer <key>` (/readyz, "
-        "/metrics and the docs too, unless ALVA_PUBLIC_DOCS opens the docs)."
+        None,
+        description="When set, every route but /healthz needs `Authorization: Bearer <key>` (/readyz, "
+        "/metrics and the docs too, unless ALVA_PUBLIC_DOCS opens the docs).",
     )
     max_upload_bytes: int = Field(256 * 1024 * 1024, description="Largest request body (413 above).")
     max_frames: int = Field(2001, ge=2, description="Most frames in one trajectory (413 above).")
@@ -120,12 +118,16 @@ class Settings(BaseSettings):
         "of a stream too: frames can't add up to a bomb.",
     )
     stream_idle_s: int = Field(
-        600, ge=1, description="An open stream with no append for this long (10 min: a trainer appends every step, "
+        600,
+        ge=1,
+        description="An open stream with no append for this long (10 min: a trainer appends every step, "
         "so its client is gone) expires: it ends `failed` with the reason, its frames are deleted, "
         "and an append gets 410.",
     )
     max_open_streams: int = Field(
-        1000, ge=1, description="Most streams open at once under one key prefix; one more gets 429 with Retry-After "
+        1000,
+        ge=1,
+        description="Most streams open at once under one key prefix; one more gets 429 with Retry-After "
         "(the wait until the oldest idle one expires), so clients that never close cannot fill Redis.",
     )
     max_frame_bytes: int = Field(
@@ -152,20 +154,28 @@ class Settings(BaseSettings):
         "(default false: with a key, only /healthz is open).",
     )
     header_timeout_s: float = Field(
-        10.0, gt=0, description="Seconds a connection has to deliver a complete request head (line and headers), from "
+        10.0,
+        gt=0,
+        description="Seconds a connection has to deliver a complete request head (line and headers), from "
         "its opening or the end of the previous response; then it is closed (408 if it had begun), so slow clients "
         "cannot hold connections open.",
     )
     body_timeout_s: float = Field(
-        30.0, gt=0, description="Seconds a request body may take to arrive, plus one second per ALVA_BODY_MIN_RATE "
+        30.0,
+        gt=0,
+        description="Seconds a request body may take to arrive, plus one second per ALVA_BODY_MIN_RATE "
         "bytes received; then 408 and the connection is closed (a body dribbled or shorter than its Content-Length).",
     )
     body_min_rate: int = Field(
-        10240, ge=1, description="Bytes per second a body must keep up after ALVA_BODY_TIMEOUT_S (default 10 KiB/s): "
+        10240,
+        ge=1,
+        description="Bytes per second a body must keep up after ALVA_BODY_TIMEOUT_S (default 10 KiB/s): "
         "large uploads get the time their size needs, a dribbling client does not.",
     )
     redis_max_connections: int = Field(
-        64, ge=2, description="Connections of one API process's async Redis pool; requests beyond it wait for a free "
+        64,
+        ge=2,
+        description="Connections of one API process's async Redis pool; requests beyond it wait for a free "
         "connection (up to 10 s) instead of failing, so a burst of GETs never answers 503 while Redis is up.",
     )
 

@@ -34,15 +34,26 @@ class Metric:
 # Every shared metric, defined once; the API exports exactly these.
 STAGE_DURATION = Metric("alva_stage_duration_seconds", "histogram", "Duration of Stage-1 and Stage-2 jobs.", ("stage",))
 VLM_CALL_DURATION = Metric(
-    "alva_vlm_call_duration_seconds", "histogram", "Duration of one VLM call, retries and limit waits included.", ("provider", "stage")
+    "alva_vlm_call_duration_seconds",
+    "histogram",
+    "Duration of one VLM call, retries and limit waits included.",
+    ("provider", "stage"),
 )
 VLM_ERRORS = Metric("alva_vlm_errors", "counter", "Failed VLM call attempts, by kind.", ("provider", "kind"))
-VLM_RETRIES = Metric("alva_vlm_retries", "counter", "VLM call attempts retried after a transient error, by kind.", ("provider", "kind"))
+VLM_RETRIES = Metric(
+    "alva_vlm_retries", "counter", "VLM call attempts retried after a transient error, by kind.", ("provider", "kind")
+)
 LIMIT_WAIT = Metric(
-    "alva_vlm_limit_wait_seconds", "histogram", "Time a VLM call waited for the shared concurrency or rate limit.", ("limit",)
+    "alva_vlm_limit_wait_seconds",
+    "histogram",
+    "Time a VLM call waited for the shared concurrency or rate limit.",
+    ("limit",),
 )
 CACHE_LOOKUPS = Metric(
-    "alva_cache_lookups", "counter", "VLM answer cache lookups by stage and result (hit, miss, bypass).", ("stage", "result")
+    "alva_cache_lookups",
+    "counter",
+    "VLM answer cache lookups by stage and result (hit, miss, bypass).",
+    ("stage", "result"),
 )
 ALL = (STAGE_DURATION, VLM_CALL_DURATION, VLM_ERRORS, VLM_RETRIES, LIMIT_WAIT, CACHE_LOOKUPS)
 

@@ -43,8 +43,11 @@ def run_one(redis_url: str, fake: FakeVLM, workers: int, trajectory: bytes, repe
                 times.append(time.perf_counter() - began)
                 assert result["status"] == "done", result
         return {
-            "workers": workers, "segments": len(result["segments"]), "repeats": repeats,
-            "p50_s": round(statistics.median(times), 3), "max_s": round(max(times), 3),
+            "workers": workers,
+            "segments": len(result["segments"]),
+            "repeats": repeats,
+            "p50_s": round(statistics.median(times), 3),
+            "max_s": round(max(times), 3),
             "post_p50_ms": round(statistics.median(posts) * 1000, 1),
         }
 

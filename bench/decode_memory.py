@@ -74,8 +74,11 @@ def main() -> None:
 
         def post():
             with httpx.Client(base_url=url, timeout=300) as c:
-                r = c.post("/assess", files={"video": ("v.avi", blob, "video/x-msvideo")},
-                           data={"instruction": "go", "actions": json.dumps(action_names(args.frames - 1))})
+                r = c.post(
+                    "/assess",
+                    files={"video": ("v.avi", blob, "video/x-msvideo")},
+                    data={"instruction": "go", "actions": json.dumps(action_names(args.frames - 1))},
+                )
                 codes.append(r.status_code)
 
         began = time.monotonic()
@@ -84,13 +87,22 @@ def main() -> None:
             t.start()
         for t in threads:
             t.join(600)
-        results["avi"] |= {"answers": sorted(codes), "wall_s": round(time.monotonic() - began, 1),
-                           "api_peak_rss_mb_before": round(before / 2**20), "api_peak_rss_mb_after": round(peak_rss(api.pid) / 2**20)}
+        results["avi"] |= {
+            "answers": sorted(codes),
+            "wall_s": round(time.monotonic() - began, 1),
+            "api_peak_rss_mb_before": round(before / 2**20),
+            "api_peak_rss_mb_after": round(peak_rss(api.pid) / 2**20),
+        }
         bomb = zero_bomb()
         before = peak_rss(api.pid)
         r = httpx.post(url + "/assess", files={"trajectory": ("t.npz", bomb)}, timeout=300)
-        results["bomb"] = {"bytes": len(bomb), "answer": r.status_code, "detail": r.json()["detail"][:80],
-                           "api_peak_rss_mb_before": round(before / 2**20), "api_peak_rss_mb_after": round(peak_rss(api.pid) / 2**20)}
+        results["bomb"] = {
+            "bytes": len(bomb),
+            "answer": r.status_code,
+            "detail": r.json()["detail"][:80],
+            "api_peak_rss_mb_before": round(before / 2**20),
+            "api_peak_rss_mb_after": round(peak_rss(api.pid) / 2**20),
+        }
     finally:
         stack.stop()
     args.out.write_text(json.dumps(results, indent=2) + "\n")

@@ -98,12 +98,29 @@ class Bench:
             self.fake.stop()
         self.fake = Supervisor(grace_s=5)
         port = free_port()
-        self.fake.start("fake vlm", [sys.executable, "-m", "alva.testing.fakevlm", "--port", str(port),
-                                     "--stage1-latency", str(l1), "--stage2-latency", str(l2)], log=open(os.devnull, "w"))
+        self.fake.start(
+            "fake vlm",
+            [
+                sys.executable,
+                "-m",
+                "alva.testing.fakevlm",
+                "--port",
+                str(port),
+                "--stage1-latency",
+                str(l1),
+                "--stage2-latency",
+                str(l2),
+            ],
+            log=open(os.devnull, "w"),
+        )
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
             try:
-                httpx.post(f"http://127.0.0.1:{port}/v1/chat/completions", json={"model": "x", "messages": [{"role": "user", "content": "ping"}]}, timeout=5)
+                httpx.post(
+                    f"http://127.0.0.1:{port}/v1/chat/completions",
+                    json={"model": "x", "messages": [{"role": "user", "content": "ping"}]},
+                    timeout=5,
+                )
                 break
             except httpx.HTTPError:
                 time.sleep(0.1)
@@ -111,11 +128,21 @@ class Bench:
 
     def stack(self, workers: int, vlm_url: str, env: dict | None = None, api_processes: int = 1) -> Stack:
         """The API and W workers as P processes x T threads (`alva worker -n P --threads T`)."""
-        environment = clean_env() | {"ALVA_KEY_PREFIX": f"bench{uuid.uuid4().hex[:8]}", "ALVA_LOG_LEVEL": "WARNING"} | (env or {})
+        environment = (
+            clean_env() | {"ALVA_KEY_PREFIX": f"bench{uuid.uuid4().hex[:8]}", "ALVA_LOG_LEVEL": "WARNING"} | (env or {})
+        )
         processes = min(self.args.worker_processes, workers) if workers else 0
-        return start_stack(environment, redis_url=self.redis.url, vlm=vlm_url, workers=processes,
-                           worker_threads=-(-workers // processes) if workers else None, api_processes=api_processes,
-                           log=open(os.devnull, "w"), ready_timeout_s=90, grace_s=20)
+        return start_stack(
+            environment,
+            redis_url=self.redis.url,
+            vlm=vlm_url,
+            workers=processes,
+            worker_threads=-(-workers // processes) if workers else None,
+            api_processes=api_processes,
+            log=open(os.devnull, "w"),
+            ready_timeout_s=90,
+            grace_s=20,
+        )
 
     def close(self):
         if self.fake:
@@ -181,10 +208,19 @@ def latency(b: Bench) -> dict:
         stack.supervisor.stop()
     p50 = percentile(times, 50)
     return {
-        "name": "latency", "workers": workers, "l1_s": l1, "l2_s": l2, "segments": 6, "repeats": repeats,
-        "p50_s": round(p50, 3), "p95_s": round(percentile(times, 95), 3),
-        "limit_s": round(1.15 * (l1 + l2), 3), "critical_path_s": l1 + l2,
-        "sequential_reference_s": round(reference, 3), "speedup": round(reference / p50, 2), "speedup_target": 4.5,
+        "name": "latency",
+        "workers": workers,
+        "l1_s": l1,
+        "l2_s": l2,
+        "segments": 6,
+        "repeats": repeats,
+        "p50_s": round(p50, 3),
+        "p95_s": round(percentile(times, 95), 3),
+        "limit_s": round(1.15 * (l1 + l2), 3),
+        "critical_path_s": l1 + l2,
+        "sequential_reference_s": round(reference, 3),
+        "speedup": round(reference / p50, 2),
+        "speedup_target": 4.5,
         "met": p50 <= 1.15 * (l1 + l2) and reference / p50 >= 4.5,
     }
 
@@ -210,13 +246,23 @@ def throughput(b: Bench) -> dict:
     stage1_calls = sum(len(r["segments"]) for r in results)
     rate = calls / elapsed
     return {
-        "name": "throughput", "workers": workers, "worker_processes": min(b.args.worker_processes, workers), "l1_s": l1, "l2_s": l2, "trajectories": count,
-        "done": sum(r["status"] == "done" for r in results), "vlm_calls": calls, "elapsed_s": round(elapsed, 2),
-        "calls_per_s": round(rate, 2), "limit_calls_per_s": round(workers / l1, 2),
+        "name": "throughput",
+        "workers": workers,
+        "worker_processes": min(b.args.worker_processes, workers),
+        "l1_s": l1,
+        "l2_s": l2,
+        "trajectories": count,
+        "done": sum(r["status"] == "done" for r in results),
+        "vlm_calls": calls,
+        "elapsed_s": round(elapsed, 2),
+        "calls_per_s": round(rate, 2),
+        "limit_calls_per_s": round(workers / l1, 2),
         # Stage-2 calls are shorter than L1, so the ceiling is W / mean call time, not W / L1.
         "ceiling_calls_per_s": round(workers / ((stage1_calls * l1 + (calls - stage1_calls) * l2) / calls), 2),
-        "share_of_limit": round(rate / (workers / l1), 3), "target_share": 0.85,
-        "workers_rss_mb": round(peak_rss, 1), "rss_limit_mb": 3072,
+        "share_of_limit": round(rate / (workers / l1), 3),
+        "target_share": 0.85,
+        "workers_rss_mb": round(peak_rss, 1),
+        "rss_limit_mb": 3072,
         "met": rate >= 0.85 * workers / l1 and peak_rss <= 3072,
     }
 
@@ -257,12 +303,19 @@ def post_time(b: Bench) -> dict:
         stack.supervisor.stop()
     p50, p99 = percentile(times, 50) * 1000, percentile(times, 99) * 1000
     return {
-        "name": "post", "clients": clients, "posts": len(times), "frames": len(frames), "api_processes": b.args.api_processes,
+        "name": "post",
+        "clients": clients,
+        "posts": len(times),
+        "frames": len(frames),
+        "api_processes": b.args.api_processes,
         "serial_p50_ms": round(percentile(serial, 50) * 1000, 1),
         # With every client always waiting on a POST, a request queues behind the others:
         # p50 is bounded below by about clients x serial time / cores.
         "queueing_bound_ms": round(clients * percentile(serial, 50) * 1000 / (os.cpu_count() or 1), 1),
-        "p50_ms": round(p50, 1), "p99_ms": round(p99, 1), "limit_p50_ms": 25, "limit_p99_ms": 100,
+        "p50_ms": round(p50, 1),
+        "p99_ms": round(p99, 1),
+        "limit_p50_ms": 25,
+        "limit_p99_ms": 100,
         "met": p50 <= 25 and p99 <= 100,
     }
 
@@ -279,12 +332,19 @@ def streaming(b: Bench) -> dict:
                 for repeat in range(b.args.stream_repeats):
                     frames, actions, instruction = trajectory(5000 + 10 * length + repeat, length)
                     encoded = jpegs(frames)
-                    aid = client.post("/assess/stream", json={"instruction": instruction, "options": NO_CACHE}).json()["id"]
-                    client.post(f"/assess/{aid}/steps", files=[("frames", ("0.jpg", encoded[0], "image/jpeg"))]).raise_for_status()
+                    aid = client.post("/assess/stream", json={"instruction": instruction, "options": NO_CACHE}).json()[
+                        "id"
+                    ]
+                    client.post(
+                        f"/assess/{aid}/steps", files=[("frames", ("0.jpg", encoded[0], "image/jpeg"))]
+                    ).raise_for_status()
                     for t, action in enumerate(actions):  # the episode runs: one step every step_s
                         began = time.perf_counter()
-                        client.post(f"/assess/{aid}/steps", files=[("frames", (f"{t + 1}.jpg", encoded[t + 1], "image/jpeg"))],
-                                    data={"actions": json.dumps([action])}).raise_for_status()
+                        client.post(
+                            f"/assess/{aid}/steps",
+                            files=[("frames", (f"{t + 1}.jpg", encoded[t + 1], "image/jpeg"))],
+                            data={"actions": json.dumps([action])},
+                        ).raise_for_status()
                         time.sleep(max(0.0, step_s - (time.perf_counter() - began)))
                     began = time.perf_counter()
                     client.post(f"/assess/{aid}/close").raise_for_status()
@@ -297,9 +357,16 @@ def streaming(b: Bench) -> dict:
     limit = 1.2 * (l1 + l2)
     p50 = {n: round(percentile(t, 50), 3) for n, t in rows.items()}
     return {
-        "name": "streaming", "workers": workers, "l1_s": l1, "l2_s": l2, "step_s": step_s, "repeats": b.args.stream_repeats,
-        "close_to_result_p50_s": p50, "close_to_result_max_s": {n: round(max(t), 3) for n, t in rows.items()},
-        "limit_s": round(limit, 3), "met": all(v <= limit for v in p50.values()),
+        "name": "streaming",
+        "workers": workers,
+        "l1_s": l1,
+        "l2_s": l2,
+        "step_s": step_s,
+        "repeats": b.args.stream_repeats,
+        "close_to_result_p50_s": p50,
+        "close_to_result_max_s": {n: round(max(t), 3) for n, t in rows.items()},
+        "limit_s": round(limit, 3),
+        "met": all(v <= limit for v in p50.values()),
     }
 
 
@@ -313,7 +380,9 @@ def cache(b: Bench) -> dict:
     stack = b.stack(workers, vlm)
     frames, actions, instruction = trajectory(77)
     files = [("frames", (f"{i:03d}.jpg", data, "image/jpeg")) for i, data in enumerate(jpegs(frames))]
-    request = httpx.Client().build_request("POST", stack.url + "/assess", files=files, data={"instruction": instruction, "actions": json.dumps(actions)})
+    request = httpx.Client().build_request(
+        "POST", stack.url + "/assess", files=files, data={"instruction": instruction, "actions": json.dumps(actions)}
+    )
     body, headers = request.read(), {"content-type": request.headers["content-type"]}
     post_to_done, accepted_to_done = [], []
     try:
@@ -328,17 +397,28 @@ def cache(b: Bench) -> dict:
                 done = time.perf_counter()
                 post_to_done.append(done - began)
                 accepted_to_done.append(done - accepted)
-                assert result["status"] == "done" and all(s["cached"] for s in result["segments"]) and result["stage2"]["cached"]
+                assert (
+                    result["status"] == "done"
+                    and all(s["cached"] for s in result["segments"])
+                    and result["stage2"]["cached"]
+                )
                 assert result["score"] == first["score"]
             after = client.get("/metrics").text
     finally:
         stack.supervisor.stop()
-    calls = metric_sum(after, "alva_vlm_call_duration_seconds_count") - metric_sum(before, "alva_vlm_call_duration_seconds_count")
+    calls = metric_sum(after, "alva_vlm_call_duration_seconds_count") - metric_sum(
+        before, "alva_vlm_call_duration_seconds_count"
+    )
     p50 = percentile(post_to_done, 50) * 1000
     return {
-        "name": "cache", "workers": workers, "repeats": b.args.repeats, "vlm_calls_on_resubmit": calls,
-        "post_to_done_p50_ms": round(p50, 1), "accepted_to_done_p50_ms": round(percentile(accepted_to_done, 50) * 1000, 1),
-        "limit_ms": 50, "met": calls == 0 and p50 <= 50,
+        "name": "cache",
+        "workers": workers,
+        "repeats": b.args.repeats,
+        "vlm_calls_on_resubmit": calls,
+        "post_to_done_p50_ms": round(p50, 1),
+        "accepted_to_done_p50_ms": round(percentile(accepted_to_done, 50) * 1000, 1),
+        "limit_ms": 50,
+        "met": calls == 0 and p50 <= 50,
     }
 
 
@@ -355,32 +435,92 @@ def markdown(rows: list[dict]) -> str:
     lines = ["| workload | figure | measured | limit | met |", "|---|---|---|---|---|"]
     for r in rows:
         if r["name"] == "latency":
-            lines.append(_row(f"latency (6 segments, W={r['workers']}, L1={r['l1_s']} s, L2={r['l2_s']} s)", "p50 / p95",
-                              f"{r['p50_s']} / {r['p95_s']} s", f"p50 ≤ {r['limit_s']} s", r["p50_s"] <= r["limit_s"]))
-            lines.append(_row("latency", f"speedup over the sequential reference ({r['sequential_reference_s']} s)",
-                              f"{r['speedup']}×", "≥ 4.5×", r["speedup"] >= 4.5))
+            lines.append(
+                _row(
+                    f"latency (6 segments, W={r['workers']}, L1={r['l1_s']} s, L2={r['l2_s']} s)",
+                    "p50 / p95",
+                    f"{r['p50_s']} / {r['p95_s']} s",
+                    f"p50 ≤ {r['limit_s']} s",
+                    r["p50_s"] <= r["limit_s"],
+                )
+            )
+            lines.append(
+                _row(
+                    "latency",
+                    f"speedup over the sequential reference ({r['sequential_reference_s']} s)",
+                    f"{r['speedup']}×",
+                    "≥ 4.5×",
+                    r["speedup"] >= 4.5,
+                )
+            )
         elif r["name"] == "throughput":
-            lines.append(_row(f"throughput ({r['trajectories']} × 50 actions, W={r['workers']}, L1={r['l1_s']} s)",
-                              "VLM calls/s", f"{r['calls_per_s']} ({r['share_of_limit']:.0%} of W/L1)",
-                              f"≥ 85% of {r['limit_calls_per_s']}", r["share_of_limit"] >= 0.85))
-            lines.append(_row("throughput", "workers' resident memory", f"{r['workers_rss_mb']} MB", "≤ 3072 MB",
-                              r["workers_rss_mb"] <= 3072))
+            lines.append(
+                _row(
+                    f"throughput ({r['trajectories']} × 50 actions, W={r['workers']}, L1={r['l1_s']} s)",
+                    "VLM calls/s",
+                    f"{r['calls_per_s']} ({r['share_of_limit']:.0%} of W/L1)",
+                    f"≥ 85% of {r['limit_calls_per_s']}",
+                    r["share_of_limit"] >= 0.85,
+                )
+            )
+            lines.append(
+                _row(
+                    "throughput",
+                    "workers' resident memory",
+                    f"{r['workers_rss_mb']} MB",
+                    "≤ 3072 MB",
+                    r["workers_rss_mb"] <= 3072,
+                )
+            )
         elif r["name"] == "post":
-            lines.append(_row(f"POST of {r['frames']} JPEG frames, {r['clients']} clients, {r['api_processes']} API "
-                              "process(es)", "p50 / p99", f"{r['p50_ms']} / {r['p99_ms']} ms", "25 / 100 ms",
-                              bool(r["met"])))
-            lines.append(_row("POST, one client at a time", "p50 (service time)", f"{r['serial_p50_ms']} ms",
-                              f"(16 clients × this / {os.cpu_count()} cores = {r['queueing_bound_ms']} ms)", "—"))
+            lines.append(
+                _row(
+                    f"POST of {r['frames']} JPEG frames, {r['clients']} clients, {r['api_processes']} API process(es)",
+                    "p50 / p99",
+                    f"{r['p50_ms']} / {r['p99_ms']} ms",
+                    "25 / 100 ms",
+                    bool(r["met"]),
+                )
+            )
+            lines.append(
+                _row(
+                    "POST, one client at a time",
+                    "p50 (service time)",
+                    f"{r['serial_p50_ms']} ms",
+                    f"(16 clients × this / {os.cpu_count()} cores = {r['queueing_bound_ms']} ms)",
+                    "—",
+                )
+            )
         elif r["name"] == "streaming":
             for n, v in r["close_to_result_p50_s"].items():
-                lines.append(_row(f"streaming, {n} actions (a step every {r['step_s']} s, W={r['workers']})",
-                                  "close to result p50", f"{v} s", f"≤ {r['limit_s']} s", v <= r["limit_s"]))
+                lines.append(
+                    _row(
+                        f"streaming, {n} actions (a step every {r['step_s']} s, W={r['workers']})",
+                        "close to result p50",
+                        f"{v} s",
+                        f"≤ {r['limit_s']} s",
+                        v <= r["limit_s"],
+                    )
+                )
         elif r["name"] == "cache":
-            lines.append(_row("cache: identical trajectory resubmitted", "VLM calls",
-                              f"{r['vlm_calls_on_resubmit']:.0f}", "0", r["vlm_calls_on_resubmit"] == 0))
-            lines.append(_row("cache", "POST to done p50 (accepted to done)",
-                              f"{r['post_to_done_p50_ms']} ms ({r['accepted_to_done_p50_ms']} ms)", "≤ 50 ms",
-                              bool(r["met"])))
+            lines.append(
+                _row(
+                    "cache: identical trajectory resubmitted",
+                    "VLM calls",
+                    f"{r['vlm_calls_on_resubmit']:.0f}",
+                    "0",
+                    r["vlm_calls_on_resubmit"] == 0,
+                )
+            )
+            lines.append(
+                _row(
+                    "cache",
+                    "POST to done p50 (accepted to done)",
+                    f"{r['post_to_done_p50_ms']} ms ({r['accepted_to_done_p50_ms']} ms)",
+                    "≤ 50 ms",
+                    bool(r["met"]),
+                )
+            )
     return "\n".join(lines)
 
 
@@ -392,7 +532,9 @@ def main() -> None:
     parser.add_argument("--trajectories", type=int, default=200, help="throughput: trajectories")
     parser.add_argument("--posts", type=int, default=320, help="post: POSTs in all")
     parser.add_argument("--api-processes", type=int, default=2, help="post: uvicorn processes")
-    parser.add_argument("--worker-processes", type=int, default=2, help="W workers run as this many processes x W/P threads")
+    parser.add_argument(
+        "--worker-processes", type=int, default=2, help="W workers run as this many processes x W/P threads"
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "perf")
     args = parser.parse_args()
     bench = Bench(args)

@@ -43,12 +43,28 @@ from alva.testing import ALVA, FakeVLM, Fault, action_names, clean_env, make_fra
 
 ROOT = Path(__file__).resolve().parent.parent
 FAULTS = {"worker": 0.25, "redis": 0.5, "api": 0.75}  # fault -> share of trajectories accepted before it
-VLM_FAULTS = [Fault(status=503), Fault(status=500), Fault(status=429, retry_after="0.2"), Fault(status=429), Fault(reset=True)]
+VLM_FAULTS = [
+    Fault(status=503),
+    Fault(status=500),
+    Fault(status=429, retry_after="0.2"),
+    Fault(status=429),
+    Fault(reset=True),
+]
 
 
 class Soak:
-    def __init__(self, trajectories: int, clients: int, workers: int, fail_share: float, faults: list[str],
-                 vlm_latency_s: float, data_dir: Path, timeout_s: float, seed: int = 0):
+    def __init__(
+        self,
+        trajectories: int,
+        clients: int,
+        workers: int,
+        fail_share: float,
+        faults: list[str],
+        vlm_latency_s: float,
+        data_dir: Path,
+        timeout_s: float,
+        seed: int = 0,
+    ):
         self.n, self.clients, self.workers, self.faults = trajectories, clients, workers, faults
         self.timeout_s, self.data_dir = timeout_s, data_dir
         self.fake = FakeVLM(stage1_latency_s=vlm_latency_s, stage2_latency_s=vlm_latency_s, seed=seed)
@@ -70,11 +86,20 @@ class Soak:
     def env(self) -> dict:
         env = clean_env()
         env.update(
-            ALVA_REDIS_URL=self.redis.url, ALVA_KEY_PREFIX=self.prefix, ALVA_VLM_PROVIDER="openai",
-            ALVA_VLM_BASE_URL=self.fake.base_url, ALVA_VLM_MODEL="fake-vlm", ALVA_VLM_TIMEOUT_S="5",
-            ALVA_VLM_MAX_ATTEMPTS="5", ALVA_VLM_BACKOFF_S="0.05", ALVA_VLM_BACKOFF_MAX_S="0.5",
-            ALVA_JOB_HEARTBEAT_S="1", ALVA_MAINTENANCE_INTERVAL_S="2", ALVA_LOG_LEVEL="WARNING",
-            PYTHONUNBUFFERED="1", PYTHONWARNINGS="ignore",
+            ALVA_REDIS_URL=self.redis.url,
+            ALVA_KEY_PREFIX=self.prefix,
+            ALVA_VLM_PROVIDER="openai",
+            ALVA_VLM_BASE_URL=self.fake.base_url,
+            ALVA_VLM_MODEL="fake-vlm",
+            ALVA_VLM_TIMEOUT_S="5",
+            ALVA_VLM_MAX_ATTEMPTS="5",
+            ALVA_VLM_BACKOFF_S="0.05",
+            ALVA_VLM_BACKOFF_MAX_S="0.5",
+            ALVA_JOB_HEARTBEAT_S="1",
+            ALVA_MAINTENANCE_INTERVAL_S="2",
+            ALVA_LOG_LEVEL="WARNING",
+            PYTHONUNBUFFERED="1",
+            PYTHONWARNINGS="ignore",
         )
         return env
 
@@ -109,7 +134,9 @@ class Soak:
         with self.lock:
             at = len(self.accepted)
         if fault == "worker":
-            (name, victim) = next((n, p) for n, p in self.supervisor.children if n.startswith("worker") and p.poll() is None)
+            (name, victim) = next(
+                (n, p) for n, p in self.supervisor.children if n.startswith("worker") and p.poll() is None
+            )
             os.kill(victim.pid, signal.SIGKILL)
             victim.wait(10)
         elif fault == "redis":
@@ -219,30 +246,60 @@ class Soak:
         calls = self.fake.calls
         latency = sorted(self.latencies) or [0.0]
         return {
-            "trajectories": self.n, "clients": self.clients, "workers": self.workers,
-            "vlm_fail_share": self.fake.fail_share, "faults": self.injected,
-            "accepted": len(self.accepted), "given_up": self.n - len(self.accepted),
+            "trajectories": self.n,
+            "clients": self.clients,
+            "workers": self.workers,
+            "vlm_fail_share": self.fake.fail_share,
+            "faults": self.injected,
+            "accepted": len(self.accepted),
+            "given_up": self.n - len(self.accepted),
             "final_seen_by_clients": dict(seen),
             "final_statuses_in_redis": dict(Counter(records.values())),
             "final_counter_stats_final": stats,
             "records_in_redis": len(records),
             "accepted_with_202_lost": len(set(records) - set(self.accepted)),
-            "lost": len(lost), "stuck": len(stuck), "not_final_for_client": seen.get("not final", 0),
-            "client_errors": dict(self.client_errors), "post_retries": self.post_retries,
+            "lost": len(lost),
+            "stuck": len(stuck),
+            "not_final_for_client": seen.get("not final", 0),
+            "client_errors": dict(self.client_errors),
+            "post_retries": self.post_retries,
             "worker_restarts": self.worker_restarts,
-            "vlm_calls": len(calls), "vlm_faults_injected": sum(1 for c in calls if c.fault is not None),
-            "accepted_to_final_s": {"p50": round(latency[len(latency) // 2], 2),
-                                    "p99": round(latency[int(len(latency) * 0.99)], 2), "max": round(latency[-1], 2)},
-            "wall_s": round(wall_s, 1), "assessments_per_s": round(len(self.accepted) / wall_s, 2),
-            "lost_ids": lost[:20], "stuck_ids": stuck[:20],
+            "vlm_calls": len(calls),
+            "vlm_faults_injected": sum(1 for c in calls if c.fault is not None),
+            "accepted_to_final_s": {
+                "p50": round(latency[len(latency) // 2], 2),
+                "p99": round(latency[int(len(latency) * 0.99)], 2),
+                "max": round(latency[-1], 2),
+            },
+            "wall_s": round(wall_s, 1),
+            "assessments_per_s": round(len(self.accepted) / wall_s, 2),
+            "lost_ids": lost[:20],
+            "stuck_ids": stuck[:20],
         }
 
 
-def run_soak(trajectories: int = 1000, clients: int = 32, workers: int = 4, fail_share: float = 0.1,
-             faults: list[str] | None = None, vlm_latency_s: float = 0.05, timeout_s: float = 1800, seed: int = 0) -> dict:
+def run_soak(
+    trajectories: int = 1000,
+    clients: int = 32,
+    workers: int = 4,
+    fail_share: float = 0.1,
+    faults: list[str] | None = None,
+    vlm_latency_s: float = 0.05,
+    timeout_s: float = 1800,
+    seed: int = 0,
+) -> dict:
     with tempfile.TemporaryDirectory(prefix="alva-soak-") as tmp:
-        soak = Soak(trajectories, clients, workers, fail_share, list(FAULTS) if faults is None else faults,
-                    vlm_latency_s, Path(tmp), timeout_s, seed)
+        soak = Soak(
+            trajectories,
+            clients,
+            workers,
+            fail_share,
+            list(FAULTS) if faults is None else faults,
+            vlm_latency_s,
+            Path(tmp),
+            timeout_s,
+            seed,
+        )
         return soak.run()
 
 
@@ -251,19 +308,27 @@ def main() -> None:
     parser.add_argument("--trajectories", type=int, default=1000)
     parser.add_argument("--clients", type=int, default=32)
     parser.add_argument("--workers", type=int, default=4)
-    parser.add_argument("--fail-share", type=float, default=0.1, help="share of VLM calls that fail (503, 500, 429, reset)")
+    parser.add_argument(
+        "--fail-share", type=float, default=0.1, help="share of VLM calls that fail (503, 500, 429, reset)"
+    )
     parser.add_argument("--faults", default="worker,redis,api", help="comma-separated: worker, redis, api (or none)")
     parser.add_argument("--vlm-latency", type=float, default=0.05, help="seconds per fake VLM call")
     parser.add_argument("--timeout", type=float, default=1800)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "soak.json")
     args = parser.parse_args()
     faults = [] if args.faults == "none" else args.faults.split(",")
-    result = run_soak(args.trajectories, args.clients, args.workers, args.fail_share, faults, args.vlm_latency, args.timeout)
+    result = run_soak(
+        args.trajectories, args.clients, args.workers, args.fail_share, faults, args.vlm_latency, args.timeout
+    )
     result["command"] = "python bench/soak.py " + " ".join(sys.argv[1:])
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps({k: v for k, v in result.items() if k not in ("lost_ids", "stuck_ids")}, indent=2))
-    ok = result["lost"] == 0 and result["stuck"] == 0 and sum(result["final_statuses_in_redis"].values()) == result["records_in_redis"]
+    ok = (
+        result["lost"] == 0
+        and result["stuck"] == 0
+        and sum(result["final_statuses_in_redis"].values()) == result["records_in_redis"]
+    )
     print("PASS: every accepted assessment reached a final status" if ok else "FAIL: assessments lost or stuck")
     sys.exit(0 if ok else 1)
 

@@ -29,19 +29,26 @@ EXIT_OK, EXIT_BAD, EXIT_AUTH, EXIT_PENDING, EXIT_UNREACHABLE, EXIT_INTERRUPTED =
 Url = typer.Option("http://127.0.0.1:8000", "--url", envvar="ALVA_URL", help="The service's base URL (ALVA_URL).")
 ApiKey = typer.Option(None, "--api-key", envvar="ALVA_API_KEY", help="Bearer token, when the service needs one.")
 Concurrency = typer.Option(8, "--concurrency", "-j", min=1, help="Trajectories (or pairs) in flight at once.")
-Timeout = typer.Option(900.0, "--timeout", help="Seconds to wait for one trajectory's result before leaving it pending.")
+Timeout = typer.Option(
+    900.0, "--timeout", help="Seconds to wait for one trajectory's result before leaving it pending."
+)
 Progress = typer.Option(None, "--progress/--no-progress", help="Progress bars [default: when stderr is a terminal].")
 Cache = typer.Option(
-    None, "--cache/--no-cache",
+    None,
+    "--cache/--no-cache",
     help="Send options.cache: --no-cache asks the service for fresh VLM answers, not its cached ones for identical "
     "inputs [default: the service's]. Cached answers are left out of the latencies either way.",
 )
 Opponents = typer.Option(
-    None, "--opponents", min=1,
+    None,
+    "--opponents",
+    min=1,
     help="Pairwise mode: compare each trajectory with about K others of its instruction, drawn without the labels "
     "[default: every pair of an instruction, n(n-1)/2 calls].",
 )
-PollWait = typer.Option(5.0, "--poll-wait", min=0.1, help="Seconds each GET ?wait= holds (Ctrl-C waits for at most this).")
+PollWait = typer.Option(
+    5.0, "--poll-wait", min=0.1, help="Seconds each GET ?wait= holds (Ctrl-C waits for at most this)."
+)
 
 
 def _err(text: str) -> None:
@@ -89,23 +96,46 @@ def collect(
     workspaces: str = typer.Option(
         "PickupPutNext,OpenPickup,KeyUnlock,GoToPickup", "--workspaces", help="Comma-separated workspace names."
     ),
-    tasks: Optional[int] = typer.Option(None, "--tasks", min=1, max=10,
-                                        help="Tasks per workspace, of the ten fixed ones [3; --from-checkpoints: all ten]."),
-    per_outcome: int = typer.Option(2, "--per-outcome", min=1, help="Trajectories per task of each outcome: success, partial, failure."),
+    tasks: Optional[int] = typer.Option(
+        None,
+        "--tasks",
+        min=1,
+        max=10,
+        help="Tasks per workspace, of the ten fixed ones [3; --from-checkpoints: all ten].",
+    ),
+    per_outcome: int = typer.Option(
+        2, "--per-outcome", min=1, help="Trajectories per task of each outcome: success, partial, failure."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of every roll-out (a collection is reproducible)."),
-    max_attempts: int = typer.Option(40, "--max-attempts", min=1, help="Most roll-outs per task to fill the outcome classes."),
-    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, help="Episode step limit [default: the workspace's, 48]."),
-    tile_size: int = typer.Option(32, "--tile-size", min=4, help="Pixels per grid tile; frames are 7 tiles square (32: 224x224)."),
-    name: Optional[str] = typer.Option(None, "--name", help="The data set's name in runs and reports [the folder's name]."),
+    max_attempts: int = typer.Option(
+        40, "--max-attempts", min=1, help="Most roll-outs per task to fill the outcome classes."
+    ),
+    max_steps: Optional[int] = typer.Option(
+        None, "--max-steps", min=1, help="Episode step limit [default: the workspace's, 48]."
+    ),
+    tile_size: int = typer.Option(
+        32, "--tile-size", min=4, help="Pixels per grid tile; frames are 7 tiles square (32: 224x224)."
+    ),
+    name: Optional[str] = typer.Option(
+        None, "--name", help="The data set's name in runs and reports [the folder's name]."
+    ),
     force: bool = typer.Option(False, "--force", help="Write into a folder that already holds a data set."),
     from_checkpoints: Optional[list[Path]] = typer.Option(
-        None, "--from-checkpoints",
+        None,
+        "--from-checkpoints",
         help="The paper's data: roll out the policies a trainer run kept at several training stages (RUN_DIR/snapshots/, "
         "or its checkpoint.pt), natural mix of outcomes. A run folder or a folder of run folders; repeatable. "
         "Without it: the balanced set of graded controllers.",
     ),
-    per_workspace: int = typer.Option(500, "--per-workspace", min=1, help="--from-checkpoints: trajectories per workspace (the paper: about 500)."),
-    max_stages: Optional[int] = typer.Option(None, "--max-stages", min=1, help="--from-checkpoints: use at most this many snapshots per run, spread evenly [all]."),
+    per_workspace: int = typer.Option(
+        500, "--per-workspace", min=1, help="--from-checkpoints: trajectories per workspace (the paper: about 500)."
+    ),
+    max_stages: Optional[int] = typer.Option(
+        None,
+        "--max-stages",
+        min=1,
+        help="--from-checkpoints: use at most this many snapshots per run, spread evenly [all].",
+    ),
     progress: Optional[bool] = Progress,
 ) -> None:
     """Roll out controllers on the BabyAI workspaces (graded, balanced; or trained policies at several stages); write .npz files and labels."""
@@ -119,11 +149,29 @@ def collect(
     names = [w.strip() for w in workspaces.split(",") if w.strip()]
     try:
         if from_checkpoints:
-            entries, warnings = collect_from_checkpoints(out, list(from_checkpoints), per_workspace, seed, max_stages,
-                                                         _progress(progress), name=name, tasks=tasks)
+            entries, warnings = collect_from_checkpoints(
+                out,
+                list(from_checkpoints),
+                per_workspace,
+                seed,
+                max_stages,
+                _progress(progress),
+                name=name,
+                tasks=tasks,
+            )
         else:
-            entries, warnings = do_collect(out, names, tasks or 3, per_outcome, seed, max_attempts, max_steps, tile_size,
-                                           _progress(progress), name=name)
+            entries, warnings = do_collect(
+                out,
+                names,
+                tasks or 3,
+                per_outcome,
+                seed,
+                max_attempts,
+                max_steps,
+                tile_size,
+                _progress(progress),
+                name=name,
+            )
     except ValueError as exc:
         _err(str(exc))
         raise typer.Exit(EXIT_BAD)
@@ -183,14 +231,40 @@ def _finish(summaries: list, what: str = "trajectories") -> int:
     return code
 
 
-def _run_one(ds, out: Path, client, config, concurrency, timeout, retry_failed, pairwise, seed, progress, poll_wait,
-             cache: Optional[bool] = None, opponents: Optional[int] = None) -> int:
+def _run_one(
+    ds,
+    out: Path,
+    client,
+    config,
+    concurrency,
+    timeout,
+    retry_failed,
+    pairwise,
+    seed,
+    progress,
+    poll_wait,
+    cache: Optional[bool] = None,
+    opponents: Optional[int] = None,
+) -> int:
     from evaluation.runner import run_assessments, run_pairs
 
-    extra = {k: v for k, v in {"cache": cache, "scene": ds.info.get("scene")}.items() if v is not None}  # scene: dataset.json
+    extra = {
+        k: v for k, v in {"cache": cache, "scene": ds.info.get("scene")}.items() if v is not None
+    }  # scene: dataset.json
     try:
-        summary = run_assessments(ds, out, client, config, concurrency, timeout, retry_failed, progress, poll_wait,
-                                  log=_err, extra_options=extra)
+        summary = run_assessments(
+            ds,
+            out,
+            client,
+            config,
+            concurrency,
+            timeout,
+            retry_failed,
+            progress,
+            poll_wait,
+            log=_err,
+            extra_options=extra,
+        )
     except ValueError as exc:
         _err(str(exc))
         return EXIT_BAD
@@ -199,7 +273,9 @@ def _run_one(ds, out: Path, client, config, concurrency, timeout, retry_failed, 
     if code not in (EXIT_OK, EXIT_PENDING) or not pairwise:
         return code
     try:
-        pairs = run_pairs(out, client, concurrency, timeout, seed, opponents, retry_failed, progress, poll_wait, log=_err)
+        pairs = run_pairs(
+            out, client, concurrency, timeout, seed, opponents, retry_failed, progress, poll_wait, log=_err
+        )
     except ValueError as exc:
         _err(str(exc))
         return EXIT_BAD
@@ -234,8 +310,21 @@ def run(
     out = out or Path("runs") / "eval" / ds.name / config.name
     client = _client(url, api_key, concurrency)
     try:
-        code = _run_one(ds, out, client, config, concurrency, timeout, retry_failed, pairwise, seed, _progress(progress), poll_wait, cache,
-                        opponents)
+        code = _run_one(
+            ds,
+            out,
+            client,
+            config,
+            concurrency,
+            timeout,
+            retry_failed,
+            pairwise,
+            seed,
+            _progress(progress),
+            poll_wait,
+            cache,
+            opponents,
+        )
     finally:
         client.close()
     raise typer.Exit(code)
@@ -260,10 +349,16 @@ def sweep_configs(segment_lengths: list[int], base_length: int, ablations: bool)
 def sweep(
     dataset: Path = typer.Argument(..., help="A data set folder."),
     url: str = Url,
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Sweep folder, one run folder per configuration [runs/eval/<data set>]."),
-    segment_lengths: str = typer.Option("5,10,20", "--segment-lengths", help="Segment lengths F to sweep (with actions and timesteps)."),
+    out: Optional[Path] = typer.Option(
+        None, "--out", "-o", help="Sweep folder, one run folder per configuration [runs/eval/<data set>]."
+    ),
+    segment_lengths: str = typer.Option(
+        "5,10,20", "--segment-lengths", help="Segment lengths F to sweep (with actions and timesteps)."
+    ),
     base_length: int = typer.Option(10, "--base-segment-length", min=2, help="F of the base run and of the ablations."),
-    ablations: bool = typer.Option(True, "--ablations/--no-ablations", help="Also video only, + timesteps, + actions at the base F."),
+    ablations: bool = typer.Option(
+        True, "--ablations/--no-ablations", help="Also video only, + timesteps, + actions at the base F."
+    ),
     pairwise: bool = typer.Option(True, "--pairwise/--no-pairwise", help="Pairwise preferences on the base run."),
     seed: int = typer.Option(0, "--seed", help="Seed of which trajectory of a pair is shown as A."),
     report: bool = typer.Option(True, "--report/--no-report", help="Write the report to <out>/report when done."),
@@ -286,17 +381,41 @@ def sweep(
     configs = sweep_configs(lengths, base_length, ablations)
     out = out or Path("runs") / "eval" / ds.name
     out.mkdir(parents=True, exist_ok=True)
-    (out / "sweep.json").write_text(json.dumps({
-        "dataset": str(ds.root), "base": RunConfig(base_length).name,
-        "runs": [c.name for c in configs], "updated_at": now(),
-    }, indent=2) + "\n")
+    (out / "sweep.json").write_text(
+        json.dumps(
+            {
+                "dataset": str(ds.root),
+                "base": RunConfig(base_length).name,
+                "runs": [c.name for c in configs],
+                "updated_at": now(),
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     client = _client(url, api_key, concurrency)
     code = EXIT_OK
     try:
         for config in configs:
             with_pairs = pairwise and config == RunConfig(base_length)
-            code = max(code, _run_one(ds, out / config.name, client, config, concurrency, timeout, retry_failed,
-                                      with_pairs, seed, _progress(progress), poll_wait, cache, opponents))
+            code = max(
+                code,
+                _run_one(
+                    ds,
+                    out / config.name,
+                    client,
+                    config,
+                    concurrency,
+                    timeout,
+                    retry_failed,
+                    with_pairs,
+                    seed,
+                    _progress(progress),
+                    poll_wait,
+                    cache,
+                    opponents,
+                ),
+            )
             if code not in (EXIT_OK, EXIT_PENDING):
                 raise typer.Exit(code)
     finally:
@@ -314,17 +433,23 @@ def sweep(
 def report_cmd(
     runs: list[Path] = typer.Argument(..., help="Run folders, or sweep folders holding run folders."),
     out: Path = typer.Option(Path("report"), "--out", "-o", help="Folder for report.md, metrics.json and figures/."),
-    base: Optional[str] = typer.Option(None, "--base", help="The run of the per-workspace tables [F10-both, if present]."),
+    base: Optional[str] = typer.Option(
+        None, "--base", help="The run of the per-workspace tables [F10-both, if present]."
+    ),
     title: Optional[str] = typer.Option(None, "--title", help="The report's title."),
     note: Optional[list[str]] = typer.Option(None, "--note", help="A paragraph under the title (repeatable)."),
-    all_confusions: bool = typer.Option(False, "--all-confusions", help="A confusion-matrix figure for every run, not only the base."),
+    all_confusions: bool = typer.Option(
+        False, "--all-confusions", help="A confusion-matrix figure for every run, not only the base."
+    ),
 ) -> None:
     """Write the Markdown report (tables of the paper), PNG figures and metrics.json."""
     _need("matplotlib")
     from evaluation.report import build_report
 
     try:
-        path = build_report(list(runs), out, base=base, title=title, notes=list(note or []), all_confusions=all_confusions)
+        path = build_report(
+            list(runs), out, base=base, title=title, notes=list(note or []), all_confusions=all_confusions
+        )
     except (FileNotFoundError, ValueError) as exc:
         _err(str(exc))
         raise typer.Exit(EXIT_BAD)
@@ -333,28 +458,58 @@ def report_cmd(
 
 def reproduce(
     out: Path = typer.Argument(Path("runs/reproduce"), help="The run folder (resumable: rerun the same command)."),
-    smoke: bool = typer.Option(False, "--smoke", help="The whole path in minutes, here: own stack on the simulated (mock) VLM, "
-                               "tiny budgets, tiny random baselines; the report says so everywhere."),
-    url: Optional[str] = typer.Option(None, "--url", envvar="ALVA_URL", help="A running service (default: start one "
-                                      "here, as `alva up` does, on the VLM that the ALVA_VLM_ variables configure)."),
+    smoke: bool = typer.Option(
+        False,
+        "--smoke",
+        help="The whole path in minutes, here: own stack on the simulated (mock) VLM, "
+        "tiny budgets, tiny random baselines; the report says so everywhere.",
+    ),
+    url: Optional[str] = typer.Option(
+        None,
+        "--url",
+        envvar="ALVA_URL",
+        help="A running service (default: start one "
+        "here, as `alva up` does, on the VLM that the ALVA_VLM_ variables configure).",
+    ),
     api_key: Optional[str] = ApiKey,
-    preset: Optional[str] = typer.Option(None, "--preset", help="Training budget: paper (500k env steps; 800k for the "
-                                         "hardest workspace) or quick [paper; --smoke: its own tiny budget]."),
-    workspaces: Optional[str] = typer.Option(None, "--workspaces", help="Comma-separated [the four BabyAI workspaces]."),
+    preset: Optional[str] = typer.Option(
+        None,
+        "--preset",
+        help="Training budget: paper (500k env steps; 800k for the "
+        "hardest workspace) or quick [paper; --smoke: its own tiny budget].",
+    ),
+    workspaces: Optional[str] = typer.Option(
+        None, "--workspaces", help="Comma-separated [the four BabyAI workspaces]."
+    ),
     seeds: Optional[str] = typer.Option(None, "--seeds", help="Training seeds, comma-separated [0,1,2; --smoke: 0,1]."),
     evaluators: Optional[str] = typer.Option(None, "--evaluators", help="Of oracle, alva, clip, r3m, roboclip [all]."),
-    evaluator_model: Optional[list[str]] = typer.Option(None, "--evaluator-model", help="A baseline's weights: NAME=HUB_ID_OR_PATH, "
-                                                        "e.g. clip=openai/clip-vit-base-patch32 (repeatable)."),
-    per_workspace: Optional[int] = typer.Option(None, "--per-workspace", min=1, help="Trajectories per workspace [500; --smoke: 12]."),
-    tasks: Optional[int] = typer.Option(None, "--tasks", min=1, max=10, help="Tasks per workspace in the data set [10; --smoke: 3]."),
-    max_stages: Optional[int] = typer.Option(None, "--max-stages", min=1, help="Policy snapshots per run to collect from [all]."),
+    evaluator_model: Optional[list[str]] = typer.Option(
+        None,
+        "--evaluator-model",
+        help="A baseline's weights: NAME=HUB_ID_OR_PATH, e.g. clip=openai/clip-vit-base-patch32 (repeatable).",
+    ),
+    per_workspace: Optional[int] = typer.Option(
+        None, "--per-workspace", min=1, help="Trajectories per workspace [500; --smoke: 12]."
+    ),
+    tasks: Optional[int] = typer.Option(
+        None, "--tasks", min=1, max=10, help="Tasks per workspace in the data set [10; --smoke: 3]."
+    ),
+    max_stages: Optional[int] = typer.Option(
+        None, "--max-stages", min=1, help="Policy snapshots per run to collect from [all]."
+    ),
     balanced: bool = typer.Option(False, "--balanced", help="Collect the balanced set of graded controllers instead."),
     segment_lengths: str = typer.Option("5,10,20", "--segment-lengths", help="Segment lengths F of the sweep."),
-    opponents: Optional[int] = typer.Option(None, "--opponents", min=1, help="Preference mode: comparisons per trajectory "
-                                            "[8; --smoke: every pair of an instruction]."),
+    opponents: Optional[int] = typer.Option(
+        None,
+        "--opponents",
+        min=1,
+        help="Preference mode: comparisons per trajectory [8; --smoke: every pair of an instruction].",
+    ),
     concurrency: int = Concurrency,
     timeout: float = Timeout,
-    train_jobs: Optional[int] = typer.Option(None, "--train-jobs", min=1, help="Training runs at once [1; --smoke: 2]."),
+    train_jobs: Optional[int] = typer.Option(
+        None, "--train-jobs", min=1, help="Training runs at once [1; --smoke: 2]."
+    ),
     report_dir: Optional[Path] = typer.Option(None, "--report-dir", help="Where the report goes [OUT/report]."),
     progress: Optional[bool] = Progress,
 ) -> None:
@@ -391,7 +546,9 @@ def reproduce(
     for item in evaluator_model or []:
         name, _, model = item.partition("=")
         if name not in BASELINES or not model:
-            raise typer.BadParameter(f"--evaluator-model {item!r}: NAME=HUB_ID_OR_PATH with NAME one of {', '.join(BASELINES)}")
+            raise typer.BadParameter(
+                f"--evaluator-model {item!r}: NAME=HUB_ID_OR_PATH with NAME one of {', '.join(BASELINES)}"
+            )
         plan.evaluator_models[name] = model
     plan.per_workspace = per_workspace or plan.per_workspace
     plan.tasks = tasks or plan.tasks
@@ -407,13 +564,27 @@ def reproduce(
         stack_env["ALVA_VLM_PROVIDER"] = "mock"
     elif not url:
         if not os.environ.get("ALVA_VLM_PROVIDER"):
-            _err("no VLM: pass --url of a running service, or set ALVA_VLM_PROVIDER (and ALVA_VLM_MODEL, ...) so that "
-                 "reproduce starts the service itself; `--smoke` runs on a simulated VLM")
+            _err(
+                "no VLM: pass --url of a running service, or set ALVA_VLM_PROVIDER (and ALVA_VLM_MODEL, ...) so that "
+                "reproduce starts the service itself; `--smoke` runs on a simulated VLM"
+            )
             raise typer.Exit(EXIT_BAD)
         stack_env = dict(os.environ)
-    command = "alva reproduce " + shlex.join(sys.argv[2:] if len(sys.argv) > 1 and sys.argv[1] == "reproduce" else sys.argv[1:])
-    repro = Reproduction(plan, out, url=url, api_key=api_key, concurrency=concurrency, timeout_s=timeout,
-                         train_jobs=train_jobs or (2 if smoke else 1), report_dir=report_dir, command=command, progress=_progress(progress))
+    command = "alva reproduce " + shlex.join(
+        sys.argv[2:] if len(sys.argv) > 1 and sys.argv[1] == "reproduce" else sys.argv[1:]
+    )
+    repro = Reproduction(
+        plan,
+        out,
+        url=url,
+        api_key=api_key,
+        concurrency=concurrency,
+        timeout_s=timeout,
+        train_jobs=train_jobs or (2 if smoke else 1),
+        report_dir=report_dir,
+        command=command,
+        progress=_progress(progress),
+    )
     try:
         repro.run(stack_env)
     except ReproduceError as exc:

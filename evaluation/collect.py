@@ -150,8 +150,9 @@ def collect(
     return entries, warnings
 
 
-def _collect_task(out: Path, env, ws: str, wi: int, task: int, per_outcome: int, seed: int, max_attempts: int,
-                  bar) -> tuple[list[dict], list[str]]:
+def _collect_task(
+    out: Path, env, ws: str, wi: int, task: int, per_outcome: int, seed: int, max_attempts: int, bar
+) -> tuple[list[dict], list[str]]:
     """Roll out controllers on one task until it has `per_outcome` trajectories of every outcome
     (or `max_attempts` roll-outs); writes them; returns (index entries, warnings)."""
     entries: list[dict] = []
@@ -227,7 +228,6 @@ def describe(entries: list[dict]) -> str:
     return "\n".join(lines)
 
 
-
 # --- the paper's data: controllers at different training stages ------------------------------
 
 
@@ -235,11 +235,19 @@ def find_policy_runs(paths: list[Path]) -> list[Path]:
     """Trainer run folders (config.json + snapshots/ or checkpoint.pt), given or anywhere below."""
     found: list[Path] = []
     for p in map(Path, paths):
-        candidates = [p] if (p / "config.json").is_file() else sorted(c.parent for c in p.rglob("config.json")) if p.is_dir() else []
+        candidates = (
+            [p]
+            if (p / "config.json").is_file()
+            else sorted(c.parent for c in p.rglob("config.json"))
+            if p.is_dir()
+            else []
+        )
         runs = [c for c in candidates if (c / "snapshots").is_dir() or (c / "checkpoint.pt").is_file()]
         if not runs:
-            raise ValueError(f"{p}: no trainer run folder here (config.json with snapshots/ or checkpoint.pt); "
-                             "train with `alva train --set snapshots=true` to keep the policy of every evaluation point")
+            raise ValueError(
+                f"{p}: no trainer run folder here (config.json with snapshots/ or checkpoint.pt); "
+                "train with `alva train --set snapshots=true` to keep the policy of every evaluation point"
+            )
         found += runs
     return list(dict.fromkeys(found))
 
@@ -269,7 +277,9 @@ class Policy:
         self.spec = FeatureSpec.from_dict(state["spec"])
         self.tokenizer = MissionTokenizer(cfg.mission_max_len, cfg.hash_buckets)
         self.cfg = cfg
-        self.env_steps = int(state.get("counters", {}).get("env_steps") or (state.get("metrics") or {}).get("env_steps") or 0)
+        self.env_steps = int(
+            state.get("counters", {}).get("env_steps") or (state.get("metrics") or {}).get("env_steps") or 0
+        )
         self.success_rate = (state.get("metrics") or {}).get("success_rate")
         self.agent: Any = None  # an IQLAgent once bound to the env's action count
         self._state = state
@@ -299,8 +309,12 @@ def rollout_policy(env, policy: Policy, task: int, seed: int, generator) -> dict
         action = int(policy.agent.act(ctx, temperature=policy.cfg.sample_temperature, generator=generator)[0])
         obs, _, terminated, truncated, info = env.step(action)
         rec.step(action, obs)
-    return {"frames": np.stack(rec.frames), "actions": [names[a] for a in rec.actions], "info": info,
-            "instruction": rec.mission}
+    return {
+        "frames": np.stack(rec.frames),
+        "actions": [names[a] for a in rec.actions],
+        "info": info,
+        "instruction": rec.mission,
+    }
 
 
 def collect_from_checkpoints(
@@ -330,8 +344,11 @@ def collect_from_checkpoints(
         cfg = config_from_dict(json.loads((run / "config.json").read_text()))
         for stage in policy_stages(run, max_stages):
             by_workspace.setdefault(cfg.workspace, []).append((cfg, stage))
-    warnings = [f"{run}: no snapshots/, only its last checkpoint (one training stage); train with --set snapshots=true"
-                for run in runs if not (run / "snapshots").is_dir()]
+    warnings = [
+        f"{run}: no snapshots/, only its last checkpoint (one training stage); train with --set snapshots=true"
+        for run in runs
+        if not (run / "snapshots").is_dir()
+    ]
     entries: list[dict] = []
     stages_info: dict[str, list[dict]] = {}
     with tqdm(total=per_workspace * len(by_workspace), unit="traj", desc="collect", disable=not progress) as bar:
@@ -345,29 +362,51 @@ def collect_from_checkpoints(
                 num_tasks = tasks
             for p in policies:
                 p.bind(int(env.action_space.n))  # type: ignore[attr-defined]  # a Discrete space
-            stages_info[ws] = [{"file": str(p.path), "env_steps": p.env_steps, "success_rate": p.success_rate} for p in policies]
+            stages_info[ws] = [
+                {"file": str(p.path), "env_steps": p.env_steps, "success_rate": p.success_rate} for p in policies
+            ]
             ws_name = ws.split("/")[-1].removesuffix("-v0")
             for k in range(per_workspace):
                 policy, task = policies[k % len(policies)], (k // len(policies)) % num_tasks
                 episode_seed = _seed(seed, wi, task, k)
                 episode = rollout_policy(env, policy, task, episode_seed, torch.Generator().manual_seed(episode_seed))
                 final = episode["info"]
-                label = {"workspace": ws_name, "task": task, "subtasks_done": int(final["subtasks_done"]),
-                         "num_subtasks": len(final["subtasks"]), "success": bool(final["success"])}
+                label = {
+                    "workspace": ws_name,
+                    "task": task,
+                    "subtasks_done": int(final["subtasks_done"]),
+                    "num_subtasks": len(final["subtasks"]),
+                    "success": bool(final["success"]),
+                }
                 tid = f"{ws_name}-{k:04d}"
                 rel = f"trajectories/{tid}.npz"
                 write_trajectory(out / rel, episode["frames"], episode["actions"], episode["instruction"])
-                entries.append({"id": tid, "file": rel, **label, "instruction": episode["instruction"],
-                                "subtasks": list(final["subtasks"]), "num_actions": len(episode["actions"]),
-                                "controller": f"policy@{policy.env_steps}", "stage_env_steps": policy.env_steps,
-                                "checkpoint": policy.path.name, "seed": episode_seed})
+                entries.append(
+                    {
+                        "id": tid,
+                        "file": rel,
+                        **label,
+                        "instruction": episode["instruction"],
+                        "subtasks": list(final["subtasks"]),
+                        "num_actions": len(episode["actions"]),
+                        "controller": f"policy@{policy.env_steps}",
+                        "stage_env_steps": policy.env_steps,
+                        "checkpoint": policy.path.name,
+                        "seed": episode_seed,
+                    }
+                )
                 bar.update(1)
             env.close()
     about = {
         "name": name or out.name,
         "source": "alva eval collect --from-checkpoints (trainer policies at several training stages)",
-        "params": {"runs": [str(r) for r in runs], "per_workspace": per_workspace, "seed": seed, "max_stages": max_stages,
-                   "tasks": tasks},
+        "params": {
+            "runs": [str(r) for r in runs],
+            "per_workspace": per_workspace,
+            "seed": seed,
+            "max_stages": max_stages,
+            "tasks": tasks,
+        },
         "stages": stages_info,
         "count": len(entries),
     }

@@ -78,9 +78,7 @@ def binary_metrics(records: list[dict], success_score: int = SUCCESS_SCORE) -> d
         "fpr": _ratio(fp, fp + tn),
         "invalid_share": _ratio(statuses["invalid"], statuses["done"] + statuses["invalid"]),
         "mean_score": float(np.mean(scores)) if scores else None,
-        "mean_score_by_subtasks": {
-            k: {"n": len(v), "mean": float(np.mean(v))} for k, v in sorted(by_progress.items())
-        },
+        "mean_score_by_subtasks": {k: {"n": len(v), "mean": float(np.mean(v))} for k, v in sorted(by_progress.items())},
         "score_histogram": {s: scores.count(s) for s in range(4)},
     }
 
@@ -201,7 +199,11 @@ def preference_metrics(pairs: list[dict]) -> dict:
     failed = sum(p["status"] in ("failed", "rejected") for p in scored)
     correct = sum(p["preferred"] == _better(p) for p in done)
     answered = len(done) + invalid
-    latency = [p["result"]["latency_s"] for p in done + [p for p in scored if p["status"] == "invalid"] if p.get("result") and p["result"].get("latency_s") is not None]
+    latency = [
+        p["result"]["latency_s"]
+        for p in done + [p for p in scored if p["status"] == "invalid"]
+        if p.get("result") and p["result"].get("latency_s") is not None
+    ]
     e2e = [s for p in scored if p.get("result") and (s := service_seconds(p["result"])) is not None]
     prefers_a = sum(p["preferred"] == "a" for p in done)
     return {
@@ -282,14 +284,21 @@ def preference_classification(pairs: list[dict]) -> dict:
     records = []
     for tid, v in sorted(preference_verdicts(pairs).items()):
         decided = v["won"] + v["lost"]
-        records.append({
-            "id": tid,
-            "status": "done" if decided else "invalid",
-            "score": (SUCCESS_SCORE if v["lost"] == 0 else 0) if decided else None,
-            "label": v["label"],
-        })
-    return {**evaluative_metrics(records), "trajectories": len(records),
-            "comparisons_per_trajectory": _ratio(sum(2 for p in pairs if p["status"] not in ("failed", "rejected")), len(records))}
+        records.append(
+            {
+                "id": tid,
+                "status": "done" if decided else "invalid",
+                "score": (SUCCESS_SCORE if v["lost"] == 0 else 0) if decided else None,
+                "label": v["label"],
+            }
+        )
+    return {
+        **evaluative_metrics(records),
+        "trajectories": len(records),
+        "comparisons_per_trajectory": _ratio(
+            sum(2 for p in pairs if p["status"] not in ("failed", "rejected")), len(records)
+        ),
+    }
 
 
 def stage_latency_by_backbone(records: list[dict]) -> dict[str, dict]:
@@ -314,6 +323,11 @@ def stage_latency_by_backbone(records: list[dict]) -> dict[str, dict]:
     out = {}
     for backbone, g in sorted(groups.items()):
         s1, s2 = float(np.mean(g["stage1"])), float(np.mean(g["stage2"]))
-        out[backbone] = {"n": len(g["stage1"]), "stage1_s": s1, "stage2_s": s2, "total_s": s1 + s2,
-                         "stage1_share": _ratio(s1, s1 + s2)}
+        out[backbone] = {
+            "n": len(g["stage1"]),
+            "stage1_s": s1,
+            "stage2_s": s2,
+            "total_s": s1 + s2,
+            "stage1_share": _ratio(s1, s1 + s2),
+        }
     return out

@@ -13,16 +13,41 @@ from __future__ import annotations
 TABLE2_SOURCE = "Table 2 (Section 5.4): maximum task-completion rates, mean ± std"
 TABLE2_WORKSPACES = ("Kitchen", "Bathroom", "Living Room", "Bedroom")
 TABLE2: dict[str, dict[str, tuple[float, float]]] = {
-    "oracle": {"Kitchen": (79.0, 2.0), "Bathroom": (87.0, 6.0), "Living Room": (70.0, 2.0), "Bedroom": (65.0, 3.0),
-               "Average": (75.3, 3.3)},
-    "clip": {"Kitchen": (6.0, 7.0), "Bathroom": (0.0, 0.0), "Living Room": (0.0, 0.0), "Bedroom": (6.0, 2.0),
-             "Average": (3.0, 2.3)},
-    "r3m": {"Kitchen": (11.0, 3.0), "Bathroom": (34.0, 9.0), "Living Room": (32.0, 8.0), "Bedroom": (18.0, 2.0),
-            "Average": (23.8, 5.5)},
-    "roboclip": {"Kitchen": (26.0, 5.0), "Bathroom": (36.0, 10.0), "Living Room": (30.0, 5.0), "Bedroom": (25.0, 4.0),
-                 "Average": (29.3, 6.0)},
-    "alva": {"Kitchen": (68.0, 1.0), "Bathroom": (70.0, 6.0), "Living Room": (50.0, 0.0), "Bedroom": (43.0, 4.0),
-             "Average": (57.8, 2.8)},
+    "oracle": {
+        "Kitchen": (79.0, 2.0),
+        "Bathroom": (87.0, 6.0),
+        "Living Room": (70.0, 2.0),
+        "Bedroom": (65.0, 3.0),
+        "Average": (75.3, 3.3),
+    },
+    "clip": {
+        "Kitchen": (6.0, 7.0),
+        "Bathroom": (0.0, 0.0),
+        "Living Room": (0.0, 0.0),
+        "Bedroom": (6.0, 2.0),
+        "Average": (3.0, 2.3),
+    },
+    "r3m": {
+        "Kitchen": (11.0, 3.0),
+        "Bathroom": (34.0, 9.0),
+        "Living Room": (32.0, 8.0),
+        "Bedroom": (18.0, 2.0),
+        "Average": (23.8, 5.5),
+    },
+    "roboclip": {
+        "Kitchen": (26.0, 5.0),
+        "Bathroom": (36.0, 10.0),
+        "Living Room": (30.0, 5.0),
+        "Bedroom": (25.0, 4.0),
+        "Average": (29.3, 6.0),
+    },
+    "alva": {
+        "Kitchen": (68.0, 1.0),
+        "Bathroom": (70.0, 6.0),
+        "Living Room": (50.0, 0.0),
+        "Bedroom": (43.0, 4.0),
+        "Average": (57.8, 2.8),
+    },
 }
 
 # Table 3 (Section 5.5, ablations): evaluative scoring, mean ± std over the four environments.

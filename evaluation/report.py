@@ -27,7 +27,14 @@ from evaluation.metrics import (
 )
 from evaluation.runner import ABLATION_LABELS, ABLATIONS, RunConfig, RunStore
 
-METRIC_NAMES = {"accuracy": "accuracy", "precision": "precision", "recall": "recall", "f1": "F1", "fpr": "FPR", "invalid_share": "invalid"}
+METRIC_NAMES = {
+    "accuracy": "accuracy",
+    "precision": "precision",
+    "recall": "recall",
+    "f1": "F1",
+    "fpr": "FPR",
+    "invalid_share": "invalid",
+}
 
 
 @dataclass
@@ -133,10 +140,16 @@ def pooled_row(m: dict) -> list[str]:
 
 def table3(runs: list[Run], metrics: dict, base: Run) -> str:
     """The ablations at the base F, as Table 3: mean ± std over workspaces, then the pooled figures."""
-    rows = [[ABLATION_LABELS[r.config.ablation]] + across_row(metrics[r.name]["evaluative"])
-            for r in runs if r.config.segment_length == base.config.segment_length]
-    pooled = [[ABLATION_LABELS[r.config.ablation] + " (pooled)"] + pooled_row(metrics[r.name]["evaluative"])
-              for r in runs if r.config.segment_length == base.config.segment_length]
+    rows = [
+        [ABLATION_LABELS[r.config.ablation]] + across_row(metrics[r.name]["evaluative"])
+        for r in runs
+        if r.config.segment_length == base.config.segment_length
+    ]
+    pooled = [
+        [ABLATION_LABELS[r.config.ablation] + " (pooled)"] + pooled_row(metrics[r.name]["evaluative"])
+        for r in runs
+        if r.config.segment_length == base.config.segment_length
+    ]
     return table(["configuration"] + PAPER_HEADER, rows + pooled)
 
 
@@ -146,8 +159,12 @@ def table4(base: Run, metrics: dict) -> str | None:
     if "preference_classification" not in m:
         return None
     p, e = m["preference_classification"], m["evaluative"]
-    rows = [["preference-based"] + across_row(p), ["evaluative"] + across_row(e),
-            ["preference-based (pooled)"] + pooled_row(p), ["evaluative (pooled)"] + pooled_row(e)]
+    rows = [
+        ["preference-based"] + across_row(p),
+        ["evaluative"] + across_row(e),
+        ["preference-based (pooled)"] + pooled_row(p),
+        ["evaluative (pooled)"] + pooled_row(e),
+    ]
     return table(["feedback type"] + PAPER_HEADER, rows)
 
 
@@ -156,8 +173,17 @@ def table_a2(runs: list[Run], metrics: dict) -> str:
     rows = []
     for r in runs:
         for backbone, t in metrics[r.name]["stage_latency"].items():
-            rows.append([f"`{backbone}`", f"`{r.name}`", t["n"], f"{t['stage1_s']:.3f}", f"{t['stage2_s']:.3f}",
-                         f"{t['total_s']:.3f}", pct(t["stage1_share"])])
+            rows.append(
+                [
+                    f"`{backbone}`",
+                    f"`{r.name}`",
+                    t["n"],
+                    f"{t['stage1_s']:.3f}",
+                    f"{t['stage2_s']:.3f}",
+                    f"{t['total_s']:.3f}",
+                    pct(t["stage1_share"]),
+                ]
+            )
     return table(["VLM", "run", "trajectories", "Stage 1 (s)", "Stage 2 (s)", "Total (s)", "Stage 1 share (%)"], rows)
 
 
@@ -183,8 +209,15 @@ def fig_confusion(run: Run, metrics: dict, path: Path) -> None:
         ax.imshow(grid, cmap="Blues", vmin=0, vmax=max(1, max(map(max, grid))))
         for i in range(2):
             for j in range(2):
-                ax.text(j, i, str(grid[i][j]), ha="center", va="center", fontsize=12,
-                        color="white" if grid[i][j] > 0.6 * max(1, max(map(max, grid))) else "black")
+                ax.text(
+                    j,
+                    i,
+                    str(grid[i][j]),
+                    ha="center",
+                    va="center",
+                    fontsize=12,
+                    color="white" if grid[i][j] > 0.6 * max(1, max(map(max, grid))) else "black",
+                )
         ax.set_xticks([0, 1], ["score 3", "score < 3"])
         ax.set_yticks([0, 1], ["success", "not success"])
         ax.set_title(f"{name}\nacc {f3(m['accuracy'])}, n={m['n_scored']}", fontsize=9)
@@ -228,7 +261,9 @@ def fig_ablations(runs: list[Run], metrics: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 3.6))
     for i, r in enumerate(runs):
         m = metrics[r.name]["evaluative"]["overall"]
-        ax.bar(np.arange(len(keys)) + i * width, [m[k] or 0 for k in keys], width, label=ABLATION_LABELS[r.config.ablation])
+        ax.bar(
+            np.arange(len(keys)) + i * width, [m[k] or 0 for k in keys], width, label=ABLATION_LABELS[r.config.ablation]
+        )
     ax.set_xticks(np.arange(len(keys)) + width * (len(runs) - 1) / 2, [METRIC_NAMES[k] for k in keys])
     ax.set_ylim(0, 1.05)
     ax.legend(fontsize=8)
@@ -341,27 +376,59 @@ def _reliability_rows(runs: list[Run], metrics: dict) -> list[list]:
     rows = []
     for r in runs:
         m = metrics[r.name]["evaluative"]["overall"]
-        rows.append([
-            f"`{r.name}`", r.config.segment_length, yes(r.config.use_timesteps), yes(r.config.use_actions),
-            m["n"], m["n_scored"], f3(m["accuracy"]), f3(m["precision"]), f3(m["recall"]), f3(m["f1"]), f3(m["fpr"]),
-            f3(m["invalid_share"]), m["n_failed"] + m["n_rejected"],
-        ])
+        rows.append(
+            [
+                f"`{r.name}`",
+                r.config.segment_length,
+                yes(r.config.use_timesteps),
+                yes(r.config.use_actions),
+                m["n"],
+                m["n_scored"],
+                f3(m["accuracy"]),
+                f3(m["precision"]),
+                f3(m["recall"]),
+                f3(m["f1"]),
+                f3(m["fpr"]),
+                f3(m["invalid_share"]),
+                m["n_failed"] + m["n_rejected"],
+            ]
+        )
     return rows
 
 
-RELIABILITY_HEADER = ["run", "F", "timesteps", "actions", "n", "scored", "accuracy", "precision", "recall", "F1", "FPR", "invalid share", "failed"]
+RELIABILITY_HEADER = [
+    "run",
+    "F",
+    "timesteps",
+    "actions",
+    "n",
+    "scored",
+    "accuracy",
+    "precision",
+    "recall",
+    "F1",
+    "FPR",
+    "invalid share",
+    "failed",
+]
 
 
 def _section_header(runs: list[Run], base: Run, title: str, notes: list[str]) -> list[str]:
     lines = [f"# {title}", ""]
     lines += notes + ([""] if notes else [])
-    lines += [f"Data set: `{base.info.get('dataset_name')}`, {len(base.records)} trajectories. "
-              f"Runs: {', '.join(f'`{r.name}`' for r in runs)}. Base configuration: `{base.name}` ({base.config.label}).", ""]
+    lines += [
+        f"Data set: `{base.info.get('dataset_name')}`, {len(base.records)} trajectories. "
+        f"Runs: {', '.join(f'`{r.name}`' for r in runs)}. Base configuration: `{base.name}` ({base.config.label}).",
+        "",
+    ]
     lines += ["- " + p for p in _provenance(runs)] + [""]
-    lines += ["Score binarised as in the paper: predicted success ⇔ score = 3; ground truth: every sub-task done. "
-              "Invalid answers are never turned into a 0: they are counted in *invalid share* "
-              "(invalid / answered) and left out of the confusion matrix; *failed* counts infrastructure "
-              "errors and refusals, left out of everything else (definitions: `docs/evaluation.md`).", ""]
+    lines += [
+        "Score binarised as in the paper: predicted success ⇔ score = 3; ground truth: every sub-task done. "
+        "Invalid answers are never turned into a 0: they are counted in *invalid share* "
+        "(invalid / answered) and left out of the confusion matrix; *failed* counts infrastructure "
+        "errors and refusals, left out of everything else (definitions: `docs/evaluation.md`).",
+        "",
+    ]
     lines += ["## Data set", "", _dataset_table(base), ""]
     return lines
 
@@ -374,13 +441,28 @@ def _section_reliability(runs: list[Run], metrics: dict, base: Run, figures: dic
         rows = []
         for r in ablation_runs:
             m = metrics[r.name]["evaluative"]["overall"]
-            rows.append([ABLATION_LABELS[r.config.ablation], f3(m["accuracy"]), f3(m["precision"]), f3(m["recall"]),
-                         f3(m["f1"]), f3(m["fpr"]), f3(m["invalid_share"])])
-        lines += ["Pooled (one confusion matrix over every trajectory):", "",
-                  table(["configuration", "accuracy", "precision", "recall", "F1", "FPR", "invalid share"], rows), "",
-                  "As the paper's Table 3: each metric per workspace, then mean ± std (population) over the workspaces; "
-                  "a workspace where a metric is undefined is left out of its mean (noted as n/of ws):", "",
-                  table3(runs, metrics, base), ""]
+            rows.append(
+                [
+                    ABLATION_LABELS[r.config.ablation],
+                    f3(m["accuracy"]),
+                    f3(m["precision"]),
+                    f3(m["recall"]),
+                    f3(m["f1"]),
+                    f3(m["fpr"]),
+                    f3(m["invalid_share"]),
+                ]
+            )
+        lines += [
+            "Pooled (one confusion matrix over every trajectory):",
+            "",
+            table(["configuration", "accuracy", "precision", "recall", "F1", "FPR", "invalid share"], rows),
+            "",
+            "As the paper's Table 3: each metric per workspace, then mean ± std (population) over the workspaces; "
+            "a workspace where a metric is undefined is left out of its mean (noted as n/of ws):",
+            "",
+            table3(runs, metrics, base),
+            "",
+        ]
         if "ablations" in figures:
             lines += [f"![ablations]({figures['ablations']})", ""]
     length_runs = [r for r in runs if r.config.ablation == base.config.ablation]
@@ -389,9 +471,23 @@ def _section_reliability(runs: list[Run], metrics: dict, base: Run, figures: dic
         rows = []
         for r in length_runs:
             m, lat = metrics[r.name]["evaluative"]["overall"], metrics[r.name]["latency"]
-            rows.append([r.config.segment_length, f"{lat['segments_per_trajectory']:.2f}" if lat["segments_per_trajectory"] else "—", f3(m["accuracy"]), f3(m["f1"]),
-                         f3(m["fpr"]), f3(m["invalid_share"]), fs(lat["end_to_end"]["p50"])])
-        lines += [table(["F", "segments / trajectory", "accuracy", "F1", "FPR", "invalid share", "queue-to-result p50"], rows), ""]
+            rows.append(
+                [
+                    r.config.segment_length,
+                    f"{lat['segments_per_trajectory']:.2f}" if lat["segments_per_trajectory"] else "—",
+                    f3(m["accuracy"]),
+                    f3(m["f1"]),
+                    f3(m["fpr"]),
+                    f3(m["invalid_share"]),
+                    fs(lat["end_to_end"]["p50"]),
+                ]
+            )
+        lines += [
+            table(
+                ["F", "segments / trajectory", "accuracy", "F1", "FPR", "invalid share", "queue-to-result p50"], rows
+            ),
+            "",
+        ]
         if "segment_length" in figures:
             lines += [f"![metrics against segment length]({figures['segment_length']})", ""]
     return lines
@@ -404,13 +500,37 @@ def _section_per_workspace(metrics: dict, base: Run, figures: dict[str, str]) ->
     groups = list(bm["evaluative"]["per_workspace"].items()) + [("**pooled**", bm["evaluative"]["overall"])]
     for ws, m in groups:
         c = m["confusion"]
-        rows.append([ws, m["n"], c["tp"], c["fp"], c["fn"], c["tn"], f3(m["accuracy"]), f3(m["precision"]),
-                     f3(m["recall"]), f3(m["f1"]), f3(m["fpr"]), f3(m["invalid_share"])])
+        rows.append(
+            [
+                ws,
+                m["n"],
+                c["tp"],
+                c["fp"],
+                c["fn"],
+                c["tn"],
+                f3(m["accuracy"]),
+                f3(m["precision"]),
+                f3(m["recall"]),
+                f3(m["f1"]),
+                f3(m["fpr"]),
+                f3(m["invalid_share"]),
+            ]
+        )
     across = bm["evaluative"]["across_workspaces"]
-    rows.append(["**mean ± std over workspaces**", "—", "—", "—", "—", "—"]
-                + [f"{across[k]['mean']:.3f} ± {across[k]['std']:.3f}" if across[k]["mean"] is not None else "—"
-                   for k in ("accuracy", "precision", "recall", "f1", "fpr", "invalid_share")])
-    lines += [table(["workspace", "n", "TP", "FP", "FN", "TN", "accuracy", "precision", "recall", "F1", "FPR", "invalid share"], rows), ""]
+    rows.append(
+        ["**mean ± std over workspaces**", "—", "—", "—", "—", "—"]
+        + [
+            f"{across[k]['mean']:.3f} ± {across[k]['std']:.3f}" if across[k]["mean"] is not None else "—"
+            for k in ("accuracy", "precision", "recall", "f1", "fpr", "invalid_share")
+        ]
+    )
+    lines += [
+        table(
+            ["workspace", "n", "TP", "FP", "FN", "TN", "accuracy", "precision", "recall", "F1", "FPR", "invalid share"],
+            rows,
+        ),
+        "",
+    ]
     for name, rel in figures.items():
         if name.startswith("confusion_"):
             lines += [f"![confusion matrices]({rel})", ""]
@@ -435,75 +555,193 @@ def _section_preference(runs: list[Run], metrics: dict, base: Run) -> list[str]:
     lines = ["## Evaluative vs preference-based feedback", ""]
     if not paired:
         return lines + ["No pairwise run (`alva eval run --pairwise` or `alva eval sweep --pairwise`).", ""]
-    lines += ["Pairs: two trajectories of one instruction with different numbers of sub-tasks done; correct when the "
-              "judgement names the one with more done. *Preference*: `POST /compare` (one text-only VLM call per pair "
-              "over both trajectories' Stage-1 summaries). *Evaluative*: the same pairs judged by the two trajectories' "
-              "scores (the higher wins; equal scores are a tie). Accuracy counts ties and invalid answers as wrong; "
-              "*decided* leaves them out.", ""]
+    lines += [
+        "Pairs: two trajectories of one instruction with different numbers of sub-tasks done; correct when the "
+        "judgement names the one with more done. *Preference*: `POST /compare` (one text-only VLM call per pair "
+        "over both trajectories' Stage-1 summaries). *Evaluative*: the same pairs judged by the two trajectories' "
+        "scores (the higher wins; equal scores are a tie). Accuracy counts ties and invalid answers as wrong; "
+        "*decided* leaves them out.",
+        "",
+    ]
     rows = []
     for r in paired:
         p, e = metrics[r.name]["preference"], metrics[r.name]["implied_preference"]
         lat = metrics[r.name]["latency"]["stage2_call"]
-        rows.append([f"evaluative (`{r.name}` scores)", e["pairs"], e["correct"], f3(e["accuracy"]), e["ties"], e["n_invalid"],
-                     f3(e["accuracy_decided"]), "2 (one per trajectory)", fs(lat["p50"])])
-        rows.append([f"preference (`{r.name}` summaries)", p["pairs"], p["correct"], f3(p["accuracy"]), "—", p["n_invalid"],
-                     f3(p["accuracy_decided"]), "1 per pair", fs(p["latency_call"]["p50"])])
-    lines += [table(["paradigm", "pairs", "correct", "accuracy", "ties", "invalid", "accuracy (decided)",
-                     "judgement calls", "judgement call p50"], rows), ""]
+        rows.append(
+            [
+                f"evaluative (`{r.name}` scores)",
+                e["pairs"],
+                e["correct"],
+                f3(e["accuracy"]),
+                e["ties"],
+                e["n_invalid"],
+                f3(e["accuracy_decided"]),
+                "2 (one per trajectory)",
+                fs(lat["p50"]),
+            ]
+        )
+        rows.append(
+            [
+                f"preference (`{r.name}` summaries)",
+                p["pairs"],
+                p["correct"],
+                f3(p["accuracy"]),
+                "—",
+                p["n_invalid"],
+                f3(p["accuracy_decided"]),
+                "1 per pair",
+                fs(p["latency_call"]["p50"]),
+            ]
+        )
+    lines += [
+        table(
+            [
+                "paradigm",
+                "pairs",
+                "correct",
+                "accuracy",
+                "ties",
+                "invalid",
+                "accuracy (decided)",
+                "judgement calls",
+                "judgement call p50",
+            ],
+            rows,
+        ),
+        "",
+    ]
     t4 = table4(base, metrics)
     if t4:
         pc = metrics[base.name]["preference_classification"]
-        lines += [f"As the paper's Table 4 (`{base.name}`): success classification per trajectory. Evaluative: score 3 "
-                  "⇔ predicted success. Preference-based: predicted success ⇔ the trajectory was preferred in every "
-                  "valid comparison it took part in (pairs drawn without the labels, "
-                  f"{pc['comparisons_per_trajectory'] or 0:.1f} comparisons per trajectory); mean ± std over workspaces, "
-                  "then pooled (definition: `docs/evaluation.md`).", "", t4, ""]
+        lines += [
+            f"As the paper's Table 4 (`{base.name}`): success classification per trajectory. Evaluative: score 3 "
+            "⇔ predicted success. Preference-based: predicted success ⇔ the trajectory was preferred in every "
+            "valid comparison it took part in (pairs drawn without the labels, "
+            f"{pc['comparisons_per_trajectory'] or 0:.1f} comparisons per trajectory); mean ± std over workspaces, "
+            "then pooled (definition: `docs/evaluation.md`).",
+            "",
+            t4,
+            "",
+        ]
     for r in paired:
         p = metrics[r.name]["preference"]
-        lines += [f"`{r.name}`: agent A was the more advanced one in {f3(p['share_a_better'])} of the pairs and was "
-                  f"preferred in {f3(p['share_a_preferred'])} of the valid answers (a position bias shows as a gap).", ""]
+        lines += [
+            f"`{r.name}`: agent A was the more advanced one in {f3(p['share_a_better'])} of the pairs and was "
+            f"preferred in {f3(p['share_a_preferred'])} of the valid answers (a position bias shows as a gap).",
+            "",
+        ]
     return lines
 
 
 def _section_latency(runs: list[Run], metrics: dict, figures: dict[str, str]) -> list[str]:
-    lines = ["## Latency by stage", "",
-             "Stage 1: every segment's VLM call; Stage 2: every scoring call; queue-to-result: `created_at` to "
-             "`finished_at` of each assessment as the service recorded them (it includes queueing behind other "
-             "trajectories of the run, so it depends on the run's concurrency and the number of workers). Answers the "
-             "service took from its cache are no VLM calls: they are counted in the last column and left out.", ""]
+    lines = [
+        "## Latency by stage",
+        "",
+        "Stage 1: every segment's VLM call; Stage 2: every scoring call; queue-to-result: `created_at` to "
+        "`finished_at` of each assessment as the service recorded them (it includes queueing behind other "
+        "trajectories of the run, so it depends on the run's concurrency and the number of workers). Answers the "
+        "service took from its cache are no VLM calls: they are counted in the last column and left out.",
+        "",
+    ]
     rows = []
     for r in runs:
         lat = metrics[r.name]["latency"]
         s1, s2, e2e = lat["stage1_call"], lat["stage2_call"], lat["end_to_end"]
-        rows.append([f"`{r.name}`", f"{lat['vlm_calls_per_trajectory']:.2f}" if lat["vlm_calls_per_trajectory"] else "—", fs(s1["mean"]), fs(s1["p50"]), fs(s1["p95"]),
-                     fs(s2["mean"]), fs(s2["p50"]), fs(s2["p95"]), fs(e2e["mean"]), fs(e2e["p50"]), fs(e2e["p95"]),
-                     lat["cached_answers"]])
+        rows.append(
+            [
+                f"`{r.name}`",
+                f"{lat['vlm_calls_per_trajectory']:.2f}" if lat["vlm_calls_per_trajectory"] else "—",
+                fs(s1["mean"]),
+                fs(s1["p50"]),
+                fs(s1["p95"]),
+                fs(s2["mean"]),
+                fs(s2["p50"]),
+                fs(s2["p95"]),
+                fs(e2e["mean"]),
+                fs(e2e["p50"]),
+                fs(e2e["p95"]),
+                lat["cached_answers"],
+            ]
+        )
     for r in runs:
         if not r.pairs:
             continue
         p = metrics[r.name]["preference"]
-        rows.append([f"`{r.name}` pairwise", "1 per pair", "—", "—", "—", fs(p["latency_call"]["mean"]), fs(p["latency_call"]["p50"]),
-                     fs(p["latency_call"]["p95"]), fs(p["end_to_end"]["mean"]), fs(p["end_to_end"]["p50"]), fs(p["end_to_end"]["p95"]),
-                     "—"])
-    lines += [table(["run", "VLM calls / trajectory", "Stage 1 mean", "Stage 1 p50", "Stage 1 p95", "Stage 2 mean",
-                     "Stage 2 p50", "Stage 2 p95", "queue-to-result mean", "p50", "p95", "cached answers"], rows), ""]
-    lines += ["### Per-stage latency (Table A2)", "",
-              "Stage 1: the sum of a trajectory's segment calls (the paper queried them one after another; the service "
-              "runs them in parallel, so its queue-to-result time is shorter); Stage 2: the scoring call; means over the "
-              "trajectories with no cached answer.", "", table_a2(runs, metrics), ""]
+        rows.append(
+            [
+                f"`{r.name}` pairwise",
+                "1 per pair",
+                "—",
+                "—",
+                "—",
+                fs(p["latency_call"]["mean"]),
+                fs(p["latency_call"]["p50"]),
+                fs(p["latency_call"]["p95"]),
+                fs(p["end_to_end"]["mean"]),
+                fs(p["end_to_end"]["p50"]),
+                fs(p["end_to_end"]["p95"]),
+                "—",
+            ]
+        )
+    lines += [
+        table(
+            [
+                "run",
+                "VLM calls / trajectory",
+                "Stage 1 mean",
+                "Stage 1 p50",
+                "Stage 1 p95",
+                "Stage 2 mean",
+                "Stage 2 p50",
+                "Stage 2 p95",
+                "queue-to-result mean",
+                "p50",
+                "p95",
+                "cached answers",
+            ],
+            rows,
+        ),
+        "",
+    ]
+    lines += [
+        "### Per-stage latency (Table A2)",
+        "",
+        "Stage 1: the sum of a trajectory's segment calls (the paper queried them one after another; the service "
+        "runs them in parallel, so its queue-to-result time is shorter); Stage 2: the scoring call; means over the "
+        "trajectories with no cached answer.",
+        "",
+        table_a2(runs, metrics),
+        "",
+    ]
     if "latency_accuracy" in figures:
         lines += [f"![latency against accuracy]({figures['latency_accuracy']})", ""]
     return lines
 
 
 def _section_reproduce(runs: list[Run], base: Run, sources: list[str] | None) -> list[str]:
-    return ["## Reproduce", "", "This report was rendered from the raw results with:", "", "```bash",
-            "alva eval report " + " ".join(sources or [str(r.path) for r in runs]) + f" --base {base.name} --out REPORT_DIR",
-            "```", ""]
+    return [
+        "## Reproduce",
+        "",
+        "This report was rendered from the raw results with:",
+        "",
+        "```bash",
+        "alva eval report "
+        + " ".join(sources or [str(r.path) for r in runs])
+        + f" --base {base.name} --out REPORT_DIR",
+        "```",
+        "",
+    ]
 
 
-def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], title: str, notes: list[str],
-           sources: list[str] | None = None) -> str:
+def render(
+    runs: list[Run],
+    metrics: dict,
+    base: Run,
+    figures: dict[str, str],
+    title: str,
+    notes: list[str],
+    sources: list[str] | None = None,
+) -> str:
     """The report's Markdown, section by section (each `_section_*` returns its lines)."""
     lines = _section_header(runs, base, title, notes)
     lines += _section_reliability(runs, metrics, base, figures)
@@ -515,8 +753,14 @@ def render(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str], t
     return "\n".join(lines)
 
 
-def build_report(paths: list[Path], out: Path, base: str | None = None, title: str | None = None,
-                 notes: list[str] | None = None, all_confusions: bool = False) -> Path:
+def build_report(
+    paths: list[Path],
+    out: Path,
+    base: str | None = None,
+    title: str | None = None,
+    notes: list[str] | None = None,
+    all_confusions: bool = False,
+) -> Path:
     """Write report.md, metrics.json and figures/ to `out`; returns the report's path."""
     runs = load_runs(paths)
     if not runs:
@@ -533,7 +777,7 @@ def build_report(paths: list[Path], out: Path, base: str | None = None, title: s
         draw(*args, figdir / f"{name}.png")
         figures[name] = f"figures/{name}.png"
 
-    for r in (runs if all_confusions else [base_run]):
+    for r in runs if all_confusions else [base_run]:
         add(f"confusion_{r.name}", fig_confusion, r, metrics[r.name]["evaluative"])
     length_runs = [r for r in runs if r.config.ablation == base_run.config.ablation]
     if len({r.config.segment_length for r in length_runs}) > 1:
@@ -544,7 +788,11 @@ def build_report(paths: list[Path], out: Path, base: str | None = None, title: s
     add("latency_accuracy", fig_latency_accuracy, runs, metrics)
     add("score_by_progress", fig_score_by_progress, runs, metrics)
 
-    text = render(runs, metrics, base_run, figures, title or "ALVA reliability report", notes or [], [str(p) for p in paths])
+    text = render(
+        runs, metrics, base_run, figures, title or "ALVA reliability report", notes or [], [str(p) for p in paths]
+    )
     (out / "report.md").write_text(text)
-    (out / "metrics.json").write_text(json.dumps({"base": base_run.name, "runs": metrics}, indent=2, default=str) + "\n")
+    (out / "metrics.json").write_text(
+        json.dumps({"base": base_run.name, "runs": metrics}, indent=2, default=str) + "\n"
+    )
     return out / "report.md"

@@ -42,14 +42,33 @@ BASELINES = ("clip", "r3m", "roboclip")
 EVALUATORS = ("oracle", "alva") + BASELINES
 
 # The smoke run's training: a few evaluation points of a tiny budget (minutes for the whole grid).
-SMOKE_TRAIN = ["--steps", "1024", "--set", "eval_every_steps=512", "--set", "demos_per_task=1",
-               "--set", "learning_starts=128", "--set", "num_envs=4", "--set", "batch_size=32",
-               "--set", "final_drain_s=20", "--set", "torch_threads=1"]
-SMOKE_NOTE = ("**Smoke run** (`alva reproduce --smoke`): simulated VLM (the service's `mock` provider, whose answers are "
-              "drawn from a hash of the prompt: no model is called), tiny training budgets ({steps} env steps) and tiny "
-              "random baseline models. It shows that the whole protocol runs end to end; its numbers say nothing about "
-              "ALVA, any VLM or any baseline.")
-SMOKE_LINE = "Smoke run: simulated VLM (`mock` provider), tiny budgets and models: these numbers test the path, not the paper."
+SMOKE_TRAIN = [
+    "--steps",
+    "1024",
+    "--set",
+    "eval_every_steps=512",
+    "--set",
+    "demos_per_task=1",
+    "--set",
+    "learning_starts=128",
+    "--set",
+    "num_envs=4",
+    "--set",
+    "batch_size=32",
+    "--set",
+    "final_drain_s=20",
+    "--set",
+    "torch_threads=1",
+]
+SMOKE_NOTE = (
+    "**Smoke run** (`alva reproduce --smoke`): simulated VLM (the service's `mock` provider, whose answers are "
+    "drawn from a hash of the prompt: no model is called), tiny training budgets ({steps} env steps) and tiny "
+    "random baseline models. It shows that the whole protocol runs end to end; its numbers say nothing about "
+    "ALVA, any VLM or any baseline."
+)
+SMOKE_LINE = (
+    "Smoke run: simulated VLM (`mock` provider), tiny budgets and models: these numbers test the path, not the paper."
+)
 
 
 class ReproduceError(ValueError):
@@ -102,7 +121,9 @@ class RunFolder:
             try:
                 fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
-                raise ReproduceError(f"{self.root} is in use by another `alva reproduce`; wait for it or stop it") from None
+                raise ReproduceError(
+                    f"{self.root} is in use by another `alva reproduce`; wait for it or stop it"
+                ) from None
             try:
                 yield
             finally:
@@ -114,8 +135,10 @@ class RunFolder:
             saved = json.loads(path.read_text())
             differ = [k for k, v in asdict(plan).items() if saved.get(k) != v]
             if differ:
-                raise ReproduceError(f"{self.root} was started with other options ({', '.join(differ)} differ); "
-                                     "rerun with the same options to resume, or give another folder")
+                raise ReproduceError(
+                    f"{self.root} was started with other options ({', '.join(differ)} differ); "
+                    "rerun with the same options to resume, or give another folder"
+                )
         else:
             self.root.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(asdict(plan), indent=2) + "\n")
@@ -141,7 +164,11 @@ class RunFolder:
         (self.steps / f"{name}.failed").write_text(json.dumps({"at": now(), **info}, indent=2) + "\n")
 
     def failures(self) -> dict[str, dict]:
-        return {p.stem: json.loads(p.read_text()) for p in sorted(self.steps.glob("*.failed"))} if self.steps.is_dir() else {}
+        return (
+            {p.stem: json.loads(p.read_text()) for p in sorted(self.steps.glob("*.failed"))}
+            if self.steps.is_dir()
+            else {}
+        )
 
 
 # --- the service stack ------------------------------------------------------------------------
@@ -186,17 +213,42 @@ def baselines_available() -> Callable[[Path], dict[str, Path]] | None:
     return write_tiny_models
 
 
-def train_command(plan: Plan, evaluator: str, workspace: str, seed: int, run_dir: Path, url: str | None,
-                  options: set[str], models: dict[str, str]) -> tuple[list[str], list[str]]:
+def train_command(
+    plan: Plan,
+    evaluator: str,
+    workspace: str,
+    seed: int,
+    run_dir: Path,
+    url: str | None,
+    options: set[str],
+    models: dict[str, str],
+) -> tuple[list[str], list[str]]:
     """The `alva train` command of one run, and notes on what it could not ask for."""
     notes = []
-    cmd = [sys.executable, "-m", "alva", "train", "--evaluator", evaluator, "--workspace", workspace,
-           "--seed", str(seed), "--run-dir", str(run_dir), "--no-progress", "--set", "snapshots=true"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "alva",
+        "train",
+        "--evaluator",
+        evaluator,
+        "--workspace",
+        workspace,
+        "--seed",
+        str(seed),
+        "--run-dir",
+        str(run_dir),
+        "--no-progress",
+        "--set",
+        "snapshots=true",
+    ]
     if "--preset" in options:
         cmd += ["--preset", plan.preset]
     elif plan.preset == "paper":
         cmd += ["--steps", "500000"]
-        notes.append("this `alva train` has no --preset: the paper budget was asked as --steps 500000 for every workspace")
+        notes.append(
+            "this `alva train` has no --preset: the paper budget was asked as --steps 500000 for every workspace"
+        )
     else:
         notes.append("this `alva train` has no --preset: its default budget was used")
     if evaluator in models:
@@ -211,10 +263,20 @@ def train_command(plan: Plan, evaluator: str, workspace: str, seed: int, run_dir
 
 
 class Reproduction:
-    def __init__(self, plan: Plan, out: Path, url: str | None = None, api_key: str | None = None,
-                 concurrency: int = 8, timeout_s: float = 900.0, train_jobs: int = 1,
-                 report_dir: Path | None = None, command: str | None = None, log: Callable[[str], None] | None = None,
-                 progress: bool = False):
+    def __init__(
+        self,
+        plan: Plan,
+        out: Path,
+        url: str | None = None,
+        api_key: str | None = None,
+        concurrency: int = 8,
+        timeout_s: float = 900.0,
+        train_jobs: int = 1,
+        report_dir: Path | None = None,
+        command: str | None = None,
+        log: Callable[[str], None] | None = None,
+        progress: bool = False,
+    ):
         self.plan, self.out, self.url, self.api_key = plan, Path(out), url, api_key
         self.folder = RunFolder(self.out)
         self.concurrency, self.timeout_s, self.train_jobs = concurrency, timeout_s, train_jobs
@@ -239,20 +301,26 @@ class Reproduction:
         if baselines:
             write_tiny = baselines_available()
             if write_tiny is None:
-                self.notes.append(f"skipped {', '.join(baselines)}: `trainer.baselines` is not in this installation "
-                                  "(the baseline evaluators are not installed here), so Table 2 has no rows for them")
+                self.notes.append(
+                    f"skipped {', '.join(baselines)}: `trainer.baselines` is not in this installation "
+                    "(the baseline evaluators are not installed here), so Table 2 has no rows for them"
+                )
                 wanted = [e for e in wanted if e not in BASELINES]
             elif plan.smoke:
                 tiny = write_tiny(self.out / "tiny-models")
                 for e in baselines:
                     if e in tiny:
                         models.setdefault(e, str(tiny[e]))
-                self.notes.append("baselines on tiny random models (`trainer.baselines.write_tiny_models`): "
-                                  + ", ".join(f"{e}: `{Path(models[e]).name}`" for e in baselines if e in models))
+                self.notes.append(
+                    "baselines on tiny random models (`trainer.baselines.write_tiny_models`): "
+                    + ", ".join(f"{e}: `{Path(models[e]).name}`" for e in baselines if e in models)
+                )
         return wanted, models
 
     # -- steps ---------------------------------------------------------------------------------
-    def train(self, runs: list[tuple[str, str, int]], url: str | None, models: dict[str, str], options: set[str]) -> None:
+    def train(
+        self, runs: list[tuple[str, str, int]], url: str | None, models: dict[str, str], options: set[str]
+    ) -> None:
         todo = [r for r in runs if not self.folder.done("train-" + run_name(*r))]
         done = len(runs) - len(todo)
         if not todo:
@@ -276,8 +344,14 @@ class Reproduction:
                 env = {**os.environ, "PYTHONUNBUFFERED": "1"}
                 if self.api_key and self.url:  # the key of the service given by --url (the trainer reads ALVA_API_KEY)
                     env["ALVA_API_KEY"] = self.api_key
-                live.append(((ev, ws, seed), subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=env),
-                             time.monotonic(), logf))
+                live.append(
+                    (
+                        (ev, ws, seed),
+                        subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=env),
+                        time.monotonic(),
+                        logf,
+                    )
+                )
             time.sleep(0.5)
             for item in list(live):
                 (ev, ws, seed), proc, began, logf = item
@@ -296,12 +370,16 @@ class Reproduction:
                         result = {}
                     self.folder.mark("train-" + name, {"wall_s": round(wall, 1), "result": result})
                     best = result.get("best_success_rate")
-                    self.say(f"train {done}/{len(runs)} {name}: done in {wall:.0f} s"
-                             + (f", max task completion {100 * best:.0f}%" if best is not None else ""))
+                    self.say(
+                        f"train {done}/{len(runs)} {name}: done in {wall:.0f} s"
+                        + (f", max task completion {100 * best:.0f}%" if best is not None else "")
+                    )
                 else:
                     self.folder.fail("train-" + name, {"returncode": proc.returncode, "log_tail": tail[-15:]})
-                    self.say(f"train {done}/{len(runs)} {name}: FAILED (exit {proc.returncode}); see "
-                             f"{self.out / 'train' / (name + '.log')}; a rerun tries it again")
+                    self.say(
+                        f"train {done}/{len(runs)} {name}: FAILED (exit {proc.returncode}); see "
+                        f"{self.out / 'train' / (name + '.log')}; a rerun tries it again"
+                    )
 
     def collect(self) -> Path:
         data = self.out / "data"
@@ -312,19 +390,40 @@ class Reproduction:
             from evaluation.collect import collect
 
             self.say("collecting the balanced set of graded controllers")
-            entries, warnings = collect(data, plan.workspaces, plan.tasks or 3, max(1, plan.per_workspace // (3 * (plan.tasks or 3))),
-                                        plan.seed, progress=self.progress, name="reproduce")
+            entries, warnings = collect(
+                data,
+                plan.workspaces,
+                plan.tasks or 3,
+                max(1, plan.per_workspace // (3 * (plan.tasks or 3))),
+                plan.seed,
+                progress=self.progress,
+                name="reproduce",
+            )
         else:
             from evaluation.collect import collect_from_checkpoints
 
-            runs = [self.out / "train" / run_name("oracle", ws, s) for ws in plan.workspaces for s in plan.seeds
-                    if self.folder.done("train-" + run_name("oracle", ws, s))]
+            runs = [
+                self.out / "train" / run_name("oracle", ws, s)
+                for ws in plan.workspaces
+                for s in plan.seeds
+                if self.folder.done("train-" + run_name("oracle", ws, s))
+            ]
             if not runs:
                 raise ReproduceError("no finished oracle run to collect from (see the train-oracle failures above)")
-            self.say(f"collecting {plan.per_workspace} trajectories per workspace "
-                     f"from the policies of {len(runs)} oracle runs")
-            entries, warnings = collect_from_checkpoints(data, runs, plan.per_workspace, plan.seed, plan.max_stages,
-                                                         self.progress, name="reproduce", tasks=plan.tasks)
+            self.say(
+                f"collecting {plan.per_workspace} trajectories per workspace "
+                f"from the policies of {len(runs)} oracle runs"
+            )
+            entries, warnings = collect_from_checkpoints(
+                data,
+                runs,
+                plan.per_workspace,
+                plan.seed,
+                plan.max_stages,
+                self.progress,
+                name="reproduce",
+                tasks=plan.tasks,
+            )
         for w in warnings:
             self.say("collect warning: " + w)
         self.folder.mark("collect", {"trajectories": len(entries), "warnings": warnings})
@@ -346,14 +445,32 @@ class Reproduction:
         try:
             for i, config in enumerate(configs, start=1):
                 out = self.out / "sweep" / config.name
-                s = run_assessments(ds, out, client, config, self.concurrency, self.timeout_s, progress=self.progress,
-                                    poll_s=2.0, log=self.say)
+                s = run_assessments(
+                    ds,
+                    out,
+                    client,
+                    config,
+                    self.concurrency,
+                    self.timeout_s,
+                    progress=self.progress,
+                    poll_s=2.0,
+                    log=self.say,
+                )
                 self.say(f"sweep {i}/{len(configs)} {config.name}: {s.line()}")
                 self._check(s)
                 pending |= bool(s.timed_out)
                 if config == RunConfig(plan.base_length):
-                    p = run_pairs(out, client, self.concurrency, self.timeout_s, plan.seed, plan.opponents,
-                                  progress=self.progress, poll_s=2.0, log=self.say)
+                    p = run_pairs(
+                        out,
+                        client,
+                        self.concurrency,
+                        self.timeout_s,
+                        plan.seed,
+                        plan.opponents,
+                        progress=self.progress,
+                        poll_s=2.0,
+                        log=self.say,
+                    )
                     self.say(f"sweep {i}/{len(configs)} {config.name} preference: {p.line('pairs')}")
                     self._check(p)
                     pending |= bool(p.timed_out)
@@ -379,22 +496,27 @@ class Reproduction:
             oracle = plan.train_runs(["oracle"]) if "oracle" in evaluators else []
             others = plan.train_runs([e for e in evaluators if e != "oracle"])
             if not oracle and not plan.balanced:
-                raise ReproduceError("the paper's data comes from the oracle runs' policies: keep oracle in --evaluators, "
-                                     "or pass --balanced")
+                raise ReproduceError(
+                    "the paper's data comes from the oracle runs' policies: keep oracle in --evaluators, "
+                    "or pass --balanced"
+                )
             try:
                 self.say(f"step 1/5 train-oracle: {len(oracle)} runs")
                 self.train(oracle, None, models, options)
                 self.say("step 2/5 collect")
                 data = self.collect()
                 need_service = not self.folder.done("sweep") or any(
-                    not self.folder.done("train-" + run_name(*r)) for r in others if r[0] == "alva")
+                    not self.folder.done("train-" + run_name(*r)) for r in others if r[0] == "alva"
+                )
                 if need_service and self.url is None and stack_env is None:
                     raise ReproduceError("no service: pass --url, or let reproduce start one (set ALVA_VLM_PROVIDER)")
                 own = need_service and self.url is None
-                with (service_stack(stack_env or {}, log_dir=self.out) if own else _given(self.url)) as url:
+                with service_stack(stack_env or {}, log_dir=self.out) if own else _given(self.url) as url:
                     if own:
-                        self.say(f"service stack up at {url} (embedded Redis, API, 2 workers; provider "
-                                 f"{(stack_env or {}).get('ALVA_VLM_PROVIDER')})")
+                        self.say(
+                            f"service stack up at {url} (embedded Redis, API, 2 workers; provider "
+                            f"{(stack_env or {}).get('ALVA_VLM_PROVIDER')})"
+                        )
                     self.say("step 3/5 sweep")
                     if url is not None:  # None only when neither the sweep nor an alva run is left to do
                         self.sweep(data, url)

@@ -37,7 +37,11 @@ def _pm(mean, std) -> str:
 def _rel(path: Path) -> str:
     """A path as the reader should see it: relative to the working directory when inside it."""
     try:
-        return os.path.relpath(Path(path).resolve(), Path.cwd()) if Path(path).resolve().is_relative_to(Path.cwd()) else str(path)
+        return (
+            os.path.relpath(Path(path).resolve(), Path.cwd())
+            if Path(path).resolve().is_relative_to(Path.cwd())
+            else str(path)
+        )
     except ValueError:
         return str(path)
 
@@ -83,7 +87,9 @@ def table2_section(repro, evaluators: list[str], figdir: Path, summary: dict) ->
     from trainer.report import _order, find_runs, plot_curves, summarise
 
     plan, folder = repro.plan, repro.folder
-    dirs = [repro.out / "train" / run_name(*r) for r in plan.train_runs(evaluators) if folder.done("train-" + run_name(*r))]
+    dirs = [
+        repro.out / "train" / run_name(*r) for r in plan.train_runs(evaluators) if folder.done("train-" + run_name(*r))
+    ]
     lines = []
     if not dirs:
         return ["No training run has finished yet.", ""]
@@ -98,15 +104,28 @@ def table2_section(repro, evaluators: list[str], figdir: Path, summary: dict) ->
         got = [c for c in cells if c]
         avg = _pm(100 * np.mean([c["mean"] for c in got]), 100 * np.mean([c["std"] for c in got])) if got else "—"
         rows.append([ev] + shown + [avg])
-        summary.setdefault("table2", {})[ev] = {ws: {k: c[k] for k in ("mean", "std", "n")} for ws, c in zip(workspaces, cells, strict=True) if c}
-    lines += ["**This run**: maximum task-completion rate (%) over the evaluation points of each run, mean ± std over "
-              "seeds (n = seeds); *average*: the mean of the workspaces' means ± the mean of their stds, as the paper's "
-              "Average column.", "", _table(["evaluator"] + workspaces + ["average"], rows), ""]
-    prow = [[ev] + [_pm(*paper.TABLE2[ev][w]) for w in paper.TABLE2_WORKSPACES] + [_pm(*paper.TABLE2[ev]["Average"])]
-            for ev in ("oracle", "clip", "r3m", "roboclip", "alva")]
-    lines += [f"**The paper** ({paper.TABLE2_SOURCE}; its workspaces are ALFRED floor plans, not these BabyAI ones, so "
-              "only the averages and the ordering of the evaluators compare):", "",
-              _table(["evaluator"] + list(paper.TABLE2_WORKSPACES) + ["average"], prow), ""]
+        summary.setdefault("table2", {})[ev] = {
+            ws: {k: c[k] for k in ("mean", "std", "n")} for ws, c in zip(workspaces, cells, strict=True) if c
+        }
+    lines += [
+        "**This run**: maximum task-completion rate (%) over the evaluation points of each run, mean ± std over "
+        "seeds (n = seeds); *average*: the mean of the workspaces' means ± the mean of their stds, as the paper's "
+        "Average column.",
+        "",
+        _table(["evaluator"] + workspaces + ["average"], rows),
+        "",
+    ]
+    prow = [
+        [ev] + [_pm(*paper.TABLE2[ev][w]) for w in paper.TABLE2_WORKSPACES] + [_pm(*paper.TABLE2[ev]["Average"])]
+        for ev in ("oracle", "clip", "r3m", "roboclip", "alva")
+    ]
+    lines += [
+        f"**The paper** ({paper.TABLE2_SOURCE}; its workspaces are ALFRED floor plans, not these BabyAI ones, so "
+        "only the averages and the ordering of the evaluators compare):",
+        "",
+        _table(["evaluator"] + list(paper.TABLE2_WORKSPACES) + ["average"], prow),
+        "",
+    ]
     side = []
     for ev in ("oracle", "clip", "r3m", "roboclip", "alva"):
         mine = next((r[-1] for r in rows if r[0] == ev), "not run")
@@ -114,23 +133,57 @@ def table2_section(repro, evaluators: list[str], figdir: Path, summary: dict) ->
     lines += ["Side by side (average over workspaces, %):", "", _table(["evaluator", "this run", "paper"], side), ""]
     plot_curves(runs, figdir / "training_curves.png")
     plot_each_run(runs, figdir / "training_runs.png")
-    lines += ["![learning curves: mean ± std over seeds](figures/training_curves.png)", "",
-              "![every training run](figures/training_runs.png)", ""]
+    lines += [
+        "![learning curves: mean ± std over seeds](figures/training_curves.png)",
+        "",
+        "![every training run](figures/training_runs.png)",
+        "",
+    ]
     detail = []
     for _key, c in sorted(table.items()):
         for r in c["runs"]:
             last = r["last"]
             marker = folder.done("train-" + Path(r["path"]).name) or {}
-            detail.append([f"`{Path(r['path']).name}`", f"{100 * r['best']:.0f}", r["at_env_steps"], f"{100 * r['final']:.0f}",
-                           last.get("env_steps", ""), last.get("updates", ""), last.get("stored", ""), last.get("invalid", ""),
-                           last.get("failed", ""), marker.get("wall_s", "")])
-    lines += ["Runs:", "", _table(["run", "max (%)", "at env steps", "final (%)", "env steps", "updates", "stored rewards",
-                                   "invalid", "failed", "wall (s)"], detail), ""]
+            detail.append(
+                [
+                    f"`{Path(r['path']).name}`",
+                    f"{100 * r['best']:.0f}",
+                    r["at_env_steps"],
+                    f"{100 * r['final']:.0f}",
+                    last.get("env_steps", ""),
+                    last.get("updates", ""),
+                    last.get("stored", ""),
+                    last.get("invalid", ""),
+                    last.get("failed", ""),
+                    marker.get("wall_s", ""),
+                ]
+            )
+    lines += [
+        "Runs:",
+        "",
+        _table(
+            [
+                "run",
+                "max (%)",
+                "at env steps",
+                "final (%)",
+                "env steps",
+                "updates",
+                "stored rewards",
+                "invalid",
+                "failed",
+                "wall (s)",
+            ],
+            detail,
+        ),
+        "",
+    ]
     return lines
 
 
-def _side_by_side(rows_mine: dict[str, dict], rows_paper: dict[str, dict], labels: dict[str, str],
-                  first: str = "configuration") -> str:
+def _side_by_side(
+    rows_mine: dict[str, dict], rows_paper: dict[str, dict], labels: dict[str, str], first: str = "configuration"
+) -> str:
     header = [first]
     for k in ("Acc.", "Prec.", "Rec.", "F1"):
         header += [f"{k} this run", f"{k} paper"]
@@ -161,26 +214,53 @@ def eval_sections(repro, summary: dict, banner: list[str]) -> tuple[list[str], l
     runs = [r for r in load_runs([sweep]) if r.records]
     if not runs:
         return none, none, none, none
-    build_report([Path(_rel(sweep))], repro.report_dir / "eval", base=RunConfig(repro.plan.base_length).name,
-                 title="Evaluation sweep of the reproduce run", notes=banner)
+    build_report(
+        [Path(_rel(sweep))],
+        repro.report_dir / "eval",
+        base=RunConfig(repro.plan.base_length).name,
+        title="Evaluation sweep of the reproduce run",
+        notes=banner,
+    )
     metrics = compute(runs)
     base = pick_base(runs, RunConfig(repro.plan.base_length).name)
     size = sum(1 for line in (repro.out / "data" / "index.jsonl").read_text().splitlines() if line.strip())
     partial = [f"`{r.name}` ({len(r.records)} of {size})" for r in runs if len(r.records) < size]
-    note = ([f"Runs still incomplete: {', '.join(partial)}.", ""] if partial else [])
+    note = [f"Runs still incomplete: {', '.join(partial)}.", ""] if partial else []
     # Table 3
-    mine3 = {r.config.ablation: metrics[r.name]["evaluative"]["across_workspaces"] for r in runs
-             if r.config.segment_length == base.config.segment_length}
-    t3 = note + [f"Evaluative scoring at F = {base.config.segment_length}: each metric per workspace, then mean ± std "
-                 "(population) over the workspaces, as the paper's Table 3 (F1 averaged over workspaces). The paper: "
-                 f"{paper.TABLE3_SOURCE}.", "",
-                 _side_by_side(mine3, paper.TABLE3, {k: ABLATION_LABELS[k] for k in ABLATIONS}), ""]
-    pooled = [[ABLATION_LABELS[r.config.ablation]] + [
-        "—" if metrics[r.name]["evaluative"]["overall"][k] is None else f"{100 * metrics[r.name]['evaluative']['overall'][k]:.1f}"
-        for k in ("accuracy", "precision", "recall", "f1")] for r in runs if r.config.segment_length == base.config.segment_length]
-    t3 += ["Pooled (one confusion matrix over all trajectories of all workspaces):", "",
-           _table(["configuration", "Acc. (%)", "Prec. (%)", "Rec. (%)", "F1 (%)"], pooled), "",
-           "![ablations](eval/figures/ablations.png)" if (repro.report_dir / "eval/figures/ablations.png").exists() else "", ""]
+    mine3 = {
+        r.config.ablation: metrics[r.name]["evaluative"]["across_workspaces"]
+        for r in runs
+        if r.config.segment_length == base.config.segment_length
+    }
+    t3 = note + [
+        f"Evaluative scoring at F = {base.config.segment_length}: each metric per workspace, then mean ± std "
+        "(population) over the workspaces, as the paper's Table 3 (F1 averaged over workspaces). The paper: "
+        f"{paper.TABLE3_SOURCE}.",
+        "",
+        _side_by_side(mine3, paper.TABLE3, {k: ABLATION_LABELS[k] for k in ABLATIONS}),
+        "",
+    ]
+    pooled = [
+        [ABLATION_LABELS[r.config.ablation]]
+        + [
+            "—"
+            if metrics[r.name]["evaluative"]["overall"][k] is None
+            else f"{100 * metrics[r.name]['evaluative']['overall'][k]:.1f}"
+            for k in ("accuracy", "precision", "recall", "f1")
+        ]
+        for r in runs
+        if r.config.segment_length == base.config.segment_length
+    ]
+    t3 += [
+        "Pooled (one confusion matrix over all trajectories of all workspaces):",
+        "",
+        _table(["configuration", "Acc. (%)", "Prec. (%)", "Rec. (%)", "F1 (%)"], pooled),
+        "",
+        "![ablations](eval/figures/ablations.png)"
+        if (repro.report_dir / "eval/figures/ablations.png").exists()
+        else "",
+        "",
+    ]
     summary["table3"] = mine3
     # Table 4
     bm = metrics[base.name]
@@ -188,52 +268,94 @@ def eval_sections(repro, summary: dict, banner: list[str]) -> tuple[list[str], l
         pc = bm["preference_classification"]
         mine4 = {"preference": pc["across_workspaces"], "evaluative": bm["evaluative"]["across_workspaces"]}
         pref = bm["preference"]
-        t4 = [f"`{base.name}`, the fully integrated input. Evaluative: predicted success ⇔ score 3. Preference-based: "
-              "predicted success ⇔ the trajectory was preferred in every valid comparison it took part in (pairs of one "
-              "instruction drawn without the labels, "
-              f"{pc['comparisons_per_trajectory'] or 0:.1f} comparisons per trajectory; "
-              "definition in docs/evaluation.md). "
-              f"Mean ± std over workspaces. The paper: {paper.TABLE4_SOURCE}.", "",
-              _side_by_side(mine4, paper.TABLE4, {"preference": "preference-based", "evaluative": "evaluative"},
-                            "feedback type"), "",
-              f"Pooled: preference-based accuracy {_pc(pc['overall']['accuracy'])}, "
-              f"precision {_pc(pc['overall']['precision'])}, "
-              f"recall {_pc(pc['overall']['recall'])}, F1 {_pc(pc['overall']['f1'])}; evaluative accuracy "
-              f"{_pc(bm['evaluative']['overall']['accuracy'])}, F1 {_pc(bm['evaluative']['overall']['f1'])}.", "",
-              f"Extra (not in the paper): pairwise accuracy on the {pref['pairs']} pairs of different progress: "
-              f"preference {_pc(pref['accuracy'])}, "
-              f"the evaluative scores on the same pairs {_pc(bm['implied_preference']['accuracy'])} "
-              "(ties count as wrong).", ""]
+        t4 = [
+            f"`{base.name}`, the fully integrated input. Evaluative: predicted success ⇔ score 3. Preference-based: "
+            "predicted success ⇔ the trajectory was preferred in every valid comparison it took part in (pairs of one "
+            "instruction drawn without the labels, "
+            f"{pc['comparisons_per_trajectory'] or 0:.1f} comparisons per trajectory; "
+            "definition in docs/evaluation.md). "
+            f"Mean ± std over workspaces. The paper: {paper.TABLE4_SOURCE}.",
+            "",
+            _side_by_side(
+                mine4, paper.TABLE4, {"preference": "preference-based", "evaluative": "evaluative"}, "feedback type"
+            ),
+            "",
+            f"Pooled: preference-based accuracy {_pc(pc['overall']['accuracy'])}, "
+            f"precision {_pc(pc['overall']['precision'])}, "
+            f"recall {_pc(pc['overall']['recall'])}, F1 {_pc(pc['overall']['f1'])}; evaluative accuracy "
+            f"{_pc(bm['evaluative']['overall']['accuracy'])}, F1 {_pc(bm['evaluative']['overall']['f1'])}.",
+            "",
+            f"Extra (not in the paper): pairwise accuracy on the {pref['pairs']} pairs of different progress: "
+            f"preference {_pc(pref['accuracy'])}, "
+            f"the evaluative scores on the same pairs {_pc(bm['implied_preference']['accuracy'])} "
+            "(ties count as wrong).",
+            "",
+        ]
         summary["table4"] = mine4
     else:
         t4 = note + ["The preference mode of the base run has not run yet.", ""]
     # Table A2
     rows = []
     for backbone, t in bm["stage_latency"].items():
-        rows.append([f"`{backbone}` (this run, `{base.name}`)", t["n"], f"{t['stage1_s']:.3f}", f"{t['stage2_s']:.3f}",
-                     f"{t['total_s']:.3f}", "—" if t["stage1_share"] is None else f"{100 * t['stage1_share']:.1f}"])
+        rows.append(
+            [
+                f"`{backbone}` (this run, `{base.name}`)",
+                t["n"],
+                f"{t['stage1_s']:.3f}",
+                f"{t['stage2_s']:.3f}",
+                f"{t['total_s']:.3f}",
+                "—" if t["stage1_share"] is None else f"{100 * t['stage1_share']:.1f}",
+            ]
+        )
     for name, t in paper.TABLE_A2.items():
-        rows.append([f"{name} (paper)", "—", f"{t['stage1_s']:.1f}", f"{t['stage2_s']:.1f}", f"{t['total_s']:.1f}",
-                     f"{t['stage1_share']:.1f}"])
-    ta2 = ["Per backbone: Stage 1 per trajectory (the sum of its segment calls, as if queried one after another), the "
-           "Stage-2 call, their total and Stage 1's share; means over the trajectories with no cached answer, from the "
-           f"`latency_s` of each result. The paper: {paper.TABLE_A2_SOURCE}.", "",
-           _table(["VLM", "trajectories", "Stage 1 (s)", "Stage 2 (s)", "Total (s)", "Stage 1 share (%)"], rows), ""]
+        rows.append(
+            [
+                f"{name} (paper)",
+                "—",
+                f"{t['stage1_s']:.1f}",
+                f"{t['stage2_s']:.1f}",
+                f"{t['total_s']:.1f}",
+                f"{t['stage1_share']:.1f}",
+            ]
+        )
+    ta2 = [
+        "Per backbone: Stage 1 per trajectory (the sum of its segment calls, as if queried one after another), the "
+        "Stage-2 call, their total and Stage 1's share; means over the trajectories with no cached answer, from the "
+        f"`latency_s` of each result. The paper: {paper.TABLE_A2_SOURCE}.",
+        "",
+        _table(["VLM", "trajectories", "Stage 1 (s)", "Stage 2 (s)", "Total (s)", "Stage 1 share (%)"], rows),
+        "",
+    ]
     summary["table_a2"] = bm["stage_latency"]
     # Segment length
     length_runs = [r for r in runs if r.config.ablation == base.config.ablation]
-    rows = [[r.config.segment_length] + [_pm(100 * metrics[r.name]["evaluative"]["across_workspaces"][k]["mean"],
-                                             100 * metrics[r.name]["evaluative"]["across_workspaces"][k]["std"])
-                                         if metrics[r.name]["evaluative"]["across_workspaces"][k]["mean"] is not None else "—"
-                                         for k in ("accuracy", "precision", "recall", "f1")]
-            for r in length_runs]
-    seg = ["The paper's Figure 4 (no numbers printed: it finds F = 20 best offline and uses F = 10 in the closed loop). "
-           "Mean ± std over workspaces:", "",
-           _table(["F", "Acc. (%)", "Prec. (%)", "Rec. (%)", "F1 (%)"], rows), ""]
+    rows = [
+        [r.config.segment_length]
+        + [
+            _pm(
+                100 * metrics[r.name]["evaluative"]["across_workspaces"][k]["mean"],
+                100 * metrics[r.name]["evaluative"]["across_workspaces"][k]["std"],
+            )
+            if metrics[r.name]["evaluative"]["across_workspaces"][k]["mean"] is not None
+            else "—"
+            for k in ("accuracy", "precision", "recall", "f1")
+        ]
+        for r in length_runs
+    ]
+    seg = [
+        "The paper's Figure 4 (no numbers printed: it finds F = 20 best offline and uses F = 10 in the closed loop). "
+        "Mean ± std over workspaces:",
+        "",
+        _table(["F", "Acc. (%)", "Prec. (%)", "Rec. (%)", "F1 (%)"], rows),
+        "",
+    ]
     if (repro.report_dir / "eval/figures/segment_length.png").exists():
         seg += ["![segment length](eval/figures/segment_length.png)", ""]
-    seg += ["Every configuration in full (confusion matrices, invalid shares, latencies): "
-            "[eval/report.md](eval/report.md).", ""]
+    seg += [
+        "Every configuration in full (confusion matrices, invalid shares, latencies): "
+        "[eval/report.md](eval/report.md).",
+        "",
+    ]
     return t3, t4, ta2, seg
 
 
@@ -257,11 +379,19 @@ def data_section(repro) -> list[str]:
         rows.append([ws, *row, int(row.sum()), f"{ret:.2f}"])
     ret = np.mean([e["subtasks_done"] / e["num_subtasks"] for e in ds])
     rows.append(["**all**", *total, int(total.sum()), f"{ret:.2f}"])
-    lines = [("From the policies of the oracle runs at every evaluation point (`alva eval collect --from-checkpoints`), "
-              "the natural mix of outcomes" if not repro.plan.balanced else "The balanced set of graded controllers "
-              "(`--balanced`)") + f". The paper: about {paper.DATA_PER_ENVIRONMENT} per environment, from controllers at "
-             "different training stages. *Return*: the mean fraction of sub-tasks done.", "",
-             _table(["workspace", "success", "partial", "failure", "trajectories", "return"], rows), ""]
+    lines = [
+        (
+            "From the policies of the oracle runs at every evaluation point (`alva eval collect --from-checkpoints`), "
+            "the natural mix of outcomes"
+            if not repro.plan.balanced
+            else "The balanced set of graded controllers (`--balanced`)"
+        )
+        + f". The paper: about {paper.DATA_PER_ENVIRONMENT} per environment, from controllers at "
+        "different training stages. *Return*: the mean fraction of sub-tasks done.",
+        "",
+        _table(["workspace", "success", "partial", "failure", "trajectories", "return"], rows),
+        "",
+    ]
     stages = ds.info.get("stages")
     if stages:
         rows = []
@@ -272,8 +402,12 @@ def data_section(repro) -> list[str]:
                 run = (f.parent.parent if f.parent.name == "snapshots" else f.parent).name
                 by_run.setdefault(run, []).append(str(st["env_steps"]))
             rows.append([ws, len(v), "; ".join(f"`{run}`: {', '.join(steps)}" for run, steps in by_run.items())])
-        lines += ["Training stages (the env steps of each policy snapshot used, per run):", "",
-                  _table(["workspace", "policies", "env steps"], rows), ""]
+        lines += [
+            "Training stages (the env steps of each policy snapshot used, per run):",
+            "",
+            _table(["workspace", "policies", "env steps"], rows),
+            "",
+        ]
     return lines
 
 
@@ -288,11 +422,17 @@ def progress_section(repro, evaluators: list[str]) -> list[str]:
     rows.append(["2. collect", f"{c['trajectories']} trajectories" if c else "to do"])
     s = folder.done("sweep")
     rows.append(["3. sweep", f"{len(s['runs'])} configurations + preference" if s else "to do (or incomplete)"])
-    rows.append(["4. train", f"{count(others)} / {len(others)} runs ({', '.join(e for e in evaluators if e != 'oracle')})"])
+    rows.append(
+        ["4. train", f"{count(others)} / {len(others)} runs ({', '.join(e for e in evaluators if e != 'oracle')})"]
+    )
     lines = [_table(["step", "state"], rows), ""]
     failures = folder.failures()
     if failures:
-        lines += ["Failed (a rerun tries again): " + ", ".join(f"`{k}` (exit {v.get('returncode')})" for k, v in failures.items()), ""]
+        lines += [
+            "Failed (a rerun tries again): "
+            + ", ".join(f"`{k}` (exit {v.get('returncode')})" for k, v in failures.items()),
+            "",
+        ]
     lines += ["- " + n for n in repro.notes] + ([""] if repro.notes else [])
     return lines
 
@@ -308,30 +448,46 @@ def write_report(repro, evaluators: list[str]) -> Path:
     wall = _wall(repro)
     lines = ["# ALVA: reproduction of the paper's protocol" + (" (smoke run, simulated VLM)" if plan.smoke else ""), ""]
     lines += banner + ([""] if banner else [])
-    lines += [f"Written {summary['written_at']}. Workspaces: {', '.join(plan.workspaces)}; "
-              f"seeds {', '.join(map(str, plan.seeds))}; "
-              f"training preset `{plan.preset}`; evaluators run: {', '.join(evaluators)}. Wall time: this invocation "
-              f"{wall['this_s']:.0f} s, all invocations {wall['total_s']:.0f} s.", ""]
+    lines += [
+        f"Written {summary['written_at']}. Workspaces: {', '.join(plan.workspaces)}; "
+        f"seeds {', '.join(map(str, plan.seeds))}; "
+        f"training preset `{plan.preset}`; evaluators run: {', '.join(evaluators)}. Wall time: this invocation "
+        f"{wall['this_s']:.0f} s, all invocations {wall['total_s']:.0f} s.",
+        "",
+    ]
 
     def section(title: str, body: list[str]) -> None:
         lines.extend([f"## {title}", ""] + ([f"> **{SMOKE_LINE}**", ""] if banner else []) + body)
 
     section("Progress", progress_section(repro, evaluators))
     section("Data set", data_section(repro))
-    section("Table 2: closed-loop training, maximum task completion", table2_section(repro, evaluators, figdir, summary))
+    section(
+        "Table 2: closed-loop training, maximum task completion", table2_section(repro, evaluators, figdir, summary)
+    )
     t3, t4, ta2, seg = eval_sections(repro, summary, banner)
     section("Table 3: ablations of the inputs", t3)
     section("Table 4: evaluative against preference-based feedback", t4)
     section("Table A2: per-stage latency", ta2)
     section("Segment length (the paper's Figure 4)", seg)
     skipped = [e for e in BASELINES if e in plan.evaluators and e not in evaluators]
-    body = ["What differs from the paper, and why, is listed in `docs/evaluation.md` (\"Deviations from the paper\") and "
-            "`docs/trainer.md`."]
+    body = [
+        'What differs from the paper, and why, is listed in `docs/evaluation.md` ("Deviations from the paper") and '
+        "`docs/trainer.md`."
+    ]
     if skipped:
         body += ["", f"Not run here: {', '.join(skipped)} (see Progress)."]
     section("Deviations", body + [""])
-    section("Reproduce", ["```bash", repro.command or "alva reproduce ...", "```", "",
-                          f"Run folder: `{_rel(repro.out)}` (resumable: rerun the same command).", ""])
+    section(
+        "Reproduce",
+        [
+            "```bash",
+            repro.command or "alva reproduce ...",
+            "```",
+            "",
+            f"Run folder: `{_rel(repro.out)}` (resumable: rerun the same command).",
+            "",
+        ],
+    )
     (out / "report.md").write_text("\n".join(lines))
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return out / "report.md"

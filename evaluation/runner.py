@@ -94,7 +94,11 @@ class RunConfig:
         return f"F={self.segment_length}, {ABLATION_LABELS[self.ablation]}"
 
     def options(self) -> dict:
-        return {"segment_length": self.segment_length, "use_actions": self.use_actions, "use_timesteps": self.use_timesteps}
+        return {
+            "segment_length": self.segment_length,
+            "use_actions": self.use_actions,
+            "use_timesteps": self.use_timesteps,
+        }
 
     @classmethod
     def from_options(cls, options: dict) -> "RunConfig":
@@ -151,7 +155,9 @@ class RunStore:
                     "resume it with the same options, or give another --out"
                 )
             if info.get("dataset_fingerprint") != dataset.fingerprint():
-                notices.append("the data set's index changed since this run started; trajectories already assessed keep their results")
+                notices.append(
+                    "the data set's index changed since this run started; trajectories already assessed keep their results"
+                )
                 info["dataset_fingerprint"] = dataset.fingerprint()
             if info.get("url") != url:
                 notices.append(f"resuming against {url} (the run started against {info.get('url')})")
@@ -181,7 +187,9 @@ class RunStore:
             try:
                 fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
-                raise ValueError(f"{self.root} is in use by another `alva eval` process; wait for it or stop it") from None
+                raise ValueError(
+                    f"{self.root} is in use by another `alva eval` process; wait for it or stop it"
+                ) from None
             try:
                 yield
             finally:
@@ -244,7 +252,9 @@ class RunSummary:
         return ", ".join(parts)
 
 
-def _wait_final(get: Callable[[float], dict | None], timeout_s: float, stop: threading.Event, poll_s: float) -> dict | None | str:
+def _wait_final(
+    get: Callable[[float], dict | None], timeout_s: float, stop: threading.Event, poll_s: float
+) -> dict | None | str:
     """Poll until final; the final body, None on 404, or 'timeout' / 'stopped'."""
     deadline = time.monotonic() + timeout_s
     while True:
@@ -294,8 +304,17 @@ class _Task:
     on_unknown: Callable[[str, str], None]  # (key, id): a pending id the service no longer knows
 
 
-def _run_resumable(task: _Task, todo: list, pending: dict[str, str], redo: set[str], summary: RunSummary,
-                   concurrency: int, timeout_s: float, poll_s: float, bar_args: dict) -> None:
+def _run_resumable(
+    task: _Task,
+    todo: list,
+    pending: dict[str, str],
+    redo: set[str],
+    summary: RunSummary,
+    concurrency: int,
+    timeout_s: float,
+    poll_s: float,
+    bar_args: dict,
+) -> None:
     """Bring every item of `todo` to a final status: poll again the ones accepted earlier
     (`pending`: key -> id, except the keys in `redo`, whose earlier result is being retried),
     submit the rest, append each final body as a result line; counts go to `summary`."""
@@ -337,7 +356,16 @@ def _run_resumable(task: _Task, todo: list, pending: dict[str, str], redo: set[s
                 try:
                     accepted = task.post(item, stop)
                 except Refused as exc:
-                    finish(item, None, None, submitted_at, began, status="rejected", error=exc.detail, http_status=exc.status)
+                    finish(
+                        item,
+                        None,
+                        None,
+                        submitted_at,
+                        began,
+                        status="rejected",
+                        error=exc.detail,
+                        http_status=exc.status,
+                    )
                     return
                 rid = accepted["id"]
                 task.add_pending(key, rid)
@@ -381,12 +409,14 @@ def run_assessments(
     """
     store = RunStore(out)
     with store.locked():
-        return _run_assessments(store, dataset, client, config, concurrency, timeout_s, retry_failed, progress, poll_s,
-                                log, extra_options)
+        return _run_assessments(
+            store, dataset, client, config, concurrency, timeout_s, retry_failed, progress, poll_s, log, extra_options
+        )
 
 
-def _run_assessments(store, dataset, client, config, concurrency, timeout_s, retry_failed, progress, poll_s, log,
-                     extra_options) -> RunSummary:
+def _run_assessments(
+    store, dataset, client, config, concurrency, timeout_s, retry_failed, progress, poll_s, log, extra_options
+) -> RunSummary:
     _, notices = store.init(dataset, config, client.url)
     for n in notices:
         log(n)
@@ -400,8 +430,9 @@ def _run_assessments(store, dataset, client, config, concurrency, timeout_s, ret
         metadata = {"eval": {"dataset": dataset.name, "trajectory": entry["id"], "run": config.name}}
         return client.submit(dataset.path(entry), options={**options, "metadata": metadata}, stop=stop)
 
-    def record(entry: dict, aid: str | None, body: dict | None, status: str, submitted_at: str, wall_s: float,
-               extra: dict) -> dict:
+    def record(
+        entry: dict, aid: str | None, body: dict | None, status: str, submitted_at: str, wall_s: float, extra: dict
+    ) -> dict:
         return {
             "id": entry["id"],
             "assessment_id": aid,
@@ -422,11 +453,22 @@ def _run_assessments(store, dataset, client, config, concurrency, timeout_s, ret
         add_pending=store.add_pending,
         record=record,
         add_record=store.add_result,
-        on_unknown=lambda tid, aid: log(f"{tid}: assessment {aid} is unknown to the service (expired?); submitting again"),
+        on_unknown=lambda tid, aid: log(
+            f"{tid}: assessment {aid} is unknown to the service (expired?); submitting again"
+        ),
     )
     redo = {e["id"] for e in todo if e["id"] in results}
-    _run_resumable(task, todo, store.pending(), redo, summary, concurrency, timeout_s, poll_s,
-                   dict(unit="traj", desc=config.name, disable=not progress))
+    _run_resumable(
+        task,
+        todo,
+        store.pending(),
+        redo,
+        summary,
+        concurrency,
+        timeout_s,
+        poll_s,
+        dict(unit="traj", desc=config.name, disable=not progress),
+    )
     return summary
 
 
@@ -474,7 +516,9 @@ def select_pairs(records: Iterable[dict], seed: int = 0, opponents: int | None =
         else:
             ring = sorted(ids, key=lambda t: _hash(seed, "ring", t))
             hops = max(1, -(-opponents // 2))
-            edges = list(dict.fromkeys(tuple(sorted((ring[i], ring[(i + h) % n]))) for i in range(n) for h in range(1, hops + 1)))
+            edges = list(
+                dict.fromkeys(tuple(sorted((ring[i], ring[(i + h) % n]))) for i in range(n) for h in range(1, hops + 1))
+            )
         for a, b in edges:
             flip = _hash(seed, a, b)[0] & 1
             pairs.append((b, a) if flip else (a, b))
@@ -498,12 +542,12 @@ def run_pairs(
     if not store.exists():
         raise ValueError(f"{out}: no run here; the pairwise mode compares the trajectories of an evaluative run")
     with store.locked():
-        return _run_pairs(store, client, concurrency, timeout_s, seed, opponents, retry_failed, progress,
-                          poll_s, log)
+        return _run_pairs(store, client, concurrency, timeout_s, seed, opponents, retry_failed, progress, poll_s, log)
 
 
-def _run_pairs(store, client, concurrency, timeout_s, seed, opponents, retry_failed, progress, poll_s,
-               log) -> RunSummary:
+def _run_pairs(
+    store, client, concurrency, timeout_s, seed, opponents, retry_failed, progress, poll_s, log
+) -> RunSummary:
     records = store.results()
     pairs = select_pairs(records.values(), seed, opponents)
     done = store.pairs()
@@ -517,8 +561,15 @@ def _run_pairs(store, client, concurrency, timeout_s, seed, opponents, retry_fai
         metadata = {"eval": {"run": name, "a": a, "b": b}}
         return client.compare(records[a]["assessment_id"], records[b]["assessment_id"], metadata, stop=stop)
 
-    def record(pair: tuple[str, str], cid: str | None, body: dict | None, status: str, submitted_at: str,
-               wall_s: float, extra: dict) -> dict:
+    def record(
+        pair: tuple[str, str],
+        cid: str | None,
+        body: dict | None,
+        status: str,
+        submitted_at: str,
+        wall_s: float,
+        extra: dict,
+    ) -> dict:
         a, b = pair
         return {
             "pair": pair_key(a, b),
@@ -547,6 +598,15 @@ def _run_pairs(store, client, concurrency, timeout_s, seed, opponents, retry_fai
         on_unknown=lambda key, cid: None,  # compared again, silently
     )
     redo = {pair_key(*p) for p in todo if pair_key(*p) in done}
-    _run_resumable(task, todo, store.pairs_pending(), redo, summary, concurrency, timeout_s, poll_s,
-                   dict(unit="pair", desc=f"{name} pairs", disable=not progress))
+    _run_resumable(
+        task,
+        todo,
+        store.pairs_pending(),
+        redo,
+        summary,
+        concurrency,
+        timeout_s,
+        poll_s,
+        dict(unit="pair", desc=f"{name} pairs", disable=not progress),
+    )
     return summary

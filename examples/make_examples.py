@@ -101,15 +101,25 @@ def main() -> None:
     manifest = []
     for name, env_id, seed, policy, max_actions in EPISODES:
         frames, actions, instruction, success = play(env_id, seed, policy, max_actions)
-        assert success == (policy == "bot"), f"{name}: the {policy} policy was expected to {'succeed' if policy == 'bot' else 'fail'}"
+        assert success == (policy == "bot"), (
+            f"{name}: the {policy} policy was expected to {'succeed' if policy == 'bot' else 'fail'}"
+        )
         write_npz(frames, actions, instruction, OUT / f"{name}.npz")
         if name == FRAMES_FOLDER_OF:
             write_frames_folder(OUT / f"{name}_frames", frames, actions, instruction)
         if name == VIDEO_OF:
             write_video(OUT / f"{name}.mp4", frames)
         manifest.append(
-            {"name": name, "env": env_id, "seed": seed, "policy": policy, "instruction": instruction,
-             "num_actions": len(actions), "num_frames": len(frames), "success": success}
+            {
+                "name": name,
+                "env": env_id,
+                "seed": seed,
+                "policy": policy,
+                "instruction": instruction,
+                "num_actions": len(actions),
+                "num_frames": len(frames),
+                "success": success,
+            }
         )
         print(f"{name:22s} {env_id:24s} {len(actions):3d} actions  success={success}  {instruction!r}")
     (OUT / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")

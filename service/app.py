@@ -58,8 +58,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # A blocking pool: a burst of requests beyond its size waits for a free connection
         # instead of failing with MaxConnectionsError (a 503 with Redis healthy).
         pool = aioredis.BlockingConnectionPool.from_url(
-            settings.redis_url, max_connections=settings.redis_max_connections, timeout=10,
-            socket_timeout=10, socket_connect_timeout=3,
+            settings.redis_url,
+            max_connections=settings.redis_max_connections,
+            timeout=10,
+            socket_timeout=10,
+            socket_connect_timeout=3,
         )
         app.state.async_redis = aioredis.Redis(connection_pool=pool)
         app.state.keys = keys
@@ -78,7 +81,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # With a key, the docs are behind it too, unless ALVA_PUBLIC_DOCS opens them.
     docs_open = settings.api_key is None or settings.public_docs
     app = FastAPI(
-        title="ALVA assessment service", version="0.1.0", description=DESCRIPTION, lifespan=lifespan,
+        title="ALVA assessment service",
+        version="0.1.0",
+        description=DESCRIPTION,
+        lifespan=lifespan,
         **({} if docs_open else {"openapi_url": None, "docs_url": None, "redoc_url": None}),
     )
     app.dependency_overrides[get_settings] = lambda: settings
@@ -106,8 +112,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return JSONResponse({"detail": "; ".join(parts)}, status_code=422)
 
     # The last added is the outermost: metrics see the bodies' 408 and 413 (see the docstring).
-    app.add_middleware(BodyLimits, max_bytes=settings.max_upload_bytes, timeout_s=settings.body_timeout_s,
-                       min_rate=settings.body_min_rate)
+    app.add_middleware(
+        BodyLimits,
+        max_bytes=settings.max_upload_bytes,
+        timeout_s=settings.body_timeout_s,
+        min_rate=settings.body_min_rate,
+    )
     app.add_middleware(RequestMetrics)
     return app
 

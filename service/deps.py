@@ -73,7 +73,9 @@ def check_id(value: str, field: str = "id") -> str:
 RecordId = Annotated[
     str,
     AfterValidator(check_id),
-    Path(description="32 hex digits, as returned when the record was created.",
-         json_schema_extra={"pattern": f"^{ID_PATTERN.pattern}$"}),
+    Path(
+        description="32 hex digits, as returned when the record was created.",
+        json_schema_extra={"pattern": f"^{ID_PATTERN.pattern}$"},
+    ),
 ]
 SegmentIndex = Annotated[int, Path(ge=0, description="The segment's index, from 0.")]

@@ -64,8 +64,11 @@ class HeadTimeoutMixin:
             return  # a request is being handled: its body has the ASGI deadline, its response none
         if self._head_bytes:
             client = self.transport.get_extra_info("peername")
-            log.info("closed a connection from %s: request head not complete within %g s (ALVA_HEADER_TIMEOUT_S)",
-                     client, self.header_timeout_s)
+            log.info(
+                "closed a connection from %s: request head not complete within %g s (ALVA_HEADER_TIMEOUT_S)",
+                client,
+                self.header_timeout_s,
+            )
             self.transport.write(REQUEST_TIMEOUT)
         self.transport.close()
 

@@ -126,7 +126,9 @@ def from_json(body: bytes, settings: Settings) -> Trajectory:
         try:
             raw = base64.b64decode(item.split(",", 1)[-1] if item.startswith("data:") else item, validate=True)
         except (binascii.Error, ValueError):
-            raise InvalidTrajectory(f"frames[{i}]: not valid base64; encode the image file's bytes with base64") from None
+            raise InvalidTrajectory(
+                f"frames[{i}]: not valid base64; encode the image file's bytes with base64"
+            ) from None
         frames.append(read_image(raw, f"frames[{i}]", budget, settings))
     check_consistent(frames, names, "frames")
     return Trajectory(instruction=text, actions=names, frames=frames, options=opts)

@@ -36,20 +36,35 @@ class BodyLimits:
         self.max_bytes, self.timeout_s, self.min_rate = max_bytes, timeout_s, min_rate
 
     def _too_large(self) -> BodyRefused:
-        return BodyRefused(413, f"request body over the limit of {self.max_bytes} bytes (ALVA_MAX_UPLOAD_BYTES); "
-                                "send fewer or smaller frames")
+        return BodyRefused(
+            413,
+            f"request body over the limit of {self.max_bytes} bytes (ALVA_MAX_UPLOAD_BYTES); "
+            "send fewer or smaller frames",
+        )
 
     def _too_slow(self, received: int, length: bytes | None) -> BodyRefused:
         expected = f" of the {length.decode()} its Content-Length announced" if length else ""
-        return BodyRefused(408, f"request body incomplete: {received} bytes{expected} arrived within the "
-                                f"{self.timeout_s:g} s allowed (ALVA_BODY_TIMEOUT_S, ALVA_BODY_MIN_RATE); send it faster")
+        return BodyRefused(
+            408,
+            f"request body incomplete: {received} bytes{expected} arrived within the "
+            f"{self.timeout_s:g} s allowed (ALVA_BODY_TIMEOUT_S, ALVA_BODY_MIN_RATE); send it faster",
+        )
 
     @staticmethod
     async def _answer(send, refusal: BodyRefused) -> None:
         body = json.dumps({"detail": refusal.detail}).encode()
         # `connection: close`: the rest of the body is never read, so the connection cannot be reused.
-        await send({"type": "http.response.start", "status": refusal.status, "headers": [
-            (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), (b"connection", b"close")]})
+        await send(
+            {
+                "type": "http.response.start",
+                "status": refusal.status,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})
 
     async def __call__(self, scope, receive, send):
@@ -96,13 +111,23 @@ class BodyLimits:
         try:
             await self.app(scope, guarded_receive, guarded_send)
         except ClientDisconnect:
-            log.info("client disconnected during %s %s after %d body bytes; nothing was stored",
-                     scope["method"], scope["path"], received)
+            log.info(
+                "client disconnected during %s %s after %d body bytes; nothing was stored",
+                scope["method"],
+                scope["path"],
+                received,
+            )
             return
         except Exception:
             if refusal is None:
                 raise
         if refusal is not None and not app_started:
-            log.info("refused %s %s with %d after %d body bytes: %s", scope["method"], scope["path"],
-                     refusal.status, received, refusal.detail)
+            log.info(
+                "refused %s %s with %d after %d body bytes: %s",
+                scope["method"],
+                scope["path"],
+                refusal.status,
+                received,
+                refusal.detail,
+            )
             await self._answer(send, refusal)

@@ -63,11 +63,20 @@ def open_video(data: bytes, container: str, max_pixels: int) -> Iterator[av.cont
     options = {"format_whitelist": demuxer, "protocol_whitelist": "none", **DEMUXER_OPTIONS.get(demuxer, {})}
     decoder_options = {"max_pixels": str(2 * max_pixels)}
     try:
-        handle = cast(av.container.InputContainer, av.open(
-            io.BytesIO(data), format=demuxer, container_options=options, options=decoder_options, io_open=_refuse_nested_open
-        ))
+        handle = cast(
+            av.container.InputContainer,
+            av.open(
+                io.BytesIO(data),
+                format=demuxer,
+                container_options=options,
+                options=decoder_options,
+                io_open=_refuse_nested_open,
+            ),
+        )
     except (av.FFmpegError, PermissionError) as exc:
-        raise InvalidTrajectory(f"video: not a decodable {container} file ({exc}); re-encode it (e.g. H.264 in MP4)") from None
+        raise InvalidTrajectory(
+            f"video: not a decodable {container} file ({exc}); re-encode it (e.g. H.264 in MP4)"
+        ) from None
     try:
         for stream in handle.streams.video:
             stream.codec_context.options = decoder_options
@@ -186,4 +195,3 @@ class DecodeBudget:
 
 
 DECODE_BUDGET = DecodeBudget()
-

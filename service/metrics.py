@@ -22,10 +22,16 @@ from alva.store import Keys
 
 REGISTRY = CollectorRegistry()
 HTTP_REQUESTS = Counter(
-    "alva_http_requests", "HTTP requests by route template, method and status.", ["method", "route", "status"], registry=REGISTRY
+    "alva_http_requests",
+    "HTTP requests by route template, method and status.",
+    ["method", "route", "status"],
+    registry=REGISTRY,
 )
 HTTP_LATENCY = Histogram(
-    "alva_http_request_duration_seconds", "HTTP request duration by route template.", ["method", "route"], registry=REGISTRY
+    "alva_http_request_duration_seconds",
+    "HTTP request duration by route template.",
+    ["method", "route"],
+    registry=REGISTRY,
 )
 ASSESSMENTS_ACCEPTED = Counter("alva_assessments_accepted", "Assessments accepted with 202.", registry=REGISTRY)
 

@@ -133,12 +133,19 @@ _ACTIONS_TEXT = "The executed actions, as a JSON array of action names."
 class AssessJSON(BaseModel):
     """`POST /assess` with `Content-Type: application/json`: frames as base64 strings."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
-        "instruction": "go to the red ball",
-        "actions": ["MoveAhead"],
-        "frames": EXAMPLE_PNGS,
-        "options": {"segment_length": 10, "cache": True},
-    }]})
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "instruction": "go to the red ball",
+                    "actions": ["MoveAhead"],
+                    "frames": EXAMPLE_PNGS,
+                    "options": {"segment_length": 10, "cache": True},
+                }
+            ]
+        },
+    )
 
     instruction: str = Field(description="The task the agent was given.")
     actions: list[str] = Field(description="The executed actions a_0..a_{T-1}.")
@@ -151,24 +158,33 @@ class AssessForm(BaseModel):
 
     model_config = _FORM
 
-    instruction: str = Field(None, description="The task (may come from the .npz instead).",
-                                    examples=["pick up the red ball, then open the door"])
-    actions: str = Field(None, description=_ACTIONS_TEXT + " (May come from the .npz instead.)",
-                                examples=['["MoveAhead","Pickup"]'])
+    instruction: str = Field(
+        None,
+        description="The task (may come from the .npz instead).",
+        examples=["pick up the red ball, then open the door"],
+    )
+    actions: str = Field(
+        None, description=_ACTIONS_TEXT + " (May come from the .npz instead.)", examples=['["MoveAhead","Pickup"]']
+    )
     frames: list[bytes] = Field(None, description="One PNG/JPEG file part per frame, in order (T+1 for T actions).")
     video: bytes = Field(None, description="One video; every decoded frame is one I_t.")
     trajectory: bytes = Field(
-        None, description=".npz with frames uint8 [T+1,H,W,3], actions [T] str, optional instruction.")
+        None, description=".npz with frames uint8 [T+1,H,W,3], actions [T] str, optional instruction."
+    )
     options: Json[Options] = Field(
-        None, description=_OPTIONS_TEXT,
-        examples=['{"segment_length": 10, "use_actions": true, "use_timesteps": true, "metadata": {"run": "demo"}}'])
+        None,
+        description=_OPTIONS_TEXT,
+        examples=['{"segment_length": 10, "use_actions": true, "use_timesteps": true, "metadata": {"run": "demo"}}'],
+    )
 
 
 class StreamOpenJSON(BaseModel):
     """`POST /assess/stream` with a JSON body."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
-        "instruction": "go to the red ball", "options": {"segment_length": 10}}]})
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"instruction": "go to the red ball", "options": {"segment_length": 10}}]},
+    )
 
     instruction: str = Field(description="The task the agent was given.")
     options: Options | None = None
@@ -186,11 +202,14 @@ class StreamOpenForm(BaseModel):
 class StepsJSON(BaseModel):
     """`POST /assess/{id}/steps` with a JSON body."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
-        "frames": EXAMPLE_PNGS, "actions": ["MoveAhead"]}]})
+    model_config = ConfigDict(
+        extra="forbid", json_schema_extra={"examples": [{"frames": EXAMPLE_PNGS, "actions": ["MoveAhead"]}]}
+    )
 
     frames: list[str] = Field(description="Base64 PNG or JPEG images, in order.", json_schema_extra=_BASE64_IMAGES)
-    actions: list[str] = Field([], description="The actions before these frames (the first append: one fewer than frames).")
+    actions: list[str] = Field(
+        [], description="The actions before these frames (the first append: one fewer than frames)."
+    )
 
 
 class StepsForm(BaseModel):
@@ -202,16 +221,28 @@ class StepsForm(BaseModel):
     actions: str = Field(None, description=_ACTIONS_TEXT, examples=['["MoveAhead"]'])
 
 
-REQUEST_MODELS: tuple[type[BaseModel], ...] = (AssessJSON, AssessForm, StreamOpenJSON, StreamOpenForm, StepsJSON, StepsForm)
+REQUEST_MODELS: tuple[type[BaseModel], ...] = (
+    AssessJSON,
+    AssessForm,
+    StreamOpenJSON,
+    StreamOpenForm,
+    StepsJSON,
+    StepsForm,
+)
 _REF = "#/components/schemas/{model}"
 
 
 def request_body(json_model: type[BaseModel], form_model: type[BaseModel]) -> dict:
     """The `openapi_extra` of a route that parses its own JSON or multipart body."""
-    return {"requestBody": {"required": True, "content": {
-        "multipart/form-data": {"schema": {"$ref": _REF.format(model=form_model.__name__)}},
-        "application/json": {"schema": {"$ref": _REF.format(model=json_model.__name__)}},
-    }}}
+    return {
+        "requestBody": {
+            "required": True,
+            "content": {
+                "multipart/form-data": {"schema": {"$ref": _REF.format(model=form_model.__name__)}},
+                "application/json": {"schema": {"$ref": _REF.format(model=json_model.__name__)}},
+            },
+        }
+    }
 
 
 def request_schemas() -> dict[str, dict]:

@@ -44,8 +44,6 @@ from service.submit import Idempotency, new_meta, queue_errors
 from service.trajectory import Frame, Options
 
 
-
-
 def expire_idle(redis: Redis, settings: Settings, aid: str) -> int:
     """Expire `aid` if it has been idle past ALVA_STREAM_IDLE_S, and a batch of the oldest idle streams."""
     return records.expire_idle(redis, settings, aid, time.time())
@@ -61,26 +59,35 @@ def sweep_interval_s(settings: Settings) -> float:
     return min(30.0, settings.stream_idle_s / 4)
 
 
-def open_stream(redis: Redis, settings: Settings, instruction: str, options: Options,
-                idempotency_key: str | None = None) -> tuple[dict, bool]:
+def open_stream(
+    redis: Redis, settings: Settings, instruction: str, options: Options, idempotency_key: str | None = None
+) -> tuple[dict, bool]:
     """Open a stream; returns (the 201 body, replayed). 429 when ALVA_MAX_OPEN_STREAMS are open."""
     aid = uuid.uuid4().hex
     meta = new_meta(aid, instruction, options, frame_size=[]) | {"stream": True, "pixels": 0}
     opened = {"id": aid, "status": OPEN, "num_frames": 0, "num_actions": 0, "num_segments": 0}
-    idempotency = Idempotency.of(idempotency_key, settings, "stream", instruction,
-                                 json.dumps(options.model_dump(), sort_keys=True))
+    idempotency = Idempotency.of(
+        idempotency_key, settings, "stream", instruction, json.dumps(options.model_dump(), sort_keys=True)
+    )
     now = time.time()
     with queue_errors():
         outcome, answer = records.open_stream_record(
-            redis, settings, meta, now, idempotency.redis_key if idempotency else None,
-            idempotency.stored(opened) if idempotency else "")
+            redis,
+            settings,
+            meta,
+            now,
+            idempotency.redis_key if idempotency else None,
+            idempotency.stored(opened) if idempotency else "",
+        )
     if outcome == "replay":
         return idempotency.replay(answer), True
     if outcome == "full":
         wait = max(1, math.ceil(float(answer) + settings.stream_idle_s - now))
         raise TooManyStreams(
             f"{settings.max_open_streams} streams are open (ALVA_MAX_OPEN_STREAMS); close finished ones "
-            f"(POST /assess/{{id}}/close), or retry after {wait} s, when the oldest idle one expires", wait)
+            f"(POST /assess/{{id}}/close), or retry after {wait} s, when the oldest idle one expires",
+            wait,
+        )
     return opened, False
 
 
@@ -121,32 +128,50 @@ def append_steps(redis: Redis, settings: Settings, aid: str, frames: list[Frame]
             first = meta["num_frames"] == 0
             if len(frames) != len(actions) + (1 if first else 0):
                 need = "one frame more than actions (I_0 first)" if first else "as many frames as actions"
-                raise InvalidTrajectory(f"frames: {len(frames)} frames for {len(actions)} actions; this append needs {need}")
+                raise InvalidTrajectory(
+                    f"frames: {len(frames)} frames for {len(actions)} actions; this append needs {need}"
+                )
             width, height = frames[0].width, frames[0].height
             if any((f.width, f.height) != (width, height) for f in frames):
-                raise InvalidTrajectory("frames: the frames of this append differ in size; all frames must have one size")
+                raise InvalidTrajectory(
+                    "frames: the frames of this append differ in size; all frames must have one size"
+                )
             if not first and [width, height] != meta["frame_size"]:
                 w, h = meta["frame_size"]
-                raise InvalidTrajectory(f"frames[0]: {width}x{height} differs from the stream's {w}x{h}; all frames must have one size")
+                raise InvalidTrajectory(
+                    f"frames[0]: {width}x{height} differs from the stream's {w}x{h}; all frames must have one size"
+                )
             num_frames = meta["num_frames"] + len(frames)
             if num_frames > settings.max_frames:
-                raise PayloadTooLarge(f"frames: the stream would hold {num_frames} frames, over the limit of {settings.max_frames} (ALVA_MAX_FRAMES)")
+                raise PayloadTooLarge(
+                    f"frames: the stream would hold {num_frames} frames, over the limit of {settings.max_frames} (ALVA_MAX_FRAMES)"
+                )
             pixels = meta.get("pixels", 0) + width * height * len(frames)
             if pixels > settings.max_total_pixels:
                 raise PayloadTooLarge(
                     f"frames: the stream's frames would add up to {pixels} pixels, over the limit of "
                     f"{settings.max_total_pixels} for one assessment (ALVA_MAX_TOTAL_PIXELS); send smaller frames, "
-                    "or close the stream and go on in a new one")
-            meta.update(num_frames=num_frames, actions=meta["actions"] + actions, frame_size=[width, height], pixels=pixels)
+                    "or close the stream and go on in a new one"
+                )
+            meta.update(
+                num_frames=num_frames, actions=meta["actions"] + actions, frame_size=[width, height], pixels=pixels
+            )
             ready = _ready_segments(num_frames, meta["options"]["segment_length"], len(meta["segments"]))
             meta["segments"] += [[s.frame_start, s.frame_end] for s in ready]
             pipe.multi()
             records.write_append(pipe, redis, settings, meta, encoded, ready, time.time())
             pipe.execute()
         except WatchError:
-            raise StreamConflict(f"stream {aid} changed during this append (a concurrent append?); send it again") from None
-    return {"id": aid, "status": OPEN, "num_frames": num_frames, "num_actions": len(meta["actions"]),
-            "num_segments": len(meta["segments"])}
+            raise StreamConflict(
+                f"stream {aid} changed during this append (a concurrent append?); send it again"
+            ) from None
+    return {
+        "id": aid,
+        "status": OPEN,
+        "num_frames": num_frames,
+        "num_actions": len(meta["actions"]),
+        "num_segments": len(meta["segments"]),
+    }
 
 
 def close_stream(redis: Redis, settings: Settings, aid: str) -> dict:
@@ -157,14 +182,21 @@ def close_stream(redis: Redis, settings: Settings, aid: str) -> dict:
         try:
             meta = _load_open(pipe, keys, aid)
             if meta["num_frames"] < 2:
-                raise InvalidTrajectory(f"stream {aid}: {meta['num_frames']} frame(s); a trajectory needs at least 2 frames and 1 action")
+                raise InvalidTrajectory(
+                    f"stream {aid}: {meta['num_frames']} frame(s); a trajectory needs at least 2 frames and 1 action"
+                )
             segments = split_segments(meta["num_frames"], meta["options"]["segment_length"])
-            rest = segments[len(meta["segments"]):]  # never empty: the last segment waits for the close
+            rest = segments[len(meta["segments"]) :]  # never empty: the last segment waits for the close
             meta["segments"] = [[s.frame_start, s.frame_end] for s in segments]
             pipe.multi()
             records.write_close(pipe, redis, settings, meta, rest)
             pipe.execute()
         except WatchError:
             raise StreamConflict(f"stream {aid} changed while closing; send the close again") from None
-    return {"id": aid, "status": "running", "num_frames": meta["num_frames"], "num_actions": len(meta["actions"]),
-            "num_segments": len(segments)}
+    return {
+        "id": aid,
+        "status": "running",
+        "num_frames": meta["num_frames"],
+        "num_actions": len(meta["actions"]),
+        "num_segments": len(segments),
+    }

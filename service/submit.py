@@ -84,7 +84,9 @@ class Idempotency:
         return first["response"]
 
 
-def create_once(redis: Redis, settings: Settings, idempotency: Idempotency | None, write: Callable) -> tuple[dict, bool]:
+def create_once(
+    redis: Redis, settings: Settings, idempotency: Idempotency | None, write: Callable
+) -> tuple[dict, bool]:
     """Run `write(pipe)` (it queues a creation on a MULTI pipeline and returns the response) in
     one transaction with the idempotency record; returns (response, replayed)."""
     with queue_errors(), redis.pipeline(transaction=True) as pipe:
@@ -111,8 +113,9 @@ def new_meta(aid: str, instruction: str, options: Options, frame_size: list[int]
     return records.new_meta(aid, instruction, options.model_dump(exclude={"metadata"}), options.metadata, frame_size)
 
 
-def create_assessment(redis: Redis, settings: Settings, trajectory: Trajectory,
-                      idempotency_key: str | None = None) -> tuple[dict, bool]:
+def create_assessment(
+    redis: Redis, settings: Settings, trajectory: Trajectory, idempotency_key: str | None = None
+) -> tuple[dict, bool]:
     """Store a checked trajectory and enqueue its jobs; returns (the 202 body, replayed)."""
     aid = uuid.uuid4().hex
     segments = split_segments(len(trajectory.frames), trajectory.options.segment_length)
@@ -124,8 +127,13 @@ def create_assessment(redis: Redis, settings: Settings, trajectory: Trajectory,
     }
     encoded = [frame.encoded for frame in trajectory.frames]
     idempotency = Idempotency.of(
-        idempotency_key, settings, "assess", trajectory.instruction, json.dumps(trajectory.actions),
-        json.dumps(trajectory.options.model_dump(), sort_keys=True), *encoded,
+        idempotency_key,
+        settings,
+        "assess",
+        trajectory.instruction,
+        json.dumps(trajectory.actions),
+        json.dumps(trajectory.options.model_dump(), sort_keys=True),
+        *encoded,
     )
 
     def write(pipe) -> dict:

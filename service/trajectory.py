@@ -47,7 +47,8 @@ class Options(BaseModel):
     )
     use_actions: bool = Field(True, description="List the executed actions in the Stage-1 prompt.")
     use_timesteps: bool = Field(
-        True, description="Give the VLM the timesteps: labels above the composite's frames, frame indices in the prompts."
+        True,
+        description="Give the VLM the timesteps: labels above the composite's frames, frame indices in the prompts.",
     )
     scene: Literal[SCENES] = Field(  # type: ignore[valid-type]
         DEFAULT_SCENE,
@@ -79,9 +80,11 @@ def _errors_text(err: ValidationError, prefix: str) -> str:
     parts = []
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"])
-        msg = f"unknown option (allowed: {', '.join(Options.model_fields)})" if e[
-            "type"
-        ] == "extra_forbidden" else e["msg"]
+        msg = (
+            f"unknown option (allowed: {', '.join(Options.model_fields)})"
+            if e["type"] == "extra_forbidden"
+            else e["msg"]
+        )
         parts.append(f"{prefix}.{loc}: {msg}" if loc else f"{prefix}: {msg}")
     return "; ".join(parts)
 
@@ -136,7 +139,9 @@ def parse_instruction(value: Any, settings: Settings) -> str:
     if not isinstance(value, str) or not value.strip():
         raise InvalidTrajectory("instruction: missing or empty; send the task in natural language")
     text = check_text(value.strip(), "instruction")
-    check_prompt_text(text, "instruction", "send the instruction as one line of plain text (replace line breaks and tabs with spaces)")
+    check_prompt_text(
+        text, "instruction", "send the instruction as one line of plain text (replace line breaks and tabs with spaces)"
+    )
     if len(text) > settings.max_instruction_chars:
         raise InvalidTrajectory(
             f"instruction: {len(text)} characters, over the limit of {settings.max_instruction_chars}; shorten it"
@@ -199,7 +204,9 @@ class PixelBudget:
             )
         self.left -= pixels
         if self.left < 0:
-            raise PayloadTooLarge(f"{field}: the trajectory's frames exceed the total pixel limit; send fewer or smaller frames")
+            raise PayloadTooLarge(
+                f"{field}: the trajectory's frames exceed the total pixel limit; send fewer or smaller frames"
+            )
 
 
 def check_frame_count(n: int, settings: Settings, field: str) -> None:
@@ -295,7 +302,9 @@ def decode_video(data: bytes, settings: Settings, budget: PixelBudget) -> list[F
                     frames.extend(encode_frames([decoded.to_ndarray(format="rgb24")], settings.frame_format))
                 check_frame_count(len(frames), settings, "video")
         except av.FFmpegError as exc:
-            raise InvalidTrajectory(f"video frame {len(frames)}: not decodable ({exc}); re-encode the video (e.g. H.264 in MP4)") from None
+            raise InvalidTrajectory(
+                f"video frame {len(frames)}: not decodable ({exc}); re-encode the video (e.g. H.264 in MP4)"
+            ) from None
     if not frames:
         raise InvalidTrajectory("video: no frame could be decoded; re-encode the video (e.g. H.264 in MP4)")
     return frames
@@ -336,10 +345,14 @@ class NpzUpload:
             self.archive = zipfile.ZipFile(io.BytesIO(data))
             infos = self.archive.infolist()
         except zipfile.BadZipFile:
-            raise InvalidTrajectory(f"{self.field}: not a .npz archive; save it with numpy.savez or savez_compressed") from None
+            raise InvalidTrajectory(
+                f"{self.field}: not a .npz archive; save it with numpy.savez or savez_compressed"
+            ) from None
         limit = _total_pixel_limit(settings) * 3 + 64 * 1024 * 1024
         if sum(info.file_size for info in infos) > limit:
-            raise PayloadTooLarge(f"{self.field}: the archive unpacks to over {limit} bytes; send fewer or smaller frames")
+            raise PayloadTooLarge(
+                f"{self.field}: the archive unpacks to over {limit} bytes; send fewer or smaller frames"
+            )
         members = {info.filename.removesuffix(".npy"): info for info in infos}
         if "frames" not in members or "actions" not in members:
             raise InvalidTrajectory(f"{self.field}: needs arrays 'frames' and 'actions' (found {sorted(members)})")
@@ -360,13 +373,17 @@ class NpzUpload:
                 try:
                     version = np.lib.format.read_magic(f)
                 except ValueError:
-                    raise InvalidTrajectory(f"{where}: not a NumPy array (.npy) member; save it with numpy.savez") from None
+                    raise InvalidTrajectory(
+                        f"{where}: not a NumPy array (.npy) member; save it with numpy.savez"
+                    ) from None
                 if version == (1, 0):
                     shape, fortran_order, dtype = np.lib.format.read_array_header_1_0(f)
                 elif version == (2, 0):
                     shape, fortran_order, dtype = np.lib.format.read_array_header_2_0(f)
                 else:
-                    raise InvalidTrajectory(f"{where}: .npy format version {version} is not supported; save it with numpy.savez")
+                    raise InvalidTrajectory(
+                        f"{where}: .npy format version {version} is not supported; save it with numpy.savez"
+                    )
                 offset = f.tell()
         except ValueError as exc:  # a malformed header
             raise InvalidTrajectory(f"{where}: malformed .npy header ({exc}); save it with numpy.savez") from None
@@ -391,13 +408,19 @@ class NpzUpload:
             raise PayloadTooLarge(f"{field}.frames: {width}x{height} is over the per-frame pixel limit")
         check_frame_count(count, settings, f"{field}.frames")
         if count * height * width > _total_pixel_limit(settings):
-            raise PayloadTooLarge(f"{field}.frames: the trajectory's frames exceed the total pixel limit; send fewer or smaller frames")
+            raise PayloadTooLarge(
+                f"{field}.frames: the trajectory's frames exceed the total pixel limit; send fewer or smaller frames"
+            )
         actions = self.headers["actions"]
         if actions.dtype.kind not in "US" or len(actions.shape) != 1:
-            raise InvalidTrajectory(f"{field}.actions: expected a 1-D array of strings, got {actions.dtype} {list(actions.shape)}")
+            raise InvalidTrajectory(
+                f"{field}.actions: expected a 1-D array of strings, got {actions.dtype} {list(actions.shape)}"
+            )
         check_frame_count(actions.shape[0], settings, f"{field}.actions")
         if actions.dtype.itemsize > 4 * MAX_ACTION_CHARS:
-            raise InvalidTrajectory(f"{field}.actions: strings of {actions.dtype}; an action name has at most {MAX_ACTION_CHARS} characters")
+            raise InvalidTrajectory(
+                f"{field}.actions: strings of {actions.dtype}; an action name has at most {MAX_ACTION_CHARS} characters"
+            )
         instruction = self.headers.get("instruction")
         if instruction is not None:
             if instruction.dtype.kind not in "US" or math.prod(instruction.shape) != 1:
@@ -421,7 +444,13 @@ class NpzUpload:
         try:
             with self.archive.open(self.headers[name].member) as f:
                 return np.lib.format.read_array(f, allow_pickle=False)
-        except (ValueError, zipfile.BadZipFile, zlib.error, OSError, EOFError) as exc:  # a bad CRC, corrupt deflate data
+        except (
+            ValueError,
+            zipfile.BadZipFile,
+            zlib.error,
+            OSError,
+            EOFError,
+        ) as exc:  # a bad CRC, corrupt deflate data
             raise self._corrupt(name, exc) from None
 
     def texts(self) -> tuple[list[str], str | None]:
@@ -455,7 +484,9 @@ class NpzUpload:
                     with DECODE_BUDGET.hold(height * width, limit, f"{self.field}.frames[{t}]"):
                         raw = f.read(frame_bytes)
                         if len(raw) != frame_bytes:
-                            raise InvalidTrajectory(f"{self.field}.frames: the archive ends inside frame {t}; save it again")
+                            raise InvalidTrajectory(
+                                f"{self.field}.frames: the archive ends inside frame {t}; save it again"
+                            )
                         out.extend(encode_frames([np.frombuffer(raw, np.uint8).reshape(height, width, 3)], fmt))
         except (zipfile.BadZipFile, zlib.error, OSError, EOFError) as exc:
             raise self._corrupt("frames", exc) from None
@@ -489,7 +520,9 @@ def check_consistent(frames: list[Frame], actions: list[str], field: str) -> Non
 
 def encode_frames(frames: list[np.ndarray], fmt: str) -> list[Frame]:
     """RGB arrays to compact JPEG (quality 95) or PNG frames, the form frames take in Redis."""
-    ext, params = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, 95]) if fmt == "jpeg" else (".png", [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    ext, params = (
+        (".jpg", [cv2.IMWRITE_JPEG_QUALITY, 95]) if fmt == "jpeg" else (".png", [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    )
     out = []
     for frame in frames:
         if frame.size == 0:

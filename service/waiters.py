@@ -44,7 +44,10 @@ class CompletionWaiters:
     def __init__(self, redis: aioredis.Redis, keys: Keys):
         self.redis = redis
         # Pattern subscription: the channel names are `{p}:done:{id}` and `{p}:cdone:{id}`.
-        self.patterns = [_glob_escape(keys.done_channel("")) + "*", _glob_escape(keys.comparison_done_channel("")) + "*"]
+        self.patterns = [
+            _glob_escape(keys.done_channel("")) + "*",
+            _glob_escape(keys.comparison_done_channel("")) + "*",
+        ]
         self._waiters: dict[str, set[asyncio.Event]] = {}
         self._subscribed = asyncio.Event()
         self._task: asyncio.Task | None = None
@@ -78,7 +81,9 @@ class CompletionWaiters:
                             self._wake(channel.decode() if isinstance(channel, bytes) else channel)
             except (RedisError, OSError) as exc:
                 if self._subscribed.is_set():
-                    log.warning("completion subscription lost (%s); waiters poll until it is back", exc.__class__.__name__)
+                    log.warning(
+                        "completion subscription lost (%s); waiters poll until it is back", exc.__class__.__name__
+                    )
                 self._subscribed.clear()
                 self._wake_all()
                 await asyncio.sleep(backoff)
@@ -125,8 +130,9 @@ class CompletionWaiters:
                     del self._waiters[channel]
 
 
-async def long_poll(waiters: CompletionWaiters, channel: str, load: Callable[[], Awaitable[T | None]],
-                    wait_s: float) -> T | None:
+async def long_poll(
+    waiters: CompletionWaiters, channel: str, load: Callable[[], Awaitable[T | None]], wait_s: float
+) -> T | None:
     """The one long poll every `?wait=` route uses: the record, held until it is final or `wait_s`
     seconds have passed (None when there is no such record)."""
     result = await load()

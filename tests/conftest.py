@@ -53,8 +53,12 @@ def alva_stack(redis_url, fake_vlm_server):
     started: list[Stack] = []
 
     def make(workers: int = 1, env: dict | None = None, ready_timeout_s: float = 60, worker_log=None) -> Stack:
-        stack = start_stack(base_env(redis_url, fake_vlm_server) | (env or {}), workers=workers,
-                            worker_log=worker_log, ready_timeout_s=ready_timeout_s)
+        stack = start_stack(
+            base_env(redis_url, fake_vlm_server) | (env or {}),
+            workers=workers,
+            worker_log=worker_log,
+            ready_timeout_s=ready_timeout_s,
+        )
         started.append(stack)
         return stack
 
@@ -72,12 +76,18 @@ PROCESS_FIXTURES = {"alva_stack", "eval_stack"}
 # stacks of their own, the `alva` command's processes, torch training, the tiny hf model.
 SLOW_FILES = {
     "service/test_api_validation.py",  # the uvicorn twin of test_api_validation_inprocess.py
-    "service/test_operations.py", "service/test_streaming.py",
+    "service/test_operations.py",
+    "service/test_streaming.py",
     "alva/test_cli.py",
     "compose/test_deployment.py",
-    "worker/test_pipeline.py", "worker/test_worker_shutdown.py", "worker/test_hf_pipeline.py",
-    "worker/test_hf_provider.py", "worker/test_cache.py", "worker/test_prompt_protocol.py",
-    "evaluation/test_eval_service.py", "evaluation/test_reproduce.py",
+    "worker/test_pipeline.py",
+    "worker/test_worker_shutdown.py",
+    "worker/test_hf_pipeline.py",
+    "worker/test_hf_provider.py",
+    "worker/test_cache.py",
+    "worker/test_prompt_protocol.py",
+    "evaluation/test_eval_service.py",
+    "evaluation/test_reproduce.py",
 }
 SLOW_TESTS = {"test_npz_zip_bomb_is_refused_before_loading"}  # deflates 2 GB of zeros to build its bomb
 
@@ -89,7 +99,11 @@ def pytest_collection_modifyitems(config, items):
         if rel.startswith("reliability/"):
             item.add_marker(pytest.mark.reliability)
             item.add_marker(pytest.mark.slow)
-        if (rel in SLOW_FILES or rel.startswith("trainer/") or item.originalname in SLOW_TESTS
-                or item.get_closest_marker("docker")
-                or PROCESS_FIXTURES & set(getattr(item, "fixturenames", ()))):
+        if (
+            rel in SLOW_FILES
+            or rel.startswith("trainer/")
+            or item.originalname in SLOW_TESTS
+            or item.get_closest_marker("docker")
+            or PROCESS_FIXTURES & set(getattr(item, "fixturenames", ()))
+        ):
             item.add_marker(pytest.mark.slow)

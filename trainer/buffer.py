@@ -50,9 +50,17 @@ class Episode:
     def compact(self) -> dict:
         """Everything but the frames, as plain arrays (for checkpoints)."""
         return {
-            "uid": self.uid, "mission": self.mission, "feats": self.feats, "direction": self.direction,
-            "actions": self.actions, "action_names": list(self.action_names), "task": self.task,
-            "success": self.success, "subtasks_done": self.subtasks_done, "demo": self.demo, "meta": self.meta,
+            "uid": self.uid,
+            "mission": self.mission,
+            "feats": self.feats,
+            "direction": self.direction,
+            "actions": self.actions,
+            "action_names": list(self.action_names),
+            "task": self.task,
+            "success": self.success,
+            "subtasks_done": self.subtasks_done,
+            "demo": self.demo,
+            "meta": self.meta,
         }
 
     @classmethod
@@ -74,7 +82,7 @@ class _Grow:
             grown = np.zeros((new, *self.data.shape[1:]), dtype=self.data.dtype)
             grown[: self.n] = self.data[: self.n]
             self.data = grown
-        self.data[self.n: self.n + k] = rows
+        self.data[self.n : self.n + k] = rows
         self.n += k
 
     def view(self) -> np.ndarray:
@@ -87,8 +95,15 @@ class _Grow:
 
 
 class ReplayBuffer:
-    def __init__(self, spec: FeatureSpec, num_actions: int, mission_len: int, context_len: int = 8,
-                 capacity: int = 200_000, keep_demos: bool = True):
+    def __init__(
+        self,
+        spec: FeatureSpec,
+        num_actions: int,
+        mission_len: int,
+        context_len: int = 8,
+        capacity: int = 200_000,
+        keep_demos: bool = True,
+    ):
         self.spec = spec
         self.num_actions = num_actions
         self.context_len = context_len
@@ -226,8 +241,21 @@ class ReplayBuffer:
         return self.reward.view()[obs_ep == index]
 
     # -- checkpoints ------------------------------------------------------------------------
-    _FIELDS = ("feats", "direction", "prev_action", "obs_start", "obs_episode", "tr_obs", "action",
-               "reward", "done", "mission", "ep_demo", "ep_reward", "ep_len")
+    _FIELDS = (
+        "feats",
+        "direction",
+        "prev_action",
+        "obs_start",
+        "obs_episode",
+        "tr_obs",
+        "action",
+        "reward",
+        "done",
+        "mission",
+        "ep_demo",
+        "ep_reward",
+        "ep_len",
+    )
 
     def state(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name).view().copy() for name in self._FIELDS}

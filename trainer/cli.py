@@ -29,32 +29,55 @@ app = typer.Typer(
 @app.callback(invoke_without_command=True)
 def train(
     ctx: typer.Context,
-    evaluator: str = typer.Option(None, "--evaluator", "-e", help="oracle | alva | clip | r3m | roboclip [config: oracle]"),
+    evaluator: str = typer.Option(
+        None, "--evaluator", "-e", help="oracle | alva | clip | r3m | roboclip [config: oracle]"
+    ),
     preset: str = typer.Option(
-        None, "--preset",
+        None,
+        "--preset",
         help="quick: the short default budget | paper: Table A1 of the paper (500k env steps, 800k on KeyUnlock, "
-             "the stand-in for its hardest floor plan); docs/trainer.md lists what still differs [quick]"),
+        "the stand-in for its hardest floor plan); docs/trainer.md lists what still differs [quick]",
+    ),
     obs: str = typer.Option(
-        None, "--obs",
+        None,
+        "--obs",
         help="symbolic: the env's grid (default, not the paper's) | rgb: 224x224 frames through a frozen "
-             "ResNet-18 to 512x7x7 (the paper's; needs --encoder-weights) | cnn: a small CNN on downsampled frames"),
+        "ResNet-18 to 512x7x7 (the paper's; needs --encoder-weights) | cnn: a small CNN on downsampled frames",
+    ),
     encoder_weights: Path = typer.Option(
-        None, "--encoder-weights", exists=True, dir_okay=False,
-        help="--obs rgb: a ResNet-18 state dict in torchvision's format (e.g. resnet18-f37072fd.pth), never downloaded"),
+        None,
+        "--encoder-weights",
+        exists=True,
+        dir_okay=False,
+        help="--obs rgb: a ResNet-18 state dict in torchvision's format (e.g. resnet18-f37072fd.pth), never downloaded",
+    ),
     train_while_waiting: bool = typer.Option(
-        None, "--train-while-waiting/--no-train-while-waiting",
+        None,
+        "--train-while-waiting/--no-train-while-waiting",
         help="also take gradient steps while collection waits for rewards (not the paper's protocol: a slow "
-             "evaluator then gets more updates per env step) [off]"),
+        "evaluator then gets more updates per env step) [off]",
+    ),
     evaluator_model: str = typer.Option(
-        None, "--evaluator-model",
+        None,
+        "--evaluator-model",
         help="the baseline's weights, a hub name or a local path: clip (default openai/clip-vit-base-patch32), "
-             "roboclip (default microsoft/xclip-base-patch32), r3m (required: R3M's ResNet-50 model.pt)"),
+        "roboclip (default microsoft/xclip-base-patch32), r3m (required: R3M's ResNet-50 model.pt)",
+    ),
     workspace: str = typer.Option(
-        None, "--workspace", "-w",
-        help="PickupPutNext | OpenPickup | KeyUnlock | GoToPickup, or any gymnasium id [config: PickupPutNext]"),
+        None,
+        "--workspace",
+        "-w",
+        help="PickupPutNext | OpenPickup | KeyUnlock | GoToPickup, or any gymnasium id [config: PickupPutNext]",
+    ),
     seed: int = typer.Option(None, "--seed", "-s", help="random seed [config: 0]"),
-    config: Path = typer.Option(None, "--config", "-c", exists=True, dir_okay=False,
-                                help="a .toml/.json/.yaml file of config fields (docs/trainer.md)"),
+    config: Path = typer.Option(
+        None,
+        "--config",
+        "-c",
+        exists=True,
+        dir_okay=False,
+        help="a .toml/.json/.yaml file of config fields (docs/trainer.md)",
+    ),
     overrides: list[str] = typer.Option(None, "--set", help="override one field: --set lr=3e-4 (repeatable)"),
     steps: int = typer.Option(None, "--steps", help="total environment steps (total_env_steps)"),
     time_budget: float = typer.Option(None, "--time-budget", help="stop after this many seconds (time_budget_s)"),
@@ -62,18 +85,24 @@ def train(
     run_name: str = typer.Option(None, "--run-name", help="run folder name [{evaluator}-{workspace}-s{seed}]"),
     run_dir: Path = typer.Option(None, "--run-dir", help="the run folder itself (overrides --runs-dir/--run-name)"),
     resume: bool = typer.Option(False, "--resume", help="continue the run in the run folder from its checkpoint"),
-    service_url: str = typer.Option(None, "--service-url", envvar="ALVA_URL",
-                                    help="the ALVA API base URL (evaluator alva; ALVA_SERVICE_URL still works, deprecated)"),
-    api_key: str = typer.Option(None, "--api-key", envvar="ALVA_API_KEY", show_envvar=True,
-                                help="bearer token for the API"),
+    service_url: str = typer.Option(
+        None,
+        "--service-url",
+        envvar="ALVA_URL",
+        help="the ALVA API base URL (evaluator alva; ALVA_SERVICE_URL still works, deprecated)",
+    ),
+    api_key: str = typer.Option(
+        None, "--api-key", envvar="ALVA_API_KEY", show_envvar=True, help="bearer token for the API"
+    ),
     progress: bool = typer.Option(None, "--progress/--no-progress", help="show a progress bar [config: on]"),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="log the evaluator's retries"),
 ) -> None:
     """Run (or resume) one training run; see `alva train report` for the curves and table."""
     if ctx.invoked_subcommand is not None:
         return
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     from .config import build_config
 
     if service_url is None and os.environ.get("ALVA_SERVICE_URL"):  # the deprecated name of ALVA_URL
@@ -82,11 +111,22 @@ def train(
         service_url = default_url(warn=lambda message: typer.echo(f"warning: {message}", err=True))
     try:
         cfg = build_config(
-            str(config) if config else None, overrides or [], evaluator=evaluator, workspace=workspace, preset=preset,
-            obs=obs, encoder_weights=str(encoder_weights) if encoder_weights else None,
+            str(config) if config else None,
+            overrides or [],
+            evaluator=evaluator,
+            workspace=workspace,
+            preset=preset,
+            obs=obs,
+            encoder_weights=str(encoder_weights) if encoder_weights else None,
             train_while_waiting=train_while_waiting,
-            seed=seed, total_env_steps=steps, time_budget_s=time_budget, runs_dir=runs_dir, run_name=run_name,
-            service_url=service_url, api_key=api_key, progress=progress,
+            seed=seed,
+            total_env_steps=steps,
+            time_budget_s=time_budget,
+            runs_dir=runs_dir,
+            run_name=run_name,
+            service_url=service_url,
+            api_key=api_key,
+            progress=progress,
             evaluator_model=evaluator_model,
         )
     except (ValueError, OSError) as exc:
@@ -118,15 +158,23 @@ def report(
     baseline: bool = typer.Option(False, "--random-baseline", help="add a random policy's rate per workspace"),
     title: str = typer.Option("Training report", "--title"),
     report_name: str = typer.Option("report.md", "--report-name", help="file name of the Markdown report"),
-    preamble: Path = typer.Option(None, "--preamble", exists=True, dir_okay=False,
-                                  help="a Markdown file put under the title"),
+    preamble: Path = typer.Option(
+        None, "--preamble", exists=True, dir_okay=False, help="a Markdown file put under the title"
+    ),
 ) -> None:
     """Learning curves (mean ± std over seeds, one panel per workspace) and the max-rate table."""
     from .report import write_report
 
     try:
-        res = write_report(runs, out, metric=metric, baseline=baseline, title=title, report_name=report_name,
-                           preamble=preamble.read_text().rstrip() + "\n\n" if preamble else "")
+        res = write_report(
+            runs,
+            out,
+            metric=metric,
+            baseline=baseline,
+            title=title,
+            report_name=report_name,
+            preamble=preamble.read_text().rstrip() + "\n\n" if preamble else "",
+        )
     except FileNotFoundError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None

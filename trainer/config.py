@@ -47,7 +47,9 @@ class TrainConfig(IQLConfig):
     # --- the run -------------------------------------------------------------------------
     preset: str = "quick"  # quick (these defaults: a short budget) | paper (Table A1's budget, see paper_preset)
     evaluator: str = "oracle"  # who gives the terminal reward: oracle | alva | clip | r3m | roboclip
-    evaluator_model: str | None = None  # the baseline's weights: hub name or path (None: the default, trainer/baselines)
+    evaluator_model: str | None = (
+        None  # the baseline's weights: hub name or path (None: the default, trainer/baselines)
+    )
     workspace: str = "PickupPutNext"  # a workspace name, or any registered gymnasium id
     env_kwargs: dict = field(default_factory=dict)  # constructor arguments of the env
     seed: int = 0  # seeds torch, numpy and the envs
@@ -87,7 +89,9 @@ class TrainConfig(IQLConfig):
     eval_episodes_per_task: int = 1  # greedy episodes per fixed task at each point
     eval_greedy: bool = True  # argmax actions when evaluating
     checkpoint_every_steps: int = 50_000  # env steps between checkpoints (also one at the end)
-    snapshots: bool = False  # keep the policy of every evaluation point in snapshots/ (for `alva eval collect --from-checkpoints`)
+    snapshots: bool = (
+        False  # keep the policy of every evaluation point in snapshots/ (for `alva eval collect --from-checkpoints`)
+    )
     final_drain_s: float = 60.0  # at the end, wait this long for pending rewards
 
     # --- the evaluators --------------------------------------------------------------------
@@ -129,9 +133,20 @@ def paper_preset(workspace: str) -> dict:
     """
     return {
         "total_env_steps": paper_env_steps(workspace),  # "training steps: 800k for Bedroom, 500k otherwise"
-        "batch_size": 128, "lr": 1e-4, "dropout": 0.1, "weight_decay": 0.1, "gamma": 0.97, "polyak": 0.005,
-        "update_period": 8, "adv_clip_min": 0.0, "adv_clip_max": 100.0, "beta": 5.0, "expectile": 0.5,
-        "context_len": 8, "train_while_waiting": False, "demo_reward": "evaluator",
+        "batch_size": 128,
+        "lr": 1e-4,
+        "dropout": 0.1,
+        "weight_decay": 0.1,
+        "gamma": 0.97,
+        "polyak": 0.005,
+        "update_period": 8,
+        "adv_clip_min": 0.0,
+        "adv_clip_max": 100.0,
+        "beta": 5.0,
+        "expectile": 0.5,
+        "context_len": 8,
+        "train_while_waiting": False,
+        "demo_reward": "evaluator",
     }
 
 
@@ -203,14 +218,18 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.demo_reward not in DEMO_REWARDS:
         raise ValueError(f"demo_reward must be one of {', '.join(DEMO_REWARDS)}, not {cfg.demo_reward!r}")
     if cfg.demo_reward == "oracle" and cfg.evaluator != "oracle":
-        raise ValueError(f"demo_reward=oracle would give the {cfg.evaluator} run ground-truth labels: "
-                         "use demo_reward=evaluator (the paper's protocol) or max")
+        raise ValueError(
+            f"demo_reward=oracle would give the {cfg.evaluator} run ground-truth labels: "
+            "use demo_reward=evaluator (the paper's protocol) or max"
+        )
     if cfg.obs not in OBS_KINDS:
         raise ValueError(f"obs must be one of {', '.join(OBS_KINDS)}, not {cfg.obs!r}")
     if cfg.obs == "rgb" and not cfg.encoder_weights:
-        raise ValueError("--obs rgb needs --encoder-weights PATH: a ResNet-18 state dict in torchvision's format "
-                         "(e.g. ImageNet's resnet18-f37072fd.pth). A random frozen encoder is not the paper's "
-                         "(a frozen ImageNet ResNet-18), so the run refuses to start without one")
+        raise ValueError(
+            "--obs rgb needs --encoder-weights PATH: a ResNet-18 state dict in torchvision's format "
+            "(e.g. ImageNet's resnet18-f37072fd.pth). A random frozen encoder is not the paper's "
+            "(a frozen ImageNet ResNet-18), so the run refuses to start without one"
+        )
     if cfg.update_period < 0 or cfg.iteration_env_steps < 1:
         raise ValueError("update_period must be >= 0 and iteration_env_steps >= 1")
 

@@ -47,6 +47,7 @@ from minigrid.envs.babyai.core.verifier import (
 # (a no-op in BabyAI) is left out: an episode ends on success or at the step limit.
 ACTION_NAMES: tuple[str, ...] = ("RotateLeft", "RotateRight", "MoveAhead", "Pickup", "Put", "Toggle")
 
+
 @dataclass(frozen=True)
 class WorkspaceSpec:
     name: str
@@ -61,14 +62,16 @@ class WorkspaceSpec:
 WORKSPACES: dict[str, WorkspaceSpec] = {
     spec.name: spec
     for spec in (
-        WorkspaceSpec("PickupPutNext", "pickup_putnext", 7, 1, 4, 48,
-                      "pick up the A, then put the A next to the B (one room)"),
-        WorkspaceSpec("OpenPickup", "open_pickup", 6, 2, 2, 48,
-                      "open the C door, then pick up the A behind it (two rooms)"),
-        WorkspaceSpec("KeyUnlock", "key_unlock", 6, 2, 2, 48,
-                      "pick up the C key, then open the locked C door (two rooms)"),
-        WorkspaceSpec("GoToPickup", "goto_pickup", 7, 1, 4, 48,
-                      "go to the A, then pick up the B (one room)"),
+        WorkspaceSpec(
+            "PickupPutNext", "pickup_putnext", 7, 1, 4, 48, "pick up the A, then put the A next to the B (one room)"
+        ),
+        WorkspaceSpec(
+            "OpenPickup", "open_pickup", 6, 2, 2, 48, "open the C door, then pick up the A behind it (two rooms)"
+        ),
+        WorkspaceSpec(
+            "KeyUnlock", "key_unlock", 6, 2, 2, 48, "pick up the C key, then open the locked C door (two rooms)"
+        ),
+        WorkspaceSpec("GoToPickup", "goto_pickup", 7, 1, 4, 48, "go to the A, then pick up the B (one room)"),
     )
 }
 
@@ -271,8 +274,13 @@ def register_envs() -> None:
 register_envs()
 
 
-def bot_solve(env: BabyAIWorkspaceEnv, task: int, noise: float = 0.0, rng: np.random.Generator | None = None,
-              render: bool | None = None):
+def bot_solve(
+    env: BabyAIWorkspaceEnv,
+    task: int,
+    noise: float = 0.0,
+    rng: np.random.Generator | None = None,
+    render: bool | None = None,
+):
     """Roll the BabyAI bot out on `task` (with probability `noise` a random action instead).
 
     Returns a dict with `obs` (list of observations, T+1), `actions` (T ints), `info` (final).

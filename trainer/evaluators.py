@@ -154,10 +154,20 @@ class AlvaEvaluator:
     name = "alva"
     needs_frames = True
 
-    def __init__(self, url: str, api_key: str | None = None, max_in_flight: int = 8,
-                 options: dict | None = None, poll_wait_s: float = 2.0, poll_interval_s: float = 0.2,
-                 request_timeout_s: float = 60.0, backoff_s: float = 1.0, backoff_max_s: float = 30.0,
-                 transport=None, stream: bool = False):
+    def __init__(
+        self,
+        url: str,
+        api_key: str | None = None,
+        max_in_flight: int = 8,
+        options: dict | None = None,
+        poll_wait_s: float = 2.0,
+        poll_interval_s: float = 0.2,
+        request_timeout_s: float = 60.0,
+        backoff_s: float = 1.0,
+        backoff_max_s: float = 30.0,
+        transport=None,
+        stream: bool = False,
+    ):
         self.stream = stream
         self._streams: dict[int, _Stream] = {}
         self._next_token = 0
@@ -168,8 +178,15 @@ class AlvaEvaluator:
         self.poll_wait_s = poll_wait_s
         self.poll_interval_s = poll_interval_s
         # One try per request: the network thread schedules the retries itself (`next_try`).
-        self._client = Client(self.url, api_key, attempts=1, backoff_s=backoff_s, backoff_max_s=backoff_max_s,
-                              request_timeout_s=request_timeout_s + poll_wait_s, transport=transport)
+        self._client = Client(
+            self.url,
+            api_key,
+            attempts=1,
+            backoff_s=backoff_s,
+            backoff_max_s=backoff_max_s,
+            request_timeout_s=request_timeout_s + poll_wait_s,
+            transport=transport,
+        )
         self._lock = threading.Lock()
         self._to_post: collections.deque[_Item] = collections.deque()
         self._accepted: collections.OrderedDict[str, _Item] = collections.OrderedDict()
@@ -234,9 +251,12 @@ class AlvaEvaluator:
     def stats(self) -> dict:
         with self._lock:
             return {
-                "posting": len(self._to_post), "accepted_pending": len(self._accepted),
-                "post_retries": self._counts["post_retries"], "poll_errors": self._counts["poll_errors"],
-                "streamed": self._counts["streamed"], "stream_fallbacks": self._counts["stream_fallbacks"],
+                "posting": len(self._to_post),
+                "accepted_pending": len(self._accepted),
+                "post_retries": self._counts["post_retries"],
+                "poll_errors": self._counts["poll_errors"],
+                "streamed": self._counts["streamed"],
+                "stream_fallbacks": self._counts["stream_fallbacks"],
             }
 
     def state(self) -> dict:
@@ -313,7 +333,9 @@ class AlvaEvaluator:
         except BadInput as exc:  # frames and actions that disagree: the service would refuse it too
             with self._lock:
                 self._to_post.popleft()
-                self._results.append(Result(item.episode, None, "rejected", str(exc), time.monotonic() - item.submitted_at))
+                self._results.append(
+                    Result(item.episode, None, "rejected", str(exc), time.monotonic() - item.submitted_at)
+                )
             return True
         options = dict(self.options)
         options["metadata"] = {**options.get("metadata", {}), **item.episode.meta, "uid": item.episode.uid}
@@ -325,7 +347,9 @@ class AlvaEvaluator:
         except Refused as exc:  # 413, 415, 422: this episode can never be accepted
             with self._lock:
                 self._to_post.popleft()
-                self._results.append(Result(item.episode, None, "rejected", str(exc), time.monotonic() - item.submitted_at))
+                self._results.append(
+                    Result(item.episode, None, "rejected", str(exc), time.monotonic() - item.submitted_at)
+                )
             log.warning("episode %s rejected: %s", item.episode.uid, exc)
             return True
         except Unreachable as exc:
@@ -367,7 +391,9 @@ class AlvaEvaluator:
         """One request for each stream with work to do: open, append its steps, or close."""
         with self._lock:
             now = time.monotonic()
-            todo = [(t, s) for t, s in self._streams.items() if now >= s.next_try and (s.steps or s.episode or s.failed)]
+            todo = [
+                (t, s) for t, s in self._streams.items() if now >= s.next_try and (s.steps or s.episode or s.failed)
+            ]
         busy = False
         for token, stream in todo:
             try:
@@ -431,8 +457,16 @@ class AlvaEvaluator:
             self._poll_error(item, str(exc))
             return "error"
         if body is None:
-            self._finish(rid, Result(item.episode, None, "failed", f"assessment {rid} is gone (404)",
-                                     time.monotonic() - item.submitted_at))
+            self._finish(
+                rid,
+                Result(
+                    item.episode,
+                    None,
+                    "failed",
+                    f"assessment {rid} is gone (404)",
+                    time.monotonic() - item.submitted_at,
+                ),
+            )
             return "final"
         status = body.get("status")
         if status not in FINAL_STATUSES:
@@ -470,15 +504,27 @@ def make_evaluator(cfg) -> Evaluator:
     if cfg.evaluator == "oracle":
         return OracleEvaluator(score_max=cfg.score_max)
     if cfg.evaluator == "alva":
-        options = {k: v for k, v in {
-            "segment_length": cfg.segment_length, "use_actions": cfg.use_actions,
-            "use_timesteps": cfg.use_timesteps, "cache": cfg.cache,
-            "scene": "gridworld",  # the trainer's workspaces are BabyAI grid worlds (trainer/envs.py)
-        }.items() if v is not None}
+        options = {
+            k: v
+            for k, v in {
+                "segment_length": cfg.segment_length,
+                "use_actions": cfg.use_actions,
+                "use_timesteps": cfg.use_timesteps,
+                "cache": cfg.cache,
+                "scene": "gridworld",  # the trainer's workspaces are BabyAI grid worlds (trainer/envs.py)
+            }.items()
+            if v is not None
+        }
         return AlvaEvaluator(
-            cfg.service_url, api_key=cfg.api_key, max_in_flight=cfg.max_in_flight, options=options,
-            poll_wait_s=cfg.poll_wait_s, request_timeout_s=cfg.request_timeout_s,
-            backoff_s=cfg.backoff_s, backoff_max_s=cfg.backoff_max_s, stream=cfg.stream,
+            cfg.service_url,
+            api_key=cfg.api_key,
+            max_in_flight=cfg.max_in_flight,
+            options=options,
+            poll_wait_s=cfg.poll_wait_s,
+            request_timeout_s=cfg.request_timeout_s,
+            backoff_s=cfg.backoff_s,
+            backoff_max_s=cfg.backoff_max_s,
+            stream=cfg.stream,
         )
     from .baselines import BASELINES, make_baseline
 

@@ -24,9 +24,42 @@ import numpy as np
 # The fixed vocabulary of mission words (BabyAI's language); any other word is hashed into
 # `hash_buckets` extra ids, so other envs' missions still tokenise deterministically.
 VOCAB: tuple[str, ...] = (
-    "<pad>", "<unk>", ",", "a", "the", "then", "pick", "up", "put", "next", "to", "open", "go",
-    "red", "green", "blue", "purple", "yellow", "grey", "ball", "box", "key", "door", "object",
-    "it", "and", "after", "you", "in", "front", "of", "behind", "on", "your", "left", "right",
+    "<pad>",
+    "<unk>",
+    ",",
+    "a",
+    "the",
+    "then",
+    "pick",
+    "up",
+    "put",
+    "next",
+    "to",
+    "open",
+    "go",
+    "red",
+    "green",
+    "blue",
+    "purple",
+    "yellow",
+    "grey",
+    "ball",
+    "box",
+    "key",
+    "door",
+    "object",
+    "it",
+    "and",
+    "after",
+    "you",
+    "in",
+    "front",
+    "of",
+    "behind",
+    "on",
+    "your",
+    "left",
+    "right",
 )
 
 _WORD = re.compile(r"[a-z0-9]+|[^\sa-z0-9]")
@@ -89,9 +122,11 @@ def infer_spec(obs: dict, obs_kind: str = "symbolic", rgb_size: int = 56) -> Fea
         raise ValueError(f"obs must be symbolic, rgb or cnn, not {obs_kind!r}")
     if obs_kind == "symbolic":
         if "grid" not in obs:
-            raise ValueError("obs=symbolic needs a `grid` entry in the env's observations: this env has none; "
-                             "use --obs rgb (the paper's frozen ResNet-18, with --encoder-weights) or --obs cnn "
-                             "(a small CNN trained from scratch on the frames)")
+            raise ValueError(
+                "obs=symbolic needs a `grid` entry in the env's observations: this env has none; "
+                "use --obs rgb (the paper's frozen ResNet-18, with --encoder-weights) or --obs cnn "
+                "(a small CNN trained from scratch on the frames)"
+            )
         return FeatureSpec("grid", tuple(np.asarray(obs["grid"]).shape), "direction" in obs)
     if "rgb" not in obs:
         raise ValueError(f"obs={obs_kind} needs an `rgb` frame in the env's observations")

@@ -87,8 +87,17 @@ class IQLAgent(nn.Module):
         self.num_actions = num_actions
 
         def net(heads: dict[str, int]) -> Net:
-            return Net(spec, num_actions, vocab_size, heads, context_len=cfg.context_len,
-                       mission_len=cfg.mission_max_len, step_dim=cfg.step_dim, hidden=cfg.hidden, dropout=cfg.dropout)
+            return Net(
+                spec,
+                num_actions,
+                vocab_size,
+                heads,
+                context_len=cfg.context_len,
+                mission_len=cfg.mission_max_len,
+                step_dim=cfg.step_dim,
+                hidden=cfg.hidden,
+                dropout=cfg.dropout,
+            )
 
         self.critic = net({"q1": num_actions, "q2": num_actions, "v": 1})
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False).eval()
@@ -111,8 +120,13 @@ class IQLAgent(nn.Module):
         return out
 
     @torch.no_grad()
-    def act(self, ctx: dict[str, torch.Tensor], greedy: bool = False, temperature: float = 1.0,
-            generator: torch.Generator | None = None) -> torch.Tensor:
+    def act(
+        self,
+        ctx: dict[str, torch.Tensor],
+        greedy: bool = False,
+        temperature: float = 1.0,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         logits = self.logits(ctx)
         if greedy:
             return logits.argmax(-1)
@@ -160,8 +174,12 @@ class IQLAgent(nn.Module):
 
         polyak_update(self.critic_target, self.critic, cfg.polyak)
         return {
-            "loss_v": loss_v.item(), "loss_q": loss_q.item(), "loss_pi": loss_pi.item(),
-            "v_mean": v.mean().item(), "q_mean": q1a.mean().item(), "adv_weight_mean": w.mean().item(),
+            "loss_v": loss_v.item(),
+            "loss_q": loss_q.item(),
+            "loss_pi": loss_pi.item(),
+            "v_mean": v.mean().item(),
+            "q_mean": q1a.mean().item(),
+            "adv_weight_mean": w.mean().item(),
         }
 
     def optim_state(self) -> dict:

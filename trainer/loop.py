@@ -40,11 +40,33 @@ from .iql import IQLAgent
 log = logging.getLogger("alva.trainer")
 
 METRIC_FIELDS = [
-    "time_s", "env_steps", "updates", "episodes", "workspace", "evaluator", "seed",
-    "success_rate", "subtask_rate", "eval_episodes", "train_success_rate",
-    "buffer_transitions", "buffer_episodes", "pending", "stored", "invalid", "failed", "rejected",
-    "reward_wait_s", "reward_latency_s", "loss_q", "loss_v", "loss_pi", "q_mean", "v_mean",
-    "post_retries", "poll_errors",
+    "time_s",
+    "env_steps",
+    "updates",
+    "episodes",
+    "workspace",
+    "evaluator",
+    "seed",
+    "success_rate",
+    "subtask_rate",
+    "eval_episodes",
+    "train_success_rate",
+    "buffer_transitions",
+    "buffer_episodes",
+    "pending",
+    "stored",
+    "invalid",
+    "failed",
+    "rejected",
+    "reward_wait_s",
+    "reward_latency_s",
+    "loss_q",
+    "loss_v",
+    "loss_pi",
+    "q_mean",
+    "v_mean",
+    "post_retries",
+    "poll_errors",
 ]
 
 
@@ -137,14 +159,24 @@ class EpisodeRecorder:
 
     def finish(self, uid: int, names: list[str], info: dict, success: bool, demo: bool = False) -> Episode:
         return Episode(
-            uid=uid, mission=self.mission, feats=np.stack(self.feats), direction=np.array(self.dirs, np.int8),
-            actions=np.array(self.actions, np.int64), action_names=[names[a] for a in self.actions],
-            task=self.task, frames=list(self.frames) if self.keep_frames else None, success=success,
-            subtasks_done=info.get("subtasks_done"), demo=demo, stream=self.token,
+            uid=uid,
+            mission=self.mission,
+            feats=np.stack(self.feats),
+            direction=np.array(self.dirs, np.int8),
+            actions=np.array(self.actions, np.int64),
+            action_names=[names[a] for a in self.actions],
+            task=self.task,
+            frames=list(self.frames) if self.keep_frames else None,
+            success=success,
+            subtasks_done=info.get("subtasks_done"),
+            demo=demo,
+            stream=self.token,
         )
 
 
-def contexts(recs: list[EpisodeRecorder], L: int, num_actions: int, tokenizer: MissionTokenizer) -> dict[str, torch.Tensor]:
+def contexts(
+    recs: list[EpisodeRecorder], L: int, num_actions: int, tokenizer: MissionTokenizer
+) -> dict[str, torch.Tensor]:
     """The acting batch: each recorder's last L steps (left-padded), as the buffer samples them."""
     B = len(recs)
     shape = recs[0].spec.shape
@@ -155,11 +187,11 @@ def contexts(recs: list[EpisodeRecorder], L: int, num_actions: int, tokenizer: M
     mission = np.zeros((B, tokenizer.max_len), np.int64)
     for b, r in enumerate(recs):
         n = min(L, len(r.feats))
-        feats[b, L - n:] = np.stack(r.feats[-n:])
-        direction[b, L - n:] = r.dirs[-n:]
+        feats[b, L - n :] = np.stack(r.feats[-n:])
+        direction[b, L - n :] = r.dirs[-n:]
         acts = [num_actions] + r.actions  # prev action of obs t is actions[t-1]
-        prev[b, L - n:] = acts[len(r.feats) - n: len(r.feats)]
-        mask[b, L - n:] = True
+        prev[b, L - n :] = acts[len(r.feats) - n : len(r.feats)]
+        mask[b, L - n :] = True
         mission[b] = tokenizer.encode(r.mission)
     return to_torch({"feats": feats, "direction": direction, "prev_action": prev, "mask": mask, "mission": mission})
 
@@ -171,8 +203,13 @@ def to_torch(tree):
 
 
 class Trainer:
-    def __init__(self, cfg: TrainConfig, run_dir: str | os.PathLike | None = None, resume: bool = False,
-                 evaluator: Evaluator | None = None):
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        run_dir: str | os.PathLike | None = None,
+        resume: bool = False,
+        evaluator: Evaluator | None = None,
+    ):
         self.cfg = cfg
         self.run_dir = Path(run_dir) if run_dir else Path(cfg.runs_dir) / cfg.name
         ckpt = self.run_dir / "checkpoint.pt"
@@ -211,8 +248,9 @@ class Trainer:
         self.num_tasks = num_tasks_of(self.envs[0])
         self.tokenizer = MissionTokenizer(cfg.mission_max_len, cfg.hash_buckets)
         self.agent = IQLAgent(self.spec, self.num_actions, self.tokenizer.size, cfg.iql())
-        self.buffer = ReplayBuffer(self.spec, self.num_actions, cfg.mission_max_len, cfg.context_len,
-                                   cfg.buffer_capacity, cfg.keep_demos)
+        self.buffer = ReplayBuffer(
+            self.spec, self.num_actions, cfg.mission_max_len, cfg.context_len, cfg.buffer_capacity, cfg.keep_demos
+        )
 
         self.env_steps = 0
         self.updates = 0
@@ -294,7 +332,9 @@ class Trainer:
             self._ingest()
             if time.monotonic() - last_log > 30:
                 last_log = time.monotonic()
-                log.warning("waiting for the evaluator to label the demonstrations: %d pending", self.evaluator.pending())
+                log.warning(
+                    "waiting for the evaluator to label the demonstrations: %d pending", self.evaluator.pending()
+                )
         self.demo_label_s += time.monotonic() - t0
 
     def _finish(self, rec: EpisodeRecorder, info: dict, success: bool, demo: bool = False) -> Episode:
@@ -364,8 +404,11 @@ class Trainer:
         gen = torch.Generator().manual_seed(cfg.seed + EVAL_GENERATOR_OFFSET)
         while not all(done):
             live = [i for i in range(len(jobs)) if not done[i]]
-            acts = self.agent.act(contexts([recs[i] for i in live], cfg.context_len, self.num_actions, self.tokenizer),
-                                  greedy=cfg.eval_greedy, generator=gen).numpy()
+            acts = self.agent.act(
+                contexts([recs[i] for i in live], cfg.context_len, self.num_actions, self.tokenizer),
+                greedy=cfg.eval_greedy,
+                generator=gen,
+            ).numpy()
             steps = [self._eval_envs[i].step(int(a)) for i, a in zip(live, acts)]
             feats, dirs = self.featurize([st[0] for st in steps])
             for j, (i, a, (obs, r, term, trunc, info)) in enumerate(zip(live, acts, steps)):
@@ -378,20 +421,32 @@ class Trainer:
                         subtasks[i] = info["subtasks_done"] / n_sub
                     else:
                         subtasks[i] = float(success[i])
-        return {"success_rate": float(np.mean(success)), "subtask_rate": float(np.mean(subtasks)),
-                "eval_episodes": len(jobs)}
+        return {
+            "success_rate": float(np.mean(success)),
+            "subtask_rate": float(np.mean(subtasks)),
+            "eval_episodes": len(jobs),
+        }
 
     def _metrics_row(self, ev: dict) -> dict:
         stats = self.evaluator.stats()
         recent = self.recent_success[-100:]
         row = {
-            "time_s": round(self.elapsed(), 1), "env_steps": self.env_steps, "updates": self.updates,
-            "episodes": self.episodes, "workspace": self.cfg.workspace, "evaluator": self.cfg.evaluator,
-            "seed": self.cfg.seed, **ev,
+            "time_s": round(self.elapsed(), 1),
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "episodes": self.episodes,
+            "workspace": self.cfg.workspace,
+            "evaluator": self.cfg.evaluator,
+            "seed": self.cfg.seed,
+            **ev,
             "train_success_rate": round(float(np.mean(recent)), 4) if recent else "",
-            "buffer_transitions": self.buffer.num_transitions, "buffer_episodes": self.buffer.num_episodes,
-            "pending": self.evaluator.pending(), "stored": self.counts["stored"],
-            "invalid": self.counts["invalid"], "failed": self.counts["failed"], "rejected": self.counts["rejected"],
+            "buffer_transitions": self.buffer.num_transitions,
+            "buffer_episodes": self.buffer.num_episodes,
+            "pending": self.evaluator.pending(),
+            "stored": self.counts["stored"],
+            "invalid": self.counts["invalid"],
+            "failed": self.counts["failed"],
+            "rejected": self.counts["rejected"],
             "reward_wait_s": round(self.reward_wait_s, 2),
             "reward_latency_s": round(float(np.mean(self.latencies[-100:])), 3) if self.latencies else "",
         }
@@ -456,8 +511,13 @@ class Trainer:
             return None
         from tqdm import tqdm
 
-        return tqdm(total=self.cfg.total_env_steps, initial=self.env_steps, unit="step", dynamic_ncols=True,
-                    desc=f"{self.cfg.evaluator}:{self.cfg.workspace}")
+        return tqdm(
+            total=self.cfg.total_env_steps,
+            initial=self.env_steps,
+            unit="step",
+            dynamic_ncols=True,
+            desc=f"{self.cfg.evaluator}:{self.cfg.workspace}",
+        )
 
     def _start_episodes(self) -> list[EpisodeRecorder]:
         """A recorder per training env, each on a fresh episode."""
@@ -490,19 +550,31 @@ class Trainer:
             row = self._log_eval()
             self.next_eval += cfg.eval_every_steps
             if bar:
-                bar.set_postfix(success=row["success_rate"], best=self.best_success,
-                                pending=self.evaluator.pending(), buffer=self.buffer.num_transitions)
+                bar.set_postfix(
+                    success=row["success_rate"],
+                    best=self.best_success,
+                    pending=self.evaluator.pending(),
+                    buffer=self.buffer.num_transitions,
+                )
         if self.env_steps >= self.next_ckpt:
             self.save()
             self.next_ckpt += cfg.checkpoint_every_steps
 
     def _summary(self) -> dict:
-        return {"run_dir": str(self.run_dir), "best_success_rate": self.best_success,
-                "final_success_rate": self._last_row.get("success_rate"), "env_steps": self.env_steps,
-                "updates": self.updates, "updates_while_waiting": self.updates_while_waiting,
-                "stored": self.counts["stored"], "invalid": self.counts["invalid"],
-                "failed": self.counts["failed"], "rejected": self.counts["rejected"],
-                "reward_wait_s": round(self.reward_wait_s, 2), "demo_label_s": round(self.demo_label_s, 2)}
+        return {
+            "run_dir": str(self.run_dir),
+            "best_success_rate": self.best_success,
+            "final_success_rate": self._last_row.get("success_rate"),
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "updates_while_waiting": self.updates_while_waiting,
+            "stored": self.counts["stored"],
+            "invalid": self.counts["invalid"],
+            "failed": self.counts["failed"],
+            "rejected": self.counts["rejected"],
+            "reward_wait_s": round(self.reward_wait_s, 2),
+            "demo_label_s": round(self.demo_label_s, 2),
+        }
 
     def _collect_step(self, recs: list[EpisodeRecorder]) -> None:
         """One step of every env with the policy; finished episodes go to the evaluator."""
@@ -562,17 +634,31 @@ class Trainer:
     def save(self) -> Path:
         path = self.run_dir / "checkpoint.pt"
         state = {
-            "agent": self.agent.state_dict(), "optim": self.agent.optim_state(),
-            "buffer": self.buffer.state(), "evaluator": self.evaluator.state(),
-            "counters": {"env_steps": self.env_steps, "updates": self.updates, "episodes": self.episodes,
-                         "next_uid": self.next_uid, "counts": dict(self.counts), "reward_wait_s": self.reward_wait_s,
-                         "since_update": self.since_update, "updates_while_waiting": self.updates_while_waiting,
-                         "demo_label_s": self.demo_label_s,
-                         "elapsed": self.elapsed(), "next_eval": self.next_eval, "next_ckpt": self.next_ckpt,
-                         "demos_done": self.demos_done, "best_success": self.best_success,
-                         "recent_success": self.recent_success[-100:]},
-            "rng": self.rng.bit_generator.state, "torch_gen": self.torch_gen.get_state(),
-            "torch_rng": torch.get_rng_state(), "spec": self.spec.to_dict(),
+            "agent": self.agent.state_dict(),
+            "optim": self.agent.optim_state(),
+            "buffer": self.buffer.state(),
+            "evaluator": self.evaluator.state(),
+            "counters": {
+                "env_steps": self.env_steps,
+                "updates": self.updates,
+                "episodes": self.episodes,
+                "next_uid": self.next_uid,
+                "counts": dict(self.counts),
+                "reward_wait_s": self.reward_wait_s,
+                "since_update": self.since_update,
+                "updates_while_waiting": self.updates_while_waiting,
+                "demo_label_s": self.demo_label_s,
+                "elapsed": self.elapsed(),
+                "next_eval": self.next_eval,
+                "next_ckpt": self.next_ckpt,
+                "demos_done": self.demos_done,
+                "best_success": self.best_success,
+                "recent_success": self.recent_success[-100:],
+            },
+            "rng": self.rng.bit_generator.state,
+            "torch_gen": self.torch_gen.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "spec": self.spec.to_dict(),
             "encoder_sha256": self.frame_encoder.weights_sha256 if self.frame_encoder is not None else None,
         }
         tmp = path.with_suffix(".tmp")
@@ -592,8 +678,10 @@ class Trainer:
         saved_sha = state.get("encoder_sha256")
         current_sha = self.frame_encoder.weights_sha256 if self.frame_encoder is not None else None
         if saved_sha != current_sha:
-            raise ValueError(f"encoder_weights: {self.cfg.encoder_weights} (sha256 {current_sha}) is not the file "
-                             f"this run started with (sha256 {saved_sha}): give the same weights to --resume")
+            raise ValueError(
+                f"encoder_weights: {self.cfg.encoder_weights} (sha256 {current_sha}) is not the file "
+                f"this run started with (sha256 {saved_sha}): give the same weights to --resume"
+            )
         self.agent.load_state_dict(state["agent"])
         self.agent.load_optim_state(state["optim"])
         self.buffer.load_state(state["buffer"])
@@ -614,7 +702,9 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
 
 
-def train(cfg: TrainConfig, run_dir: str | None = None, resume: bool = False, evaluator: Evaluator | None = None) -> dict:
+def train(
+    cfg: TrainConfig, run_dir: str | None = None, resume: bool = False, evaluator: Evaluator | None = None
+) -> dict:
     trainer = Trainer(cfg, run_dir=run_dir, resume=resume, evaluator=evaluator)
     try:
         return trainer.run()

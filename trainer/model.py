@@ -57,8 +57,10 @@ class StepEncoder(nn.Module):
         elif spec.encoder == "resnet18":
             c, h, w = spec.shape
             self.cnn = nn.Sequential(
-                nn.Conv2d(c, 64, 1), nn.ReLU(),
-                nn.Conv2d(64, 32, 3, stride=2, padding=1), nn.ReLU(),
+                nn.Conv2d(c, 64, 1),
+                nn.ReLU(),
+                nn.Conv2d(64, 32, 3, stride=2, padding=1),
+                nn.ReLU(),
                 nn.Flatten(),
             )
             with torch.no_grad():
@@ -67,9 +69,12 @@ class StepEncoder(nn.Module):
         elif spec.encoder == "cnn":
             s = spec.shape[0]
             self.cnn = nn.Sequential(
-                nn.Conv2d(3, 16, 5, stride=2, padding=2), nn.ReLU(),
-                nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.ReLU(),
-                nn.Conv2d(32, 32, 3, stride=2, padding=1), nn.ReLU(),
+                nn.Conv2d(3, 16, 5, stride=2, padding=2),
+                nn.ReLU(),
+                nn.Conv2d(16, 32, 3, stride=2, padding=1),
+                nn.ReLU(),
+                nn.Conv2d(32, 32, 3, stride=2, padding=1),
+                nn.ReLU(),
                 nn.Flatten(),
             )
             with torch.no_grad():
@@ -80,8 +85,9 @@ class StepEncoder(nn.Module):
         self.direction = nn.Embedding(4, dim) if spec.has_direction else None
         self.prev_action = nn.Embedding(num_actions + 1, dim)  # index num_actions: episode start
 
-    def forward(self, feats: torch.Tensor, direction: torch.Tensor, prev_action: torch.Tensor,
-                mask: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, feats: torch.Tensor, direction: torch.Tensor, prev_action: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
         B, W = feats.shape[:2]
         flat = feats.reshape(B * W, *feats.shape[2:])
         if self.spec.encoder == "grid":
@@ -111,16 +117,30 @@ class MissionEncoder(nn.Module):
 
 
 class Net(nn.Module):
-    def __init__(self, spec: FeatureSpec, num_actions: int, vocab_size: int, heads: dict[str, int],
-                 context_len: int = 8, mission_len: int = 24, step_dim: int = 64, hidden: int = 256,
-                 mission_dim: int = 64, dropout: float = 0.1):
+    def __init__(
+        self,
+        spec: FeatureSpec,
+        num_actions: int,
+        vocab_size: int,
+        heads: dict[str, int],
+        context_len: int = 8,
+        mission_len: int = 24,
+        step_dim: int = 64,
+        hidden: int = 256,
+        mission_dim: int = 64,
+        dropout: float = 0.1,
+    ):
         super().__init__()
         self.context_len = context_len
         self.step = StepEncoder(spec, num_actions, step_dim)
         self.mission = MissionEncoder(vocab_size, mission_len, mission_dim)
         self.body = nn.Sequential(
-            nn.Linear(context_len * step_dim + mission_dim, hidden), nn.ReLU(), nn.Dropout(dropout),
-            nn.Linear(hidden, hidden), nn.ReLU(), nn.Dropout(dropout),
+            nn.Linear(context_len * step_dim + mission_dim, hidden),
+            nn.ReLU(),
+            nn.Dropout(dropout),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Dropout(dropout),
         )
         self.heads = nn.ModuleDict({name: nn.Linear(hidden, n) for name, n in heads.items()})
 
@@ -140,4 +160,4 @@ class Net(nn.Module):
         steps = self._steps(window)
         m = self.mission(window["mission"])
         L = self.context_len
-        return self._read(steps[:, :L], m), self._read(steps[:, 1:L + 1], m)
+        return self._read(steps[:, :L], m), self._read(steps[:, 1 : L + 1], m)

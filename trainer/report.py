@@ -63,9 +63,15 @@ def find_runs(paths: Sequence[str | Path]) -> list[Run]:
             rows = list(csv.DictReader(f))
         cfg = json.loads((d / "config.json").read_text()) if (d / "config.json").exists() else {}
         first = rows[0] if rows else {}
-        runs.append(Run(d, cfg.get("evaluator", first.get("evaluator", "?")),
-                        short_ws(cfg.get("workspace", first.get("workspace", "?"))),
-                        int(cfg.get("seed", first.get("seed", 0))), rows))
+        runs.append(
+            Run(
+                d,
+                cfg.get("evaluator", first.get("evaluator", "?")),
+                short_ws(cfg.get("workspace", first.get("workspace", "?"))),
+                int(cfg.get("seed", first.get("seed", 0))),
+                rows,
+            )
+        )
     return runs
 
 
@@ -83,12 +89,23 @@ def summarise(runs: list[Run], metric: str = "success_rate") -> dict:
     table = {}
     for (ev, ws), rs in groups.items():
         bests = np.array([r.best(metric)[0] for r in rs])
-        table[(ev, ws)] = {"mean": float(np.nanmean(bests)), "std": float(np.nanstd(bests)), "n": len(rs),
-                           "runs": [{"path": str(r.path), "seed": r.seed, "best": r.best(metric)[0],
-                                     "at_env_steps": int(float(r.best(metric)[1].get("env_steps", 0) or 0)),
-                                     "at_time_s": float(r.best(metric)[1].get("time_s", 0) or 0),
-                                     "final": float(r.rows[-1][metric]) if r.rows else float("nan"),
-                                     "last": r.rows[-1] if r.rows else {}} for r in rs]}
+        table[(ev, ws)] = {
+            "mean": float(np.nanmean(bests)),
+            "std": float(np.nanstd(bests)),
+            "n": len(rs),
+            "runs": [
+                {
+                    "path": str(r.path),
+                    "seed": r.seed,
+                    "best": r.best(metric)[0],
+                    "at_env_steps": int(float(r.best(metric)[1].get("env_steps", 0) or 0)),
+                    "at_time_s": float(r.best(metric)[1].get("time_s", 0) or 0),
+                    "final": float(r.rows[-1][metric]) if r.rows else float("nan"),
+                    "last": r.rows[-1] if r.rows else {},
+                }
+                for r in rs
+            ],
+        }
     return table
 
 
@@ -171,9 +188,15 @@ def random_baseline(workspace: str, episodes_per_task: int = 20, seed: int = 0) 
     return wins / (env.num_tasks * episodes_per_task)
 
 
-def write_report(paths: Sequence[str | Path], out_dir: str | Path, metric: str = "success_rate",
-                 baseline: bool = False, title: str = "Training report", report_name: str = "report.md",
-                 preamble: str = "") -> dict:
+def write_report(
+    paths: Sequence[str | Path],
+    out_dir: str | Path,
+    metric: str = "success_rate",
+    baseline: bool = False,
+    title: str = "Training report",
+    report_name: str = "report.md",
+    preamble: str = "",
+) -> dict:
     runs = find_runs(paths)
     if not runs:
         raise FileNotFoundError("no runs found")
@@ -187,8 +210,11 @@ def write_report(paths: Sequence[str | Path], out_dir: str | Path, metric: str =
         baselines = {ws: random_baseline(ws) for ws in {ws for _, ws in table} if ws in WORKSPACES}
     png = plot_curves(runs, out / "curves.png", metric)
     md = markdown_table(table, baselines)
-    detail = ["| run | evaluator | workspace | seed | max | at env steps | at time (s) | final | env steps | "
-              "updates | stored | invalid | failed | wall clock (s) |", "|" + "---|" * 14]
+    detail = [
+        "| run | evaluator | workspace | seed | max | at env steps | at time (s) | final | env steps | "
+        "updates | stored | invalid | failed | wall clock (s) |",
+        "|" + "---|" * 14,
+    ]
     for (ev, ws), c in sorted(table.items()):
         for r in c["runs"]:
             last = r["last"]
@@ -196,10 +222,13 @@ def write_report(paths: Sequence[str | Path], out_dir: str | Path, metric: str =
                 f"| {Path(r['path']).name} | {ev} | {ws} | {r['seed']} | {100 * r['best']:.0f}% | "
                 f"{r['at_env_steps']} | {r['at_time_s']:.0f} | {100 * r['final']:.0f}% | "
                 f"{last.get('env_steps', '')} | {last.get('updates', '')} | {last.get('stored', '')} | "
-                f"{last.get('invalid', '')} | {last.get('failed', '')} | {last.get('time_s', '')} |")
+                f"{last.get('invalid', '')} | {last.get('failed', '')} | {last.get('time_s', '')} |"
+            )
     (out / "table.md").write_text(md)
-    text = (f"# {title}\n\n{preamble}Maximum task-completion rate (%) over the evaluation points, mean ± std over "
-            f"seeds.\n\n{md}\n![learning curves]({png.name})\n\n## Runs\n\n" + "\n".join(detail) + "\n")
+    text = (
+        f"# {title}\n\n{preamble}Maximum task-completion rate (%) over the evaluation points, mean ± std over "
+        f"seeds.\n\n{md}\n![learning curves]({png.name})\n\n## Runs\n\n" + "\n".join(detail) + "\n"
+    )
     (out / report_name).write_text(text)
     summary = {f"{ev}/{ws}": {k: v for k, v in c.items() if k != "runs"} for (ev, ws), c in table.items()}
     if baselines:

@@ -86,9 +86,11 @@ def load_torchvision_state(path: str | Path) -> dict[str, torch.Tensor]:
     expected = set(ResNet18().state_dict())
     missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected)
     if missing or unexpected:
-        raise ValueError(f"encoder_weights: {p} is not a torchvision ResNet-18 state dict "
-                         f"(missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "
-                         f"unexpected {unexpected[:5]}{'...' if len(unexpected) > 5 else ''})")
+        raise ValueError(
+            f"encoder_weights: {p} is not a torchvision ResNet-18 state dict "
+            f"(missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "
+            f"unexpected {unexpected[:5]}{'...' if len(unexpected) > 5 else ''})"
+        )
     return state
 
 
@@ -110,8 +112,11 @@ class _FoldedBlock(nn.Module):
         super().__init__()
         self.conv1, self.conv2 = _fold(b.conv1, b.bn1), _fold(b.conv2, b.bn2)
         # indexing an nn.Sequential is typed Module: BasicBlock's downsample is (Conv2d, BatchNorm2d)
-        self.downsample = (_fold(cast(nn.Conv2d, b.downsample[0]), cast(nn.BatchNorm2d, b.downsample[1]))
-                           if b.downsample is not None else None)
+        self.downsample = (
+            _fold(cast(nn.Conv2d, b.downsample[0]), cast(nn.BatchNorm2d, b.downsample[1]))
+            if b.downsample is not None
+            else None
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         identity = x if self.downsample is None else self.downsample(x)
@@ -135,8 +140,13 @@ class FrozenResNet18(nn.Module):
         net.eval()
         with torch.no_grad():
             self.stem = _fold(net.conv1, net.bn1)
-            self.blocks = nn.Sequential(*[_FoldedBlock(cast(BasicBlock, b)) for layer in (net.layer1, net.layer2, net.layer3, net.layer4)
-                                          for b in layer])
+            self.blocks = nn.Sequential(
+                *[
+                    _FoldedBlock(cast(BasicBlock, b))
+                    for layer in (net.layer1, net.layer2, net.layer3, net.layer4)
+                    for b in layer
+                ]
+            )
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.batch_size = batch_size
@@ -168,5 +178,5 @@ class FrozenResNet18(nn.Module):
         arr = np.ascontiguousarray(np.stack(frames) if isinstance(frames, list) else frames, dtype=np.uint8)
         out = np.empty((len(arr), *FEATURE_SHAPE), np.float16)
         for i in range(0, len(arr), self.batch_size):
-            out[i:i + self.batch_size] = self._forward(torch.from_numpy(arr[i:i + self.batch_size])).numpy()
+            out[i : i + self.batch_size] = self._forward(torch.from_numpy(arr[i : i + self.batch_size])).numpy()
         return out

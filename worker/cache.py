@@ -30,7 +30,9 @@ class AnswerCache:
     def enabled(self) -> bool:
         return self.ttl_s > 0
 
-    def key(self, stage: str, vlm, prompt: str, content: Sequence[bytes], max_tokens: int, temperature: float | None) -> str:
+    def key(
+        self, stage: str, vlm, prompt: str, content: Sequence[bytes], max_tokens: int, temperature: float | None
+    ) -> str:
         digest = hashlib.sha256(json.dumps([stage, vlm.provider, vlm.model, max_tokens, temperature, prompt]).encode())
         for part in content:
             digest.update(len(part).to_bytes(8, "big") + part)

@@ -51,24 +51,40 @@ def compare_pair(comparison_id: str) -> dict:
     _, segments_b = records.read_summaries(redis, keys, meta["b"])
     # POST /compare refuses a pair whose scene or use_timesteps differ, so a's options are b's.
     options = meta_a["options"]
-    prompt = compare_prompt(meta["instruction"], segments_a, segments_b, options["use_timesteps"], options.get("scene", DEFAULT_SCENE))
+    prompt = compare_prompt(
+        meta["instruction"], segments_a, segments_b, options["use_timesteps"], options.get("scene", DEFAULT_SCENE)
+    )
     began = time.perf_counter()
     response = vlm.complete(prompt, [], settings.vlm_max_tokens_stage2)
     latency = round(time.perf_counter() - began, 4)
     preferred = parse_preference(response)
     if preferred is None:
         return finalize(
-            redis, keys, comparison_id, "invalid", vlm=vlm, response=response, latency_s=latency,
+            redis,
+            keys,
+            comparison_id,
+            "invalid",
+            vlm=vlm,
+            response=response,
+            latency_s=latency,
             error="invalid evaluator output: the comparison answered something other than exactly A or B",
         )
-    return finalize(redis, keys, comparison_id, "done", vlm=vlm, response=response, latency_s=latency, preferred=preferred)
+    return finalize(
+        redis, keys, comparison_id, "done", vlm=vlm, response=response, latency_s=latency, preferred=preferred
+    )
 
 
 def finalize(redis: Redis, keys: Keys, cid: str, status: str, vlm=None, **result) -> dict:
     """Write the final status and result (once), and wake whoever waits on it."""
     result, _ = records.finalize_comparison(
-        redis, keys, cid, status, provider=vlm.provider if vlm else None, model=vlm.model if vlm else None,
-        prompt_version=safe_prompt_version(), **result,
+        redis,
+        keys,
+        cid,
+        status,
+        provider=vlm.provider if vlm else None,
+        model=vlm.model if vlm else None,
+        prompt_version=safe_prompt_version(),
+        **result,
     )
     return {"status": status, **result}
 
@@ -86,4 +102,6 @@ def on_compare_failure(job: Job, connection: Redis, exc_type, exc_value, traceba
         vlm = get_vlm()
     except Exception:  # the provider itself may be what failed to load
         vlm = None
-    finalize(connection, keys, cid, "failed", vlm=vlm, error="comparison failed: " + failure_reason(exc_type, exc_value))
+    finalize(
+        connection, keys, cid, "failed", vlm=vlm, error="comparison failed: " + failure_reason(exc_type, exc_value)
+    )

@@ -69,9 +69,7 @@ def _tile_size(h: int, w: int, rows: int, cols: int, max_side: int, labelled: bo
     return th, tw, max(1, min(band_height(th), (max_side - GAP * (rows - 1)) // rows - th))
 
 
-def build_composite(
-    frames: Sequence[np.ndarray], timesteps: Sequence[int] | None, max_side: int
-) -> np.ndarray:
+def build_composite(frames: Sequence[np.ndarray], timesteps: Sequence[int] | None, max_side: int) -> np.ndarray:
     """One BGR image of `frames` (BGR, one size); `timesteps=None` draws no labels (the ablation)."""
     n = len(frames)
     rows, cols = grid_shape(n)

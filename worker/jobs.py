@@ -46,8 +46,18 @@ def _stage(redis: Redis, prefix: str, aid: str, stage: str):
         current_assessment.reset(token)
 
 
-def _answer(redis: Redis, prefix: str, vlm, stage: str, prompt: str, content: list[bytes], make_images,
-            max_tokens: int, use_cache: bool, cacheable=lambda answer: True) -> tuple[str, float, bool, bytes | None]:
+def _answer(
+    redis: Redis,
+    prefix: str,
+    vlm,
+    stage: str,
+    prompt: str,
+    content: list[bytes],
+    make_images,
+    max_tokens: int,
+    use_cache: bool,
+    cacheable=lambda answer: True,
+) -> tuple[str, float, bool, bytes | None]:
     """The VLM's answer, from the cache when an identical call was answered before.
 
     `content` is what determines the images; `make_images()` builds them only on a miss.
@@ -106,7 +116,9 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
     layout = json.dumps([COMPOSITE_VERSION, settings.composite_max_side, settings.composite_format, timesteps]).encode()
 
     def composite() -> list[bytes]:  # on a cache miss only; stored at once, for debugging a slow call
-        image = encode_image(build_composite(decode_frames(encoded), timesteps, settings.composite_max_side), settings.composite_format)
+        image = encode_image(
+            build_composite(decode_frames(encoded), timesteps, settings.composite_max_side), settings.composite_format
+        )
         records.store_composite(redis, keys, assessment_id, index, image, ttl)
         return [image]
 
@@ -121,13 +133,22 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
         scene_name=options.get("scene", DEFAULT_SCENE),  # records from before the option: the default
     )
     summary, latency, cached, image = _answer(
-        redis, keys.prefix, vlm, "stage1", prompt, [layout, *encoded], composite, settings.vlm_max_tokens_stage1,
+        redis,
+        keys.prefix,
+        vlm,
+        "stage1",
+        prompt,
+        [layout, *encoded],
+        composite,
+        settings.vlm_max_tokens_stage1,
         options.get("cache", True),
     )
     if cached:
         records.store_composite(redis, keys, assessment_id, index, image, ttl)
     records.segment_done(redis, keys, assessment_id, index, summary, latency, cached)
-    log.info("segment %d (frames %d-%d) summarised in %.2f s%s", index, start, end, latency, " (cached)" if cached else "")
+    log.info(
+        "segment %d (frames %d-%d) summarised in %.2f s%s", index, start, end, latency, " (cached)" if cached else ""
+    )
     return {"summary": summary, "latency_s": latency, "cached": cached}
 
 
@@ -159,9 +180,18 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
         return finalize(redis, keys, assessment_id, "failed", vlm=vlm, error="Stage 1 failed: " + "; ".join(failures))
 
     options = meta["options"]
-    prompt = stage2_prompt(meta["instruction"], summaries, options["use_timesteps"], options.get("scene", DEFAULT_SCENE))
+    prompt = stage2_prompt(
+        meta["instruction"], summaries, options["use_timesteps"], options.get("scene", DEFAULT_SCENE)
+    )
     response, latency, cached, _ = _answer(
-        redis, keys.prefix, vlm, "stage2", prompt, [], lambda: [], settings.vlm_max_tokens_stage2,
+        redis,
+        keys.prefix,
+        vlm,
+        "stage2",
+        prompt,
+        [],
+        lambda: [],
+        settings.vlm_max_tokens_stage2,
         meta["options"].get("cache", True),
         cacheable=lambda answer: parse_score(answer) is not None,  # an invalid answer is never frozen
     )
@@ -169,7 +199,12 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
     score = parse_score(response)
     if score is None:
         return finalize(
-            redis, keys, assessment_id, "invalid", vlm=vlm, stage2=stage2,
+            redis,
+            keys,
+            assessment_id,
+            "invalid",
+            vlm=vlm,
+            stage2=stage2,
             error="invalid evaluator output: Stage 2 answered something other than exactly one of 0, 1, 2, 3",
         )
     return finalize(redis, keys, assessment_id, "done", vlm=vlm, stage2=stage2, score=score)
@@ -178,8 +213,14 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
 def finalize(redis: Redis, keys: Keys, aid: str, status: str, vlm=None, **result) -> dict:
     """Write the final status and result, count it, and wake whoever waits on it."""
     result, wrote = records.finalize_assessment(
-        redis, keys, aid, status, provider=vlm.provider if vlm else None, model=vlm.model if vlm else None,
-        prompt_version=safe_prompt_version(), **result,
+        redis,
+        keys,
+        aid,
+        status,
+        provider=vlm.provider if vlm else None,
+        model=vlm.model if vlm else None,
+        prompt_version=safe_prompt_version(),
+        **result,
     )
     if not wrote:
         log.warning("assessment %s was already final; this %s result is dropped", aid, status)
@@ -229,4 +270,11 @@ def on_stage2_failure(job: Job, connection: Redis, exc_type, exc_value, tracebac
         vlm = get_vlm()
     except Exception:  # the provider itself may be what failed to load
         vlm = None
-    finalize(connection, Keys(settings.key_prefix), aid, "failed", vlm=vlm, error="Stage 2 failed: " + failure_reason(exc_type, exc_value))
+    finalize(
+        connection,
+        Keys(settings.key_prefix),
+        aid,
+        "failed",
+        vlm=vlm,
+        error="Stage 2 failed: " + failure_reason(exc_type, exc_value),
+    )

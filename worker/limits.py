@@ -84,7 +84,15 @@ class SharedLimiter:
         while True:
             answer = self._acquire(
                 keys=[self.inflight_key, self.window_key],
-                args=[time.time(), self.lease_s, self.max_concurrency, self.max_rpm, token, RATE_WINDOW_S, KEY_TTL_MARGIN_S],
+                args=[
+                    time.time(),
+                    self.lease_s,
+                    self.max_concurrency,
+                    self.max_rpm,
+                    token,
+                    RATE_WINDOW_S,
+                    KEY_TTL_MARGIN_S,
+                ],
             )
             answer = answer.decode() if isinstance(answer, bytes) else answer
             if answer == "ok":

@@ -29,7 +29,11 @@ BACKTICKS = re.compile("`+")
 @lru_cache
 def templates() -> dict[str, str]:
     folder = resources.files("prompts")
-    return {p.name: p.read_text(encoding="utf-8") for p in sorted(folder.iterdir(), key=lambda p: p.name) if p.name.endswith(".txt")}
+    return {
+        p.name: p.read_text(encoding="utf-8")
+        for p in sorted(folder.iterdir(), key=lambda p: p.name)
+        if p.name.endswith(".txt")
+    }
 
 
 @lru_cache

@@ -60,10 +60,14 @@ def run_worker(settings: Settings, burst: bool = False, threads: int = 1) -> Non
 
         _serve(lambda: _make_worker(settings, redis, keys, worker_class), run, redis, keys, label, stopping)
     else:
-        _run_threads(lambda: _make_worker(settings, redis, keys, worker_class), threads, redis, keys, label, burst, level)
+        _run_threads(
+            lambda: _make_worker(settings, redis, keys, worker_class), threads, redis, keys, label, burst, level
+        )
 
 
-def _serve(make, run, redis: Redis, keys: Keys, label: str, stopping: threading.Event, slot: dict | None = None) -> None:
+def _serve(
+    make, run, redis: Redis, keys: Keys, label: str, stopping: threading.Event, slot: dict | None = None
+) -> None:
     """Run workers one after another until a stop: RQ's work loop quits on an unexpected error
     (Redis going away mid-job), so a fresh worker takes over as soon as Redis answers again."""
     while not stopping.is_set():
@@ -94,11 +98,17 @@ def _serve(make, run, redis: Redis, keys: Keys, label: str, stopping: threading.
 
 def _make_worker(settings: Settings, redis: Redis, keys: Keys, worker_class):
     # Queues are listed in priority order: a trajectory whose summaries are ready is scored first.
-    queues = [Queue(name, connection=redis, serializer=JSONSerializer) for name in (keys.stage2_queue, keys.stage1_queue)]
+    queues = [
+        Queue(name, connection=redis, serializer=JSONSerializer) for name in (keys.stage2_queue, keys.stage1_queue)
+    ]
     name = f"{keys.prefix}-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
     return worker_class(
-        queues, name=name, connection=redis, serializer=JSONSerializer,
-        job_monitoring_interval=settings.job_heartbeat_s, maintenance_interval=settings.maintenance_interval_s,
+        queues,
+        name=name,
+        connection=redis,
+        serializer=JSONSerializer,
+        job_monitoring_interval=settings.job_heartbeat_s,
+        maintenance_interval=settings.maintenance_interval_s,
         worker_ttl=WORKER_TTL_S,
     )
 
@@ -141,8 +151,10 @@ def _run_threads(make, threads: int, redis: Redis, keys: Keys, label: str, burst
             stopping.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    pool = [threading.Thread(target=_serve, args=(make, run, redis, keys, label, stopping, slot), name=f"worker-{i}")
-            for i, slot in enumerate(slots)]
+    pool = [
+        threading.Thread(target=_serve, args=(make, run, redis, keys, label, stopping, slot), name=f"worker-{i}")
+        for i, slot in enumerate(slots)
+    ]
     try:
         for thread in pool:
             thread.start()

@@ -24,7 +24,23 @@ from alva.testing.stack import (
 from alva.testing.trajectories import action_names, make_frames, npz_bytes, png_bytes
 
 __all__ = [
-    "ALVA", "FakeVLM", "Fault", "Stack", "StackError", "action_names", "auth", "base_env", "clean_env",
-    "default_summary", "image_urls", "make_frames", "npz_bytes", "png_bytes", "prompt_text", "start_api",
-    "start_stack", "wait_ready", "wait_until",
+    "ALVA",
+    "FakeVLM",
+    "Fault",
+    "Stack",
+    "StackError",
+    "action_names",
+    "auth",
+    "base_env",
+    "clean_env",
+    "default_summary",
+    "image_urls",
+    "make_frames",
+    "npz_bytes",
+    "png_bytes",
+    "prompt_text",
+    "start_api",
+    "start_stack",
+    "wait_ready",
+    "wait_until",
 ]

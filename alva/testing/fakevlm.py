@@ -147,7 +147,11 @@ class FakeVLM:
             time.sleep(fault.hang_s)
             call.ended = time.monotonic()
             headers = {"Retry-After": fault.retry_after} if fault.retry_after is not None else {}
-            payload = fault.body if fault.body is not None else json.dumps({"error": {"message": f"fake fault {fault.status}"}}).encode()
+            payload = (
+                fault.body
+                if fault.body is not None
+                else json.dumps({"error": {"message": f"fake fault {fault.status}"}}).encode()
+            )
             return fault.status, headers, payload, fault
         time.sleep(self.stage1_latency_s if stage == 1 else self.stage2_latency_s)
         reply = self.stage1_reply if stage == 1 else self.stage2_reply
@@ -229,7 +233,12 @@ if __name__ == "__main__":
     parser.add_argument("--stage2-latency", type=float, default=0.0)
     parser.add_argument("--stage2-reply", default="3")
     args = parser.parse_args()
-    server = FakeVLM(port=args.port, stage1_latency_s=args.stage1_latency, stage2_latency_s=args.stage2_latency, stage2_reply=args.stage2_reply).start()
+    server = FakeVLM(
+        port=args.port,
+        stage1_latency_s=args.stage1_latency,
+        stage2_latency_s=args.stage2_latency,
+        stage2_reply=args.stage2_reply,
+    ).start()
     print(f"fake VLM at {server.base_url}", flush=True)
     try:
         threading.Event().wait()

@@ -197,11 +197,19 @@ def start_stack(
         threads = ["--threads", str(worker_threads)] if worker_threads else []
         if separate_workers:
             for i in range(workers):
-                stack.supervisor.start(f"worker {i}", ALVA + ["worker", "-n", "1", *threads], env,
-                                       log=output(f"worker-{i}", worker_log or log))
+                stack.supervisor.start(
+                    f"worker {i}",
+                    ALVA + ["worker", "-n", "1", *threads],
+                    env,
+                    log=output(f"worker-{i}", worker_log or log),
+                )
         elif workers:
-            stack.supervisor.start("workers", ALVA + ["worker", "-n", str(workers), *threads], env,
-                                   log=output("workers", worker_log or log))
+            stack.supervisor.start(
+                "workers",
+                ALVA + ["worker", "-n", str(workers), *threads],
+                env,
+                log=output("workers", worker_log or log),
+            )
         live = workers * (worker_threads or 1)  # each thread is one RQ worker in /readyz's count
         wait_ready(stack, live, ready_timeout_s, f" (see {log_dir})" if log_dir else "", any_exit=True)
     except BaseException:

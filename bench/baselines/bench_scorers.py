@@ -41,8 +41,9 @@ def build(folder: Path) -> dict[str, Path]:
     from trainer.baselines.tiny import _clip_tokenizer, _tiny_r3m
 
     tok = _clip_tokenizer(folder / "tok")
-    text = dict(vocab_size=len(tok), bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id,
-                pad_token_id=tok.pad_token_id)
+    text = dict(
+        vocab_size=len(tok), bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id, pad_token_id=tok.pad_token_id
+    )
     paths = {"clip": folder / "clip", "roboclip": folder / "xclip", "r3m": folder / "r3m"}
     CLIPModel(CLIPConfig(text_config=text)).save_pretrained(paths["clip"])  # ViT-B/32 sizes
     CLIPProcessor(image_processor=CLIPImageProcessorPil(), tokenizer=tok).save_pretrained(paths["clip"])
@@ -71,8 +72,10 @@ def main() -> None:
     episode = [rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for _ in range(25)]  # T = 24
     with tempfile.TemporaryDirectory() as tmp:
         paths = build(Path(tmp))
-        print(f"| evaluator | batch | s per batch | s per episode |   (torch threads: {args.threads}; random weights, "
-              "released sizes)")
+        print(
+            f"| evaluator | batch | s per batch | s per episode |   (torch threads: {args.threads}; random weights, "
+            "released sizes)"
+        )
         print("|---|---|---|---|")
         for name, path in paths.items():
             scorer = load_scorer(name, str(path))

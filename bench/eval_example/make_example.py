@@ -74,7 +74,9 @@ class SimulatedVLM:
 
     @staticmethod
     def _thumb(image: np.ndarray) -> np.ndarray:
-        return cv2.resize(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), (64, 64), interpolation=cv2.INTER_AREA).astype(np.float32)
+        return cv2.resize(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), (64, 64), interpolation=cv2.INTER_AREA).astype(
+            np.float32
+        )
 
     def _candidate(self, tid: str, start: int, end: int, timesteps: bool) -> np.ndarray:
         key = (tid, start, end, timesteps)
@@ -88,7 +90,9 @@ class SimulatedVLM:
         raw = base64.b64decode(image_url.split(",", 1)[1])
         seen = self._thumb(cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR))
         candidates = [e["id"] for e in self.ds if e["instruction"] == instruction and len(self.frames[e["id"]]) > end]
-        return min(candidates, key=lambda tid: float(np.mean((self._candidate(tid, start, end, timesteps) - seen) ** 2)))
+        return min(
+            candidates, key=lambda tid: float(np.mean((self._candidate(tid, start, end, timesteps) - seen) ** 2))
+        )
 
     # --- the replies ----------------------------------------------------------------------
     def stage1(self, body: dict) -> str:
@@ -139,12 +143,14 @@ class SimulatedVLM:
     @staticmethod
     def safe(reply):
         """A reply that never raises (an exception would drop the connection): it prints and answers 'error'."""
+
         def wrapped(body: dict) -> str:
             try:
                 return reply(body)
             except Exception:  # noqa: BLE001
                 traceback.print_exc()
                 return "error: the simulation did not recognise this call"
+
         return wrapped
 
 
@@ -167,31 +173,77 @@ def main() -> None:
     if not args.resume:
         shutil.rmtree(runs, ignore_errors=True)
     if not (args.resume and (dataset / "index.jsonl").exists()):
-        sh(*alva, "eval", "collect", rel(dataset), "--tasks", "3", "--per-outcome", "1", "--seed", "0", "--name", "babyai-example", "--force",
-           "--no-progress", env=env)
+        sh(
+            *alva,
+            "eval",
+            "collect",
+            rel(dataset),
+            "--tasks",
+            "3",
+            "--per-outcome",
+            "1",
+            "--seed",
+            "0",
+            "--name",
+            "babyai-example",
+            "--force",
+            "--no-progress",
+            env=env,
+        )
 
     vlm = SimulatedVLM(dataset)
     fake = FakeVLM(stage1_reply=vlm.safe(vlm.stage1), stage2_reply=vlm.safe(vlm.stage2)).start()
-    service_env = {**env, "ALVA_KEY_PREFIX": "example", "ALVA_VLM_PROVIDER": "openai", "ALVA_VLM_BASE_URL": fake.base_url,
-                   "ALVA_VLM_MODEL": "simulated-vlm", "ALVA_VLM_API_KEY": "none"}
+    service_env = {
+        **env,
+        "ALVA_KEY_PREFIX": "example",
+        "ALVA_VLM_PROVIDER": "openai",
+        "ALVA_VLM_BASE_URL": fake.base_url,
+        "ALVA_VLM_MODEL": "simulated-vlm",
+        "ALVA_VLM_API_KEY": "none",
+    }
     stack = None
     try:
         stack = start_stack(service_env, workers=2)  # with an embedded Redis of its own
         url = stack.url
-        sh(*alva, "eval", "sweep", rel(dataset), "--url", url, "--out", rel(runs), "--segment-lengths", "5,10,20",
-           "-j", "4", "--no-report", "--no-progress", env=env)
+        sh(
+            *alva,
+            "eval",
+            "sweep",
+            rel(dataset),
+            "--url",
+            url,
+            "--out",
+            rel(runs),
+            "--segment-lengths",
+            "5,10,20",
+            "-j",
+            "4",
+            "--no-report",
+            "--no-progress",
+            env=env,
+        )
     finally:
         if stack is not None:
             stack.stop()
         fake.stop()
-    sh(*alva, "eval", "report", rel(runs), "--out", rel(out), "--title", "ALVA reliability report: example (simulated VLM)",
-       "--note", "**This example was produced against a simulated VLM, not a model** "
-       "(`bench/eval_example/make_example.py`): it answers from the ground-truth labels with fixed error rates "
-       "(Stage 2: the right score with probability 0.75, one off 0.20, invalid 0.05; comparisons: right 0.80, "
-       "wrong 0.15, invalid 0.05), the same for every configuration, and sleeps a fixed time per frame and per "
-       "segment. It shows the harness and the report end to end; its numbers say nothing about any VLM, and "
-       "differences between configurations are sampling noise of the simulation (latency apart).",
-       env=env)
+    sh(
+        *alva,
+        "eval",
+        "report",
+        rel(runs),
+        "--out",
+        rel(out),
+        "--title",
+        "ALVA reliability report: example (simulated VLM)",
+        "--note",
+        "**This example was produced against a simulated VLM, not a model** "
+        "(`bench/eval_example/make_example.py`): it answers from the ground-truth labels with fixed error rates "
+        "(Stage 2: the right score with probability 0.75, one off 0.20, invalid 0.05; comparisons: right 0.80, "
+        "wrong 0.15, invalid 0.05), the same for every configuration, and sleeps a fixed time per frame and per "
+        "segment. It shows the harness and the report end to end; its numbers say nothing about any VLM, and "
+        "differences between configurations are sampling noise of the simulation (latency apart).",
+        env=env,
+    )
 
 
 if __name__ == "__main__":

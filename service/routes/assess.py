@@ -29,9 +29,10 @@ ERRORS = {
         415: "Unsupported media type of the body or of a frame.",
         422: "Malformed or inconsistent trajectory; `detail` names the field and the fix.",
         503: "The queue (Redis) cannot be reached, or the API is decoding other uploads (retry after `Retry-After`); "
-             "nothing was stored.",
+        "nothing was stored.",
     }.items()
 }
+
 
 @router.post(
     "/assess",
@@ -42,13 +43,20 @@ ERRORS = {
     summary="Create an assessment of one trajectory (answers at once, before any VLM call)",
 )
 async def post_assess(
-    request: Request, response: Response, settings: SettingsDep, redis: RedisDep,
-    idempotency_key: str | None = Header(None, alias=IDEMPOTENCY_HEADER, description="Retries with the same key create one assessment."),
+    request: Request,
+    response: Response,
+    settings: SettingsDep,
+    redis: RedisDep,
+    idempotency_key: str | None = Header(
+        None, alias=IDEMPOTENCY_HEADER, description="Retries with the same key create one assessment."
+    ),
 ) -> dict:
     content_type = request.headers.get("content-type", "").lower()
     if content_type.startswith("multipart/form-data"):
         try:
-            form = await request.form(max_files=settings.max_frames + 1, max_fields=16, max_part_size=settings.max_upload_bytes)
+            form = await request.form(
+                max_files=settings.max_frames + 1, max_fields=16, max_part_size=settings.max_upload_bytes
+            )
         except (MultiPartException, HTTPException) as exc:  # Starlette turns the parser's errors into a 400
             message = exc.message if isinstance(exc, MultiPartException) else str(exc.detail)
             if "Too many files" in message:
@@ -64,11 +72,15 @@ async def post_assess(
         raise UnsupportedMediaType(
             f"Content-Type {content_type or '(none)'} is not supported; send multipart/form-data or application/json"
         )
-    accepted, replayed = await run_in_threadpool(
-        create_assessment, redis, settings, trajectory, idempotency_key)
+    accepted, replayed = await run_in_threadpool(create_assessment, redis, settings, trajectory, idempotency_key)
     if not replayed:
         ASSESSMENTS_ACCEPTED.inc()
-        log.info("accepted assessment %s: %d frames, %d segments", accepted["id"], accepted["num_frames"], accepted["num_segments"])
+        log.info(
+            "accepted assessment %s: %d frames, %d segments",
+            accepted["id"],
+            accepted["num_frames"],
+            accepted["num_segments"],
+        )
     response.headers["Location"] = f"/assess/{accepted['id']}"
     return accepted
 
@@ -77,7 +89,11 @@ def not_found(aid: str) -> NotFound:
     return NotFound(f"no assessment with id {aid!r}: it never existed or has expired (ALVA_DATA_TTL_S)")
 
 
-@router.get("/assess/{assessment_id}", response_model=AssessmentOut, responses={404: {"model": ErrorOut}, 401: {"model": ErrorOut}})
+@router.get(
+    "/assess/{assessment_id}",
+    response_model=AssessmentOut,
+    responses={404: {"model": ErrorOut}, 401: {"model": ErrorOut}},
+)
 async def get_assessment(
     assessment_id: RecordId,
     async_redis: AsyncRedisDep,
@@ -88,7 +104,10 @@ async def get_assessment(
 ) -> dict:
     """The assessment; with `?wait=S`, answered as soon as it is final or after S seconds."""
     result = await long_poll(
-        waiters, keys.done_channel(assessment_id), lambda: records.load_assessment(async_redis, keys, assessment_id), min(wait, settings.max_wait_s)
+        waiters,
+        keys.done_channel(assessment_id),
+        lambda: records.load_assessment(async_redis, keys, assessment_id),
+        min(wait, settings.max_wait_s),
     )
     if result is None:
         raise not_found(assessment_id)

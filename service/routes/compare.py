@@ -26,7 +26,6 @@ from service.waiters import long_poll
 router = APIRouter(tags=["comparisons"])
 
 
-
 _POST_ERRORS = {
     code: {"model": ErrorOut, "description": text}
     for code, text in {
@@ -34,7 +33,7 @@ _POST_ERRORS = {
         404: "`a` or `b` names no assessment (never existed, or expired).",
         409: "An assessment's Stage-1 summaries are not all ready (retry later), or one of its segments failed (never).",
         422: "Malformed body or metadata, `a` equal to `b`, the two assessments have different instructions, "
-             "scenes or use_timesteps, or an `Idempotency-Key` already used for another request.",
+        "scenes or use_timesteps, or an `Idempotency-Key` already used for another request.",
         503: "The queue (Redis) cannot be reached; nothing was stored.",
     }.items()
 }
@@ -49,7 +48,9 @@ def _check_summaries(redis, keys: Keys, field: str, aid: str) -> dict:
         raise NotFound(f"{field}: no assessment with id {aid!r}: it never existed or has expired (ALVA_DATA_TTL_S)")
     meta, segments = progress.meta, progress.segments
     if progress.status == records.OPEN or not meta["segments"]:
-        raise NotReady(f"{field}: assessment {aid} is an open stream; close it (POST /assess/{aid}/close) and retry once its segments are summarised")
+        raise NotReady(
+            f"{field}: assessment {aid} is an open stream; close it (POST /assess/{aid}/close) and retry once its segments are summarised"
+        )
     failed = [(k, err) for k, (status, err) in enumerate(segments) if status == "failed"]
     if failed:
         k, err = failed[0]
@@ -74,8 +75,14 @@ def _check_summaries(redis, keys: Keys, field: str, aid: str) -> dict:
     summary="Ask which of two assessed trajectories made more progress (answers at once)",
 )
 async def post_compare(
-    body: CompareIn, response: Response, redis: RedisDep, keys: KeysDep, settings: SettingsDep,
-    idempotency_key: str | None = Header(None, alias=IDEMPOTENCY_HEADER, description="Retries with the same key create one comparison."),
+    body: CompareIn,
+    response: Response,
+    redis: RedisDep,
+    keys: KeysDep,
+    settings: SettingsDep,
+    idempotency_key: str | None = Header(
+        None, alias=IDEMPOTENCY_HEADER, description="Retries with the same key create one comparison."
+    ),
 ) -> dict:
     accepted = await run_in_threadpool(create_comparison, body, redis, keys, settings, idempotency_key)
     response.headers["Location"] = f"/compare/{accepted['id']}"
@@ -85,7 +92,9 @@ async def post_compare(
 def create_comparison(body: CompareIn, redis, keys: Keys, settings, idempotency_key: str | None) -> dict:
     """Checks the two assessments and enqueues the comparison (blocking Redis calls: in a thread)."""
     check_metadata(body.metadata, "metadata")  # as POST /assess checks its own: echoed back on every GET
-    idempotency = Idempotency.of(idempotency_key, settings, "compare", body.a, body.b, json.dumps(body.metadata, sort_keys=True))
+    idempotency = Idempotency.of(
+        idempotency_key, settings, "compare", body.a, body.b, json.dumps(body.metadata, sort_keys=True)
+    )
     if body.a == body.b:
         raise InvalidTrajectory("b: must differ from a; a comparison needs two different assessments")
     meta_a = _check_summaries(redis, keys, "a", body.a)
@@ -116,7 +125,11 @@ def _not_found(cid: str) -> NotFound:
     return NotFound(f"no comparison with id {cid!r}: it never existed or has expired (ALVA_DATA_TTL_S)")
 
 
-@router.get("/compare/{comparison_id}", response_model=ComparisonOut, responses={404: {"model": ErrorOut}, 401: {"model": ErrorOut}})
+@router.get(
+    "/compare/{comparison_id}",
+    response_model=ComparisonOut,
+    responses={404: {"model": ErrorOut}, 401: {"model": ErrorOut}},
+)
 async def get_comparison(
     comparison_id: RecordId,
     async_redis: AsyncRedisDep,
@@ -127,7 +140,9 @@ async def get_comparison(
 ) -> dict:
     """The comparison; with `?wait=S`, answered as soon as it is final or after S seconds."""
     result = await long_poll(
-        waiters, keys.comparison_done_channel(comparison_id), lambda: records.load_comparison(async_redis, keys, comparison_id),
+        waiters,
+        keys.comparison_done_channel(comparison_id),
+        lambda: records.load_comparison(async_redis, keys, comparison_id),
         min(wait, settings.max_wait_s),
     )
     if result is None:

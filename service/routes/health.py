@@ -21,7 +21,9 @@ async def healthz() -> dict:
     return {"status": "ok"}
 
 
-@router.get("/readyz", summary="Redis reachable, a worker registered, a VLM configured", dependencies=[Depends(require_api_key)])
+@router.get(
+    "/readyz", summary="Redis reachable, a worker registered, a VLM configured", dependencies=[Depends(require_api_key)]
+)
 async def readyz(redis: RedisDep, keys: KeysDep) -> JSONResponse:
     return await run_in_threadpool(_readiness, redis, keys)
 

@@ -68,9 +68,15 @@ router = APIRouter(tags=["streaming"], lifespan=sweeper)
 STREAM_ERRORS = {
     **ERRORS,
     404: {"model": ErrorOut, "description": "Unknown id."},
-    409: {"model": ErrorOut, "description": "The stream is closed, was not opened as one, or changed during the request."},
+    409: {
+        "model": ErrorOut,
+        "description": "The stream is closed, was not opened as one, or changed during the request.",
+    },
     410: {"model": ErrorOut, "description": "The stream expired: no append for ALVA_STREAM_IDLE_S; open a new one."},
-    429: {"model": ErrorOut, "description": "ALVA_MAX_OPEN_STREAMS streams are open; retry after `Retry-After` seconds."},
+    429: {
+        "model": ErrorOut,
+        "description": "ALVA_MAX_OPEN_STREAMS streams are open; retry after `Retry-After` seconds.",
+    },
 }
 
 
@@ -87,12 +93,16 @@ async def _fields(request: Request, settings) -> dict:
         return data
     if content_type.startswith(("multipart/form-data", "application/x-www-form-urlencoded")) or not content_type:
         try:  # a stream holds at most ALVA_MAX_FRAMES frames, so one append can bring no more
-            form = await request.form(max_files=settings.max_frames, max_fields=16, max_part_size=settings.max_upload_bytes)
+            form = await request.form(
+                max_files=settings.max_frames, max_fields=16, max_part_size=settings.max_upload_bytes
+            )
         except (MultiPartException, HTTPException) as exc:  # Starlette turns the parser's errors into a 400
             message = exc.message if isinstance(exc, MultiPartException) else str(exc.detail)
             if "Too many files" in message:
-                raise PayloadTooLarge(f"frames: more than {settings.max_frames} files in one append, over the limit "
-                                      "of frames in a stream (ALVA_MAX_FRAMES); send fewer frames per append") from None
+                raise PayloadTooLarge(
+                    f"frames: more than {settings.max_frames} files in one append, over the limit "
+                    "of frames in a stream (ALVA_MAX_FRAMES); send fewer frames per append"
+                ) from None
             raise InvalidTrajectory(f"body: malformed form ({message})") from None
         try:
             data: dict = {}
@@ -104,7 +114,9 @@ async def _fields(request: Request, settings) -> dict:
             return data
         finally:
             await form.close()
-    raise UnsupportedMediaType(f"Content-Type {content_type} is not supported; send multipart/form-data or application/json")
+    raise UnsupportedMediaType(
+        f"Content-Type {content_type} is not supported; send multipart/form-data or application/json"
+    )
 
 
 def _only(data: dict, allowed: set[str]) -> None:
@@ -113,11 +125,22 @@ def _only(data: dict, allowed: set[str]) -> None:
         raise InvalidTrajectory(f"unknown field(s) {unknown}; the fields are {sorted(allowed)}")
 
 
-@router.post("/assess/stream", status_code=201, response_model=StreamState, responses=STREAM_ERRORS,
-             openapi_extra=request_body(StreamOpenJSON, StreamOpenForm), summary="Open a streaming assessment at the start of an episode")
+@router.post(
+    "/assess/stream",
+    status_code=201,
+    response_model=StreamState,
+    responses=STREAM_ERRORS,
+    openapi_extra=request_body(StreamOpenJSON, StreamOpenForm),
+    summary="Open a streaming assessment at the start of an episode",
+)
 async def post_stream(
-    request: Request, response: Response, settings: SettingsDep, redis: RedisDep,
-    idempotency_key: str | None = Header(None, alias=IDEMPOTENCY_HEADER, description="Retries with the same key open one stream."),
+    request: Request,
+    response: Response,
+    settings: SettingsDep,
+    redis: RedisDep,
+    idempotency_key: str | None = Header(
+        None, alias=IDEMPOTENCY_HEADER, description="Retries with the same key open one stream."
+    ),
 ) -> dict:
     """Body: `instruction` and optional `options` (as for POST /assess). Then append steps, then close.
 
@@ -155,8 +178,13 @@ def _decode_steps(data: dict, settings) -> tuple[list, list[str]]:
     return frames, ([] if actions in (None, []) else parse_actions(actions))
 
 
-@router.post("/assess/{assessment_id}/steps", response_model=StreamState, responses=STREAM_ERRORS,
-             openapi_extra=request_body(StepsJSON, StepsForm), summary="Append frames and actions to an open stream")
+@router.post(
+    "/assess/{assessment_id}/steps",
+    response_model=StreamState,
+    responses=STREAM_ERRORS,
+    openapi_extra=request_body(StepsJSON, StepsForm),
+    summary="Append frames and actions to an open stream",
+)
 async def post_steps(assessment_id: RecordId, request: Request, settings: SettingsDep, redis: RedisDep) -> dict:
     """The first append brings I_0 (and may bring more: one frame more than actions); every later
     one as many frames as actions, each action followed by the frame it led to. Segments whose
@@ -165,7 +193,12 @@ async def post_steps(assessment_id: RecordId, request: Request, settings: Settin
     return await run_in_threadpool(append_steps, redis, settings, assessment_id, frames, actions)
 
 
-@router.post("/assess/{assessment_id}/close", status_code=202, response_model=StreamState, responses=STREAM_ERRORS,
-             summary="Close a stream: its last segment and Stage 2 follow")
+@router.post(
+    "/assess/{assessment_id}/close",
+    status_code=202,
+    response_model=StreamState,
+    responses=STREAM_ERRORS,
+    summary="Close a stream: its last segment and Stage 2 follow",
+)
 async def post_close(assessment_id: RecordId, settings: SettingsDep, redis: RedisDep) -> dict:
     return await run_in_threadpool(close_stream, redis, settings, assessment_id)

@@ -20,7 +20,9 @@ EXAMPLE = ROOT / "examples" / "pickup_ball.npz"
 
 
 def alva(*args, env=None, timeout=120):
-    return subprocess.run([sys.executable, "-m", "alva", *args], capture_output=True, text=True, env=env, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "alva", *args], capture_output=True, text=True, env=env, timeout=timeout
+    )
 
 
 @pytest.fixture
@@ -40,15 +42,27 @@ def test_assess_folder_of_frames_and_video(stack, fake_vlm):
     assert alva("assess", str(folder), "--url", stack.url, env=stack.env).returncode == 0
     video = ROOT / "examples" / "put_ball_next_to_box.mp4"
     names = np.load(ROOT / "examples" / "put_ball_next_to_box.npz")["actions"].tolist()  # the video's twin
-    args = ["assess", str(video), "--url", stack.url, "--instruction", "put the ball next to the box", "--actions", json.dumps(names)]
+    args = [
+        "assess",
+        str(video),
+        "--url",
+        stack.url,
+        "--instruction",
+        "put the ball next to the box",
+        "--actions",
+        json.dumps(names),
+    ]
     run = alva(*args, env=stack.env)
     assert run.returncode == 0, run.stdout + run.stderr
 
 
-@pytest.mark.parametrize("script, code, words", [
-    ({"stage2_reply": "maybe 2"}, 3, "Invalid evaluator output: 'maybe 2'"),
-    ({"fail": 100}, 4, "Failed: Stage 1 failed"),
-])
+@pytest.mark.parametrize(
+    "script, code, words",
+    [
+        ({"stage2_reply": "maybe 2"}, 3, "Invalid evaluator output: 'maybe 2'"),
+        ({"fail": 100}, 4, "Failed: Stage 1 failed"),
+    ],
+)
 def test_assess_exit_codes_for_invalid_and_failed(stack, fake_vlm, script, code, words):
     if "stage2_reply" in script:
         fake_vlm.stage2_reply = script["stage2_reply"]
@@ -91,8 +105,24 @@ def test_up_runs_everything_and_stops_cleanly(tmp_path):
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("ALVA_")}
     up = subprocess.Popen(
-        [sys.executable, "-m", "alva", "up", "--provider", "mock", "--port", str(port), "--workers", "2", "--data-dir", str(tmp_path / "data")],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "alva",
+            "up",
+            "--provider",
+            "mock",
+            "--port",
+            str(port),
+            "--workers",
+            "2",
+            "--data-dir",
+            str(tmp_path / "data"),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     try:
         url = f"http://127.0.0.1:{port}"
@@ -108,7 +138,11 @@ def test_up_runs_everything_and_stops_cleanly(tmp_path):
         assert httpx.get(url + "/readyz").json()["vlm"] == ["mock:mock"]
         r = httpx.post(url + "/assess", files={"trajectory": ("t.npz", EXAMPLE.read_bytes())})
         result = httpx.get(url + f"/assess/{r.json()['id']}", params={"wait": 30}, timeout=40).json()
-        assert result["status"] == "done" and result["model"] == "mock" and result["segments"][0]["summary"].startswith("[mock]")
+        assert (
+            result["status"] == "done"
+            and result["model"] == "mock"
+            and result["segments"][0]["summary"].startswith("[mock]")
+        )
         assert (tmp_path / "data" / "redis").is_dir()  # the embedded Redis keeps its files there
         family = descendants(up.pid)
         assert len(family) >= 5  # redis, api, worker supervisor, 2 workers

@@ -52,21 +52,34 @@ def test_every_submit_form_wait_image_and_compare(alva_stack, fake_vlm, tmp_path
             "npz path": alva.submit(npz_path, options={"segment_length": 3}),
             "npz bytes": alva.submit(npz_path.read_bytes()),
             "frames array": alva.submit(frames=frames, actions=actions, instruction="go to the yellow square"),
-            "frame files": alva.submit(frames=sorted(_frames_folder(tmp_path).glob("*.png")), actions=action_names(5),
-                                       instruction="go to the yellow square"),
+            "frame files": alva.submit(
+                frames=sorted(_frames_folder(tmp_path).glob("*.png")),
+                actions=action_names(5),
+                instruction="go to the yellow square",
+            ),
             "folder": alva.submit_path(tmp_path / "frames"),
-            "video": alva.submit(video=EXAMPLES / "put_ball_next_to_box.mp4", actions=video_actions,
-                                 instruction="put the ball next to the box"),
-            "json": alva.submit(frames=frames, actions=actions, instruction="go to the yellow square", as_json=True,
-                                options={"scene": "gridworld", "use_timesteps": False}),
+            "video": alva.submit(
+                video=EXAMPLES / "put_ball_next_to_box.mp4",
+                actions=video_actions,
+                instruction="put the ball next to the box",
+            ),
+            "json": alva.submit(
+                frames=frames,
+                actions=actions,
+                instruction="go to the yellow square",
+                as_json=True,
+                options={"scene": "gridworld", "use_timesteps": False},
+            ),
         }
         assert accepted["npz path"]["num_frames"] == 7 and accepted["npz path"]["num_segments"] == 3
         assert accepted["frame files"]["num_frames"] == 6 and accepted["folder"]["num_frames"] == 6
         assert accepted["video"]["num_frames"] == len(video_actions) + 1
         assert len({a["id"] for a in accepted.values()}) == len(accepted)  # a fresh Idempotency-Key each
         updates: list[str] = []
-        results = {form: alva.wait(a["id"], timeout_s=120, poll_s=1, on_update=lambda r: updates.append(r["status"]))
-                   for form, a in accepted.items()}
+        results = {
+            form: alva.wait(a["id"], timeout_s=120, poll_s=1, on_update=lambda r: updates.append(r["status"]))
+            for form, a in accepted.items()
+        }
         assert {form: r["status"] for form, r in results.items()} == {form: "done" for form in accepted}
         assert all(r["score"] == 3 for r in results.values()) and updates[-1] == "done"
         assert results["json"]["options"]["scene"] == "gridworld"
@@ -136,12 +149,28 @@ def test_a_retry_after_a_lost_answer_creates_one_assessment_and_auth_errors(alva
     from trainer.evaluators import AlvaEvaluator
 
     transport = _DropFirstAnswer()
-    ev = AlvaEvaluator(stack.url, api_key="right-key", transport=transport, backoff_s=0.01, backoff_max_s=0.05,
-                       poll_wait_s=1, poll_interval_s=0.01, options={"scene": "gridworld"})
+    ev = AlvaEvaluator(
+        stack.url,
+        api_key="right-key",
+        transport=transport,
+        backoff_s=0.01,
+        backoff_max_s=0.05,
+        poll_wait_s=1,
+        poll_interval_s=0.01,
+        options={"scene": "gridworld"},
+    )
     try:
-        ev.submit(Episode(uid=5, mission="go to the key", feats=np.zeros((4, 7, 7, 3), np.uint8),
-                          direction=np.zeros(4, np.int8), actions=np.zeros(3, np.int64),
-                          action_names=["MoveAhead"] * 3, frames=list(make_frames(4))))
+        ev.submit(
+            Episode(
+                uid=5,
+                mission="go to the key",
+                feats=np.zeros((4, 7, 7, 3), np.uint8),
+                direction=np.zeros(4, np.int8),
+                actions=np.zeros(3, np.int64),
+                action_names=["MoveAhead"] * 3,
+                frames=list(make_frames(4)),
+            )
+        )
         deadline, results = time.monotonic() + 60, []
         while not results and time.monotonic() < deadline:
             results = ev.poll()
@@ -186,7 +215,9 @@ class _Scripted(BaseHTTPRequestHandler):
         self.rfile.read(int(self.headers.get("content-length", 0)))
         type(self).seen.append((time.monotonic(), self.headers.get("idempotency-key")))
         status, retry_after = type(self).script.pop(0) if type(self).script else (202, None)
-        body = json.dumps({"detail": "busy"} if status != 202 else {"id": "a" * 32, "num_frames": 2, "num_segments": 1}).encode()
+        body = json.dumps(
+            {"detail": "busy"} if status != 202 else {"id": "a" * 32, "num_frames": 2, "num_segments": 1}
+        ).encode()
         self.send_response(status)
         if retry_after is not None:
             self.send_header("Retry-After", str(retry_after))
@@ -234,7 +265,10 @@ def test_backoff_honours_retry_after_on_503_and_429_and_is_bounded(scripted):
 
 def test_unreachable_wait_timeout_and_bad_input(scripted):
     url, _ = scripted
-    with Client("http://127.0.0.1:9", attempts=2, backoff_s=0.01) as alva, pytest.raises(Unreachable, match="cannot be reached"):
+    with (
+        Client("http://127.0.0.1:9", attempts=2, backoff_s=0.01) as alva,
+        pytest.raises(Unreachable, match="cannot be reached"),
+    ):
         alva.get("x")
     with Client(url, attempts=1) as alva:
         with pytest.raises(BadInput, match="exactly one"):
@@ -269,8 +303,13 @@ def test_alva_assess_reads_the_old_url_variable_with_a_warning(tmp_path):
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("ALVA_")}
     env["ALVA_SERVICE_URL"] = f"http://127.0.0.1:{free_port()}"  # nothing listens there
-    run = subprocess.run([sys.executable, "-m", "alva", "assess", str(EXAMPLES / "pickup_ball.npz")],
-                         capture_output=True, text=True, env=env, timeout=120)
+    run = subprocess.run(
+        [sys.executable, "-m", "alva", "assess", str(EXAMPLES / "pickup_ball.npz")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert run.returncode == 6, run.stderr
     assert "ALVA_SERVICE_URL is deprecated; set ALVA_URL instead" in run.stderr
     assert env["ALVA_SERVICE_URL"] in run.stderr and "cannot be reached" in run.stderr

@@ -27,14 +27,41 @@ OTHER_SCRIPT_OWNERS = {
     "worker/limits.py": "the VLM concurrency and rate limits (sorted sets of leases)",
 }
 HASH_COMMANDS = {
-    "hget", "hset", "hgetall", "hmget", "hmset", "hdel", "hincrby", "hincrbyfloat", "hsetnx", "hexists",
-    "hkeys", "hvals", "hlen", "hscan", "hscan_iter", "hstrlen", "hrandfield",
+    "hget",
+    "hset",
+    "hgetall",
+    "hmget",
+    "hmset",
+    "hdel",
+    "hincrby",
+    "hincrbyfloat",
+    "hsetnx",
+    "hexists",
+    "hkeys",
+    "hvals",
+    "hlen",
+    "hscan",
+    "hscan_iter",
+    "hstrlen",
+    "hrandfield",
 }
 SCRIPT_COMMANDS = {"eval", "evalsha", "eval_ro", "evalsha_ro", "register_script", "fcall", "fcall_ro"}
 # The raw fields of the assessment, segment and comparison hashes.
 RECORD_FIELDS = {
-    "meta", "status", "result", "provider", "model", "prompt_version", "expired",
-    "summary", "latency_s", "error", "image_format", "cached", "started_at", "finished_at",
+    "meta",
+    "status",
+    "result",
+    "provider",
+    "model",
+    "prompt_version",
+    "expired",
+    "summary",
+    "latency_s",
+    "error",
+    "image_format",
+    "cached",
+    "started_at",
+    "finished_at",
 }
 
 
@@ -92,13 +119,13 @@ def f(model):
     return {"status": "done", "meta": 1}
 '''
     assert violations(described, "service/x.py") == []
-    used = '''
+    used = """
 def f(redis, keys, aid, record):
     redis.hget(keys.assessment(aid), "meta")
     redis.eval(SCRIPT, 1, keys.assessment(aid))
     return record[b"status"]
 LUA = "return redis.call('HGET', KEYS[1], 'status')"
-'''
+"""
     found = violations(used, "service/x.py")
     assert len(found) == 4 and any(".hget(" in v for v in found) and any("b'status'" in v for v in found), found
     assert violations("r.hset(key, 'answer', 'x')", "worker/cache.py") == []  # another hash, with its own owner

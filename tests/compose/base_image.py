@@ -52,7 +52,9 @@ def host_debian_mirror() -> str:
         if not path.is_file() or path.suffix not in (".list", ".sources", ""):
             continue
         text = path.read_text()
-        for uri in re.findall(r"^URIs:\s*(\S+)", text, re.MULTILINE) + re.findall(r"^deb\s+(?:\[[^]]*\]\s+)?(\S+)", text, re.MULTILINE):
+        for uri in re.findall(r"^URIs:\s*(\S+)", text, re.MULTILINE) + re.findall(
+            r"^deb\s+(?:\[[^]]*\]\s+)?(\S+)", text, re.MULTILINE
+        ):
             if uri.rstrip("/").endswith("/debian"):
                 return uri
     return "http://deb.debian.org/debian"
@@ -67,10 +69,28 @@ def base_tarball(log=sys.stderr) -> Path:
     with tempfile.TemporaryDirectory(prefix="alva-debootstrap-", dir=CACHE) as tmp:
         root = Path(tmp) / "root"
         started = time.monotonic()
-        subprocess.run(["debootstrap", "--variant=minbase", f"--include={','.join(PACKAGES)}", SUITE, str(root),
-                        host_debian_mirror()], check=True, stdout=log, stderr=log, timeout=1800)
-        subprocess.run(["chroot", str(root), "sh", "-c", SETUP], check=True, stdout=log, stderr=log, timeout=600,
-                       env={"PATH": "/usr/sbin:/usr/bin:/sbin:/bin", "LANG": "C.UTF-8"})
+        subprocess.run(
+            [
+                "debootstrap",
+                "--variant=minbase",
+                f"--include={','.join(PACKAGES)}",
+                SUITE,
+                str(root),
+                host_debian_mirror(),
+            ],
+            check=True,
+            stdout=log,
+            stderr=log,
+            timeout=1800,
+        )
+        subprocess.run(
+            ["chroot", str(root), "sh", "-c", SETUP],
+            check=True,
+            stdout=log,
+            stderr=log,
+            timeout=600,
+            env={"PATH": "/usr/sbin:/usr/bin:/sbin:/bin", "LANG": "C.UTF-8"},
+        )
         partial = tarball.with_suffix(".partial")
         subprocess.run(["tar", "--numeric-owner", "-C", str(root), "-cf", str(partial), "."], check=True, timeout=600)
         partial.rename(tarball)
@@ -81,12 +101,27 @@ def base_tarball(log=sys.stderr) -> Path:
 def import_rootfs(docker: list[str], env: dict) -> str:
     """`docker import` of the cached tarball, as the official image sets PATH and LANG."""
     tag = f"alva-compose-rootfs:{recipe_key()}"
-    subprocess.run([*docker, "import", "--change", "ENV PATH=/usr/local/bin:/usr/local/sbin:/usr/sbin:/usr/bin:/sbin:/bin",
-                    "--change", "ENV LANG=C.UTF-8", str(base_tarball()), tag], env=env, check=True, capture_output=True, timeout=600)
+    subprocess.run(
+        [
+            *docker,
+            "import",
+            "--change",
+            "ENV PATH=/usr/local/bin:/usr/local/sbin:/usr/sbin:/usr/bin:/sbin:/bin",
+            "--change",
+            "ENV LANG=C.UTF-8",
+            str(base_tarball()),
+            tag,
+        ],
+        env=env,
+        check=True,
+        capture_output=True,
+        timeout=600,
+    )
     return tag
 
 
 # --- the host's configuration, added at test time --------------------------------------------
+
 
 def _copy(src: Path, tree: Path) -> None:
     dest = tree / src.relative_to("/")
@@ -99,10 +134,21 @@ def host_apt_and_ca_files() -> list[Path]:
     keyrings they name, apt configuration that sets Acquire:: options (proxies, auth, checks),
     apt auth files, and the local CA certificates."""
     apt = Path("/etc/apt")
-    sources = [p for p in [apt / "sources.list", *sorted((apt / "sources.list.d").glob("*"))]
-               if p.is_file() and p.suffix in (".list", ".sources")]
-    keyrings = {Path(k) for s in sources for k in re.findall(r"(?:Signed-By:\s*|signed-by=)(/\S+?)(?:\]|\s|$)", s.read_text(), re.MULTILINE)}
-    conf = [p for p in sorted((apt / "apt.conf.d").glob("*")) if p.is_file() and "Acquire::" in p.read_text(errors="replace")]
+    sources = [
+        p
+        for p in [apt / "sources.list", *sorted((apt / "sources.list.d").glob("*"))]
+        if p.is_file() and p.suffix in (".list", ".sources")
+    ]
+    keyrings = {
+        Path(k)
+        for s in sources
+        for k in re.findall(r"(?:Signed-By:\s*|signed-by=)(/\S+?)(?:\]|\s|$)", s.read_text(), re.MULTILINE)
+    }
+    conf = [
+        p
+        for p in sorted((apt / "apt.conf.d").glob("*"))
+        if p.is_file() and "Acquire::" in p.read_text(errors="replace")
+    ]
     auth = [p for p in sorted((apt / "auth.conf.d").glob("*")) if p.is_file()]
     cas = sorted(Path("/usr/local/share/ca-certificates").glob("**/*.crt"))
     return [*sources, *sorted(k for k in keyrings if k.is_file()), *conf, *auth, *cas]
@@ -111,7 +157,9 @@ def host_apt_and_ca_files() -> list[Path]:
 def host_pip_config() -> dict[str, str]:
     """The host's effective pip configuration (files and PIP_* variables), as `pip config list`
     reports it: key -> value, the environment winning over files as in pip."""
-    out = subprocess.run([sys.executable, "-m", "pip", "config", "list"], capture_output=True, text=True, timeout=60).stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "pip", "config", "list"], capture_output=True, text=True, timeout=60
+    ).stdout
     found: dict[str, str] = {}
     for line in out.splitlines():
         scope_key, _, value = line.partition("=")
@@ -164,9 +212,11 @@ def base_context(workdir: Path, served: str, serve_root: Path) -> str:
     (tree / "etc").mkdir(parents=True, exist_ok=True)
     (tree / "etc" / "pip.conf").write_text(container_pip_config(host_pip_config(), served, tree, serve_root))
     # The host's sources replace debootstrap's (else apt reads each twice).
-    (workdir / "Dockerfile").write_text(f"FROM alva-compose-rootfs:{recipe_key()}\n"
-                                        "RUN rm -f /etc/apt/sources.list /etc/apt/sources.list.d/*\n"
-                                        "COPY tree/ /\nRUN update-ca-certificates\n")
+    (workdir / "Dockerfile").write_text(
+        f"FROM alva-compose-rootfs:{recipe_key()}\n"
+        "RUN rm -f /etc/apt/sources.list /etc/apt/sources.list.d/*\n"
+        "COPY tree/ /\nRUN update-ca-certificates\n"
+    )
     digest = hashlib.sha256(recipe_key().encode())
     for path in sorted(p for p in workdir.rglob("*") if p.is_file()):
         digest.update(str(path.relative_to(workdir)).encode() + b"\0" + path.read_bytes())
@@ -179,12 +229,18 @@ BASE_TAG = "alva-compose-base:test"
 def build_base(docker: list[str], env: dict, workdir: Path) -> str:
     """The base image of the test, from the context `base_context` wrote."""
     import_rootfs(docker, env)
-    subprocess.run([*docker, "build", "--network", "host", "-t", BASE_TAG, str(workdir)], env=env, check=True,
-                   capture_output=True, timeout=600)
+    subprocess.run(
+        [*docker, "build", "--network", "host", "-t", BASE_TAG, str(workdir)],
+        env=env,
+        check=True,
+        capture_output=True,
+        timeout=600,
+    )
     return BASE_TAG
 
 
 # --- the loopback package index of the builds ------------------------------------------------
+
 
 class PackageIndex:
     """A directory index on 127.0.0.1 (python's http.server) that the builds reach through host
@@ -218,9 +274,24 @@ class PackageIndex:
         found = sorted(wheels.glob(f"torch-{version}*.whl"))
         if not found:
             wheels.mkdir(parents=True, exist_ok=True)
-            subprocess.run([sys.executable, "-m", "pip", "download", f"torch=={version}", "--no-deps",
-                            "--only-binary=:all:", "--python-version", "3.11", "-d", str(wheels)],
-                           check=True, capture_output=True, timeout=1800)
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "pip",
+                    "download",
+                    f"torch=={version}",
+                    "--no-deps",
+                    "--only-binary=:all:",
+                    "--python-version",
+                    "3.11",
+                    "-d",
+                    str(wheels),
+                ],
+                check=True,
+                capture_output=True,
+                timeout=1800,
+            )
             found = sorted(wheels.glob(f"torch-{version}*.whl"))
         project = self.root / "torch-index" / "simple" / "torch"
         project.mkdir(parents=True, exist_ok=True)

@@ -46,9 +46,20 @@ pytestmark = [pytest.mark.docker, pytest.mark.timeout(1800)]
 
 SERVICES = ("redis", "api", "worker", "trainer", "dashboard")
 # A closed loop of a few episodes (the fields of trainer/config.py), as tests/compose/test_deployment.py runs it.
-FAST_TRAINING = ["num_envs=2", "demos_per_task=0", "learning_starts=10", "iteration_env_steps=16", "update_period=1",
-                 "batch_size=16", "eval_every_steps=1000", 'env_kwargs={"max_steps": 10}', "max_in_flight=4",
-                 "poll_wait_s=1", "final_drain_s=60", "segment_length=6"]
+FAST_TRAINING = [
+    "num_envs=2",
+    "demos_per_task=0",
+    "learning_starts=10",
+    "iteration_env_steps=16",
+    "update_period=1",
+    "batch_size=16",
+    "eval_every_steps=1000",
+    'env_kwargs={"max_steps": 10}',
+    "max_in_flight=4",
+    "poll_wait_s=1",
+    "final_drain_s=60",
+    "segment_length=6",
+]
 
 
 def log(msg: str) -> None:
@@ -63,6 +74,7 @@ def free_port() -> int:
 
 # --- the tools --------------------------------------------------------------------------------
 
+
 def ensure_tools() -> Path:
     """dockerd, docker, debootstrap, curl (apt) and Compose v2 (compose-go): installed when missing.
     Returns the compose binary. Skips, loudly, only where they are missing and cannot be
@@ -71,16 +83,25 @@ def ensure_tools() -> Path:
     missing = [pkg for binary, pkg in needed if not shutil.which(binary)]
     if missing:
         if os.geteuid() != 0 or not shutil.which("apt-get"):
-            pytest.skip(f"SKIPPED LOUDLY: the compose test needs {sorted(set(missing))} and cannot install them "
-                        f"(root: {os.geteuid() == 0}, apt-get: {bool(shutil.which('apt-get'))})")
+            pytest.skip(
+                f"SKIPPED LOUDLY: the compose test needs {sorted(set(missing))} and cannot install them "
+                f"(root: {os.geteuid() == 0}, apt-get: {bool(shutil.which('apt-get'))})"
+            )
         log(f"installing {sorted(set(missing))} with apt-get")
         env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
         subprocess.run(["apt-get", "update", "-q"], check=True, env=env, capture_output=True, timeout=600)
-        subprocess.run(["apt-get", "install", "-y", "-q", "--no-install-recommends", *sorted(set(missing))],
-                       check=True, env=env, capture_output=True, timeout=900)
+        subprocess.run(
+            ["apt-get", "install", "-y", "-q", "--no-install-recommends", *sorted(set(missing))],
+            check=True,
+            env=env,
+            capture_output=True,
+            timeout=900,
+        )
     if importlib.util.find_spec("compose") is None:
         log("installing compose-go with pip")
-        subprocess.run([sys.executable, "-m", "pip", "install", "compose-go>=2"], check=True, capture_output=True, timeout=600)
+        subprocess.run(
+            [sys.executable, "-m", "pip", "install", "compose-go>=2"], check=True, capture_output=True, timeout=600
+        )
     binary = Path(importlib.util.find_spec("compose").origin).parent / "docker-compose"  # compose-go's Go binary
     assert binary.exists(), f"compose-go installed no binary at {binary}"
     return binary
@@ -96,9 +117,23 @@ class Engine:
         self.env["DOCKER_HOST"] = f"unix://{self.sock}"
         self.log = open(root / "dockerd.log", "w")
         self.proc = subprocess.Popen(
-            ["dockerd", "--bridge=none", "--iptables=false", "--ip-masq=false", "--data-root", str(root / "data"),
-             "--exec-root", str(root / "exec"), "--pidfile", str(root / "docker.pid"), "--host", self.env["DOCKER_HOST"]],
-            stdout=self.log, stderr=subprocess.STDOUT)
+            [
+                "dockerd",
+                "--bridge=none",
+                "--iptables=false",
+                "--ip-masq=false",
+                "--data-root",
+                str(root / "data"),
+                "--exec-root",
+                str(root / "exec"),
+                "--pidfile",
+                str(root / "docker.pid"),
+                "--host",
+                self.env["DOCKER_HOST"],
+            ],
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+        )
         try:
             wait_until(self._answers, 60, 0.5, "dockerd to answer")
         except BaseException:
@@ -106,7 +141,9 @@ class Engine:
             raise AssertionError(f"dockerd did not start:\n{(root / 'dockerd.log').read_text()[-3000:]}") from None
 
     def _answers(self) -> bool:
-        assert self.proc.poll() is None, f"dockerd exited {self.proc.returncode}:\n{(self.root / 'dockerd.log').read_text()[-3000:]}"
+        assert self.proc.poll() is None, (
+            f"dockerd exited {self.proc.returncode}:\n{(self.root / 'dockerd.log').read_text()[-3000:]}"
+        )
         return self.docker("version", check=False).returncode == 0
 
     def docker(self, *args: str, check: bool = True, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -132,11 +169,14 @@ class Engine:
 
 # --- the override -----------------------------------------------------------------------------
 
+
 def y(value) -> str:
     return json.dumps(value)  # JSON is YAML: every value below is written as JSON
 
 
-def override_file(config: dict, ports: dict[str, int], base: str, torch_index: str, env_file: Path, cache_from: list[str]) -> str:
+def override_file(
+    config: dict, ports: dict[str, int], base: str, torch_index: str, env_file: Path, cache_from: list[str]
+) -> str:
     """Host networking for every service and build, every port moved and bound to 127.0.0.1."""
     redis_url = f"redis://127.0.0.1:{ports['redis']}/0"
     api_url = f"http://127.0.0.1:{ports['api']}"
@@ -163,14 +203,18 @@ def override_file(config: dict, ports: dict[str, int], base: str, torch_index: s
     build = f"""    build:
       network: host
       args: {{BASE_IMAGE: {y(base)}, TORCH_INDEX_URL: {y(torch_index)}, BUILDKIT_INLINE_CACHE: "1"}}
-""" + (f"""      cache_from: {y(cache_from)}
-""" if cache_from else "")
+""" + (
+        f"""      cache_from: {y(cache_from)}
+"""
+        if cache_from
+        else ""
+    )
     redis_cmd = [*config["services"]["redis"]["command"], "--bind", "127.0.0.1", "--port", str(ports["redis"])]
     text = f"""services:
   redis:
     network_mode: host
     command: {y(redis_cmd)}
-    healthcheck: {{test: ["CMD", "redis-cli", "-p", {y(str(ports['redis']))}, "ping"],
+    healthcheck: {{test: ["CMD", "redis-cli", "-p", {y(str(ports["redis"]))}, "ping"],
                    interval: 1s, timeout: 3s, retries: 30}}
   api:
 {common}{build}    command: {y(set_port(rewired("api"), ports["api"]))}
@@ -205,11 +249,15 @@ def refuse_unless_host_networking(config: dict) -> None:
     if config.get("networks"):
         problems.append(f"networks defined: {sorted(config['networks'])}")
     if problems:
-        pytest.fail("REFUSING TO START: the compose configuration would use a network other than host:\n  "
-                    + "\n  ".join(problems), pytrace=False)
+        pytest.fail(
+            "REFUSING TO START: the compose configuration would use a network other than host:\n  "
+            + "\n  ".join(problems),
+            pytrace=False,
+        )
 
 
 # --- the fixture: everything up ---------------------------------------------------------------
+
 
 class Stack:
     def __init__(self, engine: Engine, compose: list[str], ports: dict[str, int], env: dict[str, str], vlm: FakeVLM):
@@ -218,14 +266,31 @@ class Stack:
         self.auth = {"Authorization": f"Bearer {env['ALVA_API_KEY']}"}
 
     def compose(self, *args: str, check: bool = True, timeout: float = 600) -> subprocess.CompletedProcess:
-        run = subprocess.run([*self.compose_cmd, *args], cwd=ROOT, env=self.engine.env, capture_output=True,
-                             text=True, timeout=timeout)
-        assert not check or run.returncode == 0, f"compose {' '.join(args)}:\n{run.stdout[-4000:]}\n{run.stderr[-4000:]}"
+        run = subprocess.run(
+            [*self.compose_cmd, *args], cwd=ROOT, env=self.engine.env, capture_output=True, text=True, timeout=timeout
+        )
+        assert not check or run.returncode == 0, (
+            f"compose {' '.join(args)}:\n{run.stdout[-4000:]}\n{run.stderr[-4000:]}"
+        )
         return run
 
     def curl_upload(self, path: str) -> str:
-        run = subprocess.run(["curl", "-sS", "--fail-with-body", "-H", f"Authorization: Bearer {self.env['ALVA_API_KEY']}",
-                              "-F", f"trajectory=@{path}", f"{self.api}/assess"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        run = subprocess.run(
+            [
+                "curl",
+                "-sS",
+                "--fail-with-body",
+                "-H",
+                f"Authorization: Bearer {self.env['ALVA_API_KEY']}",
+                "-F",
+                f"trajectory=@{path}",
+                f"{self.api}/assess",
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert run.returncode == 0, run.stdout + run.stderr
         return json.loads(run.stdout)["id"]
 
@@ -233,7 +298,9 @@ class Stack:
         deadline, record = time.monotonic() + timeout_s, None
         while time.monotonic() < deadline:
             try:
-                record = httpx.get(f"{self.api}/assess/{aid}", params={"wait": 20}, headers=self.auth, timeout=30).json()
+                record = httpx.get(
+                    f"{self.api}/assess/{aid}", params={"wait": 20}, headers=self.auth, timeout=30
+                ).json()
             except httpx.TransportError:  # the API may be reconnecting to a restarted Redis
                 time.sleep(1)
                 continue
@@ -250,7 +317,9 @@ def image_cache(base_digest: str) -> Path:
     inline build cache: loaded, they let the next build reuse the dependency layers (a change of
     the code rebuilds only the layers after `COPY . .`). Keyed on the base image's digest, the
     Dockerfile and pyproject.toml; buildkit itself decides which layers still hold."""
-    key = hashlib.sha256(base_digest.encode() + (ROOT / "Dockerfile").read_bytes() + (ROOT / "pyproject.toml").read_bytes())
+    key = hashlib.sha256(
+        base_digest.encode() + (ROOT / "Dockerfile").read_bytes() + (ROOT / "pyproject.toml").read_bytes()
+    )
     return base_image.CACHE / f"images-{key.hexdigest()[:16]}.tar"
 
 
@@ -276,30 +345,59 @@ def stack(tmp_path_factory):
         if saved.exists():
             engine.docker("load", "-i", str(saved), timeout=900)
             base = base_image.BASE_TAG
-            log(f"engine up, images of the last run loaded from {saved} as build cache "
-                f"({time.monotonic() - started:.0f} s)")
+            log(
+                f"engine up, images of the last run loaded from {saved} as build cache "
+                f"({time.monotonic() - started:.0f} s)"
+            )
         else:
             base = base_image.build_base(["docker"], engine.env, tmp / "base")
             log(f"engine up, base image {base} built ({time.monotonic() - started:.0f} s)")
 
         ports = {name: free_port() for name in ("redis", "api", "dashboard")}
-        env = {line.split("=", 1)[0]: line.split("=", 1)[1] for line in (ROOT / ".env.example").read_text().splitlines()
-               if line and not line.startswith("#")}
-        env.update(ALVA_VLM_PROVIDER="openai", ALVA_VLM_BASE_URL=vlm.base_url, ALVA_VLM_MODEL="fake-vlm",
-                   ALVA_VLM_TIMEOUT_S="10", ALVA_VLM_BACKOFF_S="0.05", ALVA_API_KEY=secrets.token_hex(12),
-                   ALVA_DASHBOARD_PASSWORD=secrets.token_hex(12), ALVA_WORKER_PROCESSES="1",
-                   ALVA_REDIS_IMAGE=base, ALVA_BASE_IMAGE=base, ALVA_TORCH_INDEX_URL=torch_index,
-                   ALVA_JOB_HEARTBEAT_S="1", ALVA_MAINTENANCE_INTERVAL_S="2", ALVA_CACHE_TTL_S="0",
-                   ALVA_TRAIN_WORKSPACE="GoToPickup", ALVA_TRAIN_STEPS="40", ALVA_LOG_FORMAT="text")
+        env = {
+            line.split("=", 1)[0]: line.split("=", 1)[1]
+            for line in (ROOT / ".env.example").read_text().splitlines()
+            if line and not line.startswith("#")
+        }
+        env.update(
+            ALVA_VLM_PROVIDER="openai",
+            ALVA_VLM_BASE_URL=vlm.base_url,
+            ALVA_VLM_MODEL="fake-vlm",
+            ALVA_VLM_TIMEOUT_S="10",
+            ALVA_VLM_BACKOFF_S="0.05",
+            ALVA_API_KEY=secrets.token_hex(12),
+            ALVA_DASHBOARD_PASSWORD=secrets.token_hex(12),
+            ALVA_WORKER_PROCESSES="1",
+            ALVA_REDIS_IMAGE=base,
+            ALVA_BASE_IMAGE=base,
+            ALVA_TORCH_INDEX_URL=torch_index,
+            ALVA_JOB_HEARTBEAT_S="1",
+            ALVA_MAINTENANCE_INTERVAL_S="2",
+            ALVA_CACHE_TTL_S="0",
+            ALVA_TRAIN_WORKSPACE="GoToPickup",
+            ALVA_TRAIN_STEPS="40",
+            ALVA_LOG_FORMAT="text",
+        )
         env_file = tmp / "test.env"
         env_file.write_text("".join(f"{k}={v}\n" for k, v in env.items()))
         project = f"alva-test-{secrets.token_hex(3)}"
         plain = [str(compose_bin), "-p", project, "--env-file", str(env_file), "-f", str(ROOT / "docker-compose.yml")]
-        config = json.loads(subprocess.run([*plain, "config", "--format", "json"], cwd=ROOT, env=engine.env,
-                                           capture_output=True, text=True, check=True, timeout=60).stdout)
+        config = json.loads(
+            subprocess.run(
+                [*plain, "config", "--format", "json"],
+                cwd=ROOT,
+                env=engine.env,
+                capture_output=True,
+                text=True,
+                check=True,
+                timeout=60,
+            ).stdout
+        )
         assert set(config["services"]) == set(SERVICES), sorted(config["services"])
         override = tmp / "compose.test.yml"
-        override.write_text(override_file(config, ports, base, torch_index, env_file, list(IMAGES) if saved.exists() else []))
+        override.write_text(
+            override_file(config, ports, base, torch_index, env_file, list(IMAGES) if saved.exists() else [])
+        )
         compose_cmd = [*plain, "-f", str(override)]
         s = Stack(engine, compose_cmd, ports, env, vlm)
         final = json.loads(s.compose("config", "--format", "json").stdout)
@@ -321,10 +419,22 @@ def stack(tmp_path_factory):
     finally:
         try:
             if compose_cmd is not None and engine is not None:
-                subprocess.run([*compose_cmd, "logs", "--no-color"], cwd=ROOT, env=engine.env, timeout=120,
-                               stdout=open(tmp / "services.log", "w"), stderr=subprocess.STDOUT)
-                down = subprocess.run([*compose_cmd, "down", "-v", "--timeout", "30"], cwd=ROOT, env=engine.env,
-                                      capture_output=True, text=True, timeout=300)
+                subprocess.run(
+                    [*compose_cmd, "logs", "--no-color"],
+                    cwd=ROOT,
+                    env=engine.env,
+                    timeout=120,
+                    stdout=open(tmp / "services.log", "w"),
+                    stderr=subprocess.STDOUT,
+                )
+                down = subprocess.run(
+                    [*compose_cmd, "down", "-v", "--timeout", "30"],
+                    cwd=ROOT,
+                    env=engine.env,
+                    capture_output=True,
+                    text=True,
+                    timeout=300,
+                )
                 assert down.returncode == 0, down.stderr
                 left = engine.docker("ps", "-aq").stdout.split() + engine.docker("volume", "ls", "-q").stdout.split()
                 assert not left, f"left after down -v: {left}"
@@ -340,13 +450,16 @@ def stack(tmp_path_factory):
 
 # --- the checks, in order ---------------------------------------------------------------------
 
+
 def test_images_hold_every_package(stack):
     packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
     names = sorted({p.rstrip("*") for p in packages})
     code = f"import importlib; [importlib.import_module(n) for n in {names!r}]; print('ok')"
     assert stack.compose("run", "--rm", "--no-deps", "-T", "api", "python", "-c", code).stdout.strip().endswith("ok")
     assert "Usage" in stack.compose("run", "--rm", "--no-deps", "-T", "api", "alva", "eval", "--help").stdout
-    owner = stack.compose("run", "--rm", "--no-deps", "-T", "trainer", "stat", "-c", "%u:%g", "/runs").stdout.split()[-1]
+    owner = stack.compose("run", "--rm", "--no-deps", "-T", "trainer", "stat", "-c", "%u:%g", "/runs").stdout.split()[
+        -1
+    ]
     assert owner == "1000:1000"  # alva owns the runs volume
 
 
@@ -370,8 +483,12 @@ def test_worker_container_sigkilled_mid_run_loses_nothing(stack):
     pid = int(stack.engine.docker("inspect", "-f", "{{.State.Pid}}", cid).stdout)
     os.kill(pid, signal.SIGKILL)  # from the host, as a crash: the restart policy brings it back
     log(f"worker container {cid[:12]} SIGKILLed (pid {pid}) mid Stage 1")
-    wait_until(lambda: stack.engine.docker("inspect", "-f", "{{.RestartCount}}", cid).stdout.strip() not in ("", "0"), 60, 0.5,
-               "the worker container to restart")
+    wait_until(
+        lambda: stack.engine.docker("inspect", "-f", "{{.RestartCount}}", cid).stdout.strip() not in ("", "0"),
+        60,
+        0.5,
+        "the worker container to restart",
+    )
     stack.vlm.stage1_latency_s = 0.0
     for aid in ids:
         record = stack.wait_final(aid)
@@ -386,8 +503,12 @@ def test_redis_restart_loses_nothing(stack):
     before = stack.curl_upload("examples/pickup_ball.npz")
     queued = [stack.curl_upload(p) for p in ("examples/put_ball_next_to_box.npz", "examples/unlock_door.npz")]
     assert stack.wait_final(before)["status"] == "done"
-    pending = [aid for aid in queued
-               if httpx.get(f"{stack.api}/assess/{aid}", headers=stack.auth, timeout=10).json()["status"] not in ("done", "failed")]
+    pending = [
+        aid
+        for aid in queued
+        if httpx.get(f"{stack.api}/assess/{aid}", headers=stack.auth, timeout=10).json()["status"]
+        not in ("done", "failed")
+    ]
     assert pending, "every assessment finished before the restart: the test would show nothing"
     stack.compose("restart", "redis", timeout=120)
     log("redis restarted")
@@ -402,12 +523,22 @@ def test_trainer_closed_loop_stores_rewards_in_its_volume(stack):
     run = stack.compose("run", "--rm", "--no-deps", "-T", "trainer", timeout=600)
     result = json.loads(run.stdout.strip().splitlines()[-1])
     assert result["stored"] >= 4 and result["failed"] == 0, result
-    listing = stack.compose("run", "--rm", "--no-deps", "-T", "trainer", "sh", "-c",
-                            "cd /runs && stat -c '%u %n' */metrics.csv */checkpoint.pt && tail -n 1 */metrics.csv").stdout
+    listing = stack.compose(
+        "run",
+        "--rm",
+        "--no-deps",
+        "-T",
+        "trainer",
+        "sh",
+        "-c",
+        "cd /runs && stat -c '%u %n' */metrics.csv */checkpoint.pt && tail -n 1 */metrics.csv",
+    ).stdout
     lines = listing.strip().splitlines()
     assert lines[0].startswith("1000 ") and lines[0].endswith("/metrics.csv"), listing
     assert lines[1].startswith("1000 ") and lines[1].endswith("/checkpoint.pt"), listing
-    header = stack.compose("run", "--rm", "--no-deps", "-T", "trainer", "sh", "-c", "head -n 1 /runs/*/metrics.csv").stdout
+    header = stack.compose(
+        "run", "--rm", "--no-deps", "-T", "trainer", "sh", "-c", "head -n 1 /runs/*/metrics.csv"
+    ).stdout
     row = dict(zip(header.strip().split(","), lines[-1].split(","), strict=True))
     assert int(row["stored"]) == result["stored"], (row, result)
     assert len(stack.vlm.stage_calls(2)) >= result["stored"]

@@ -27,22 +27,43 @@ from support import ROOT, wait_until
 
 COMPOSE = shutil.which("docker-compose") or str(Path(sys.executable).parent / "docker-compose")
 SERVICES_RUN_HERE = {"redis", "api", "worker", "trainer", "dashboard"}
-FAST_TRAINING = ["num_envs=2", "demos_per_task=0", "learning_starts=10", "iteration_env_steps=16", "update_period=1",
-                 "batch_size=16", "eval_every_steps=1000", 'env_kwargs={"max_steps": 10}', "max_in_flight=4",
-                 "poll_wait_s=1", "final_drain_s=60", "segment_length=6"]
+FAST_TRAINING = [
+    "num_envs=2",
+    "demos_per_task=0",
+    "learning_starts=10",
+    "iteration_env_steps=16",
+    "update_period=1",
+    "batch_size=16",
+    "eval_every_steps=1000",
+    'env_kwargs={"max_steps": 10}',
+    "max_in_flight=4",
+    "poll_wait_s=1",
+    "final_drain_s=60",
+    "segment_length=6",
+]
 
 
 def compose_config(*extra: str) -> dict:
-    run = subprocess.run([COMPOSE, "--env-file", ".env.example", *extra, "config", "--format", "json"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    run = subprocess.run(
+        [COMPOSE, "--env-file", ".env.example", *extra, "config", "--format", "json"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert run.returncode == 0, run.stderr
     return json.loads(run.stdout)
 
 
 def test_compose_file_validates():
     for profile in ([], ["--profile", "ollama"]):
-        run = subprocess.run([COMPOSE, "--env-file", ".env.example", *profile, "config", "-q"], cwd=ROOT,
-                             capture_output=True, text=True, timeout=60)
+        run = subprocess.run(
+            [COMPOSE, "--env-file", ".env.example", *profile, "config", "-q"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert run.returncode == 0, run.stderr
     services = compose_config()["services"]
     assert set(services) == SERVICES_RUN_HERE  # ollama only with its profile
@@ -83,24 +104,44 @@ def as_process(args: list[str]) -> list[str]:
 @pytest.mark.timeout(240)
 def test_compose_topology_as_processes(fake_vlm, tmp_path):
     services = compose_config()["services"]
-    env_file = dict(line.split("=", 1) for line in (ROOT / ".env.example").read_text().splitlines() if line and not line.startswith("#"))
+    env_file = dict(
+        line.split("=", 1)
+        for line in (ROOT / ".env.example").read_text().splitlines()
+        if line and not line.startswith("#")
+    )
     base = {k: v for k, v in os.environ.items() if not k.startswith("ALVA_")}
     base["PATH"] = f"{Path(sys.executable).parent}:{base['PATH']}"
     base.update(env_file)
-    base.update(ALVA_VLM_PROVIDER="openai", ALVA_VLM_BASE_URL=fake_vlm.base_url, ALVA_VLM_MODEL="fake-vlm",
-                ALVA_WORKER_PROCESSES="1", ALVA_TRAIN_STEPS="40", ALVA_TRAIN_WORKSPACE="GoToPickup",
-                ALVA_VLM_TIMEOUT_S="5", ALVA_VLM_BACKOFF_S="0.05")
+    base.update(
+        ALVA_VLM_PROVIDER="openai",
+        ALVA_VLM_BASE_URL=fake_vlm.base_url,
+        ALVA_VLM_MODEL="fake-vlm",
+        ALVA_WORKER_PROCESSES="1",
+        ALVA_TRAIN_STEPS="40",
+        ALVA_TRAIN_WORKSPACE="GoToPickup",
+        ALVA_VLM_TIMEOUT_S="5",
+        ALVA_VLM_BACKOFF_S="0.05",
+    )
     api_key = base["ALVA_API_KEY"]
     ports = {"redis": free_port(), "api": free_port(), "dashboard": free_port()}
-    urls = {"redis://redis:6379/0": f"redis://127.0.0.1:{ports['redis']}/0", "http://api:8000": f"http://127.0.0.1:{ports['api']}",
-            "/runs": str(tmp_path / "runs"), "/data": str(tmp_path / "redis")}
+    urls = {
+        "redis://redis:6379/0": f"redis://127.0.0.1:{ports['redis']}/0",
+        "http://api:8000": f"http://127.0.0.1:{ports['api']}",
+        "/runs": str(tmp_path / "runs"),
+        "/data": str(tmp_path / "redis"),
+    }
     (tmp_path / "redis").mkdir()
     supervisor = Supervisor(grace_s=20)
     logs = open(tmp_path / "services.log", "w")
     try:
         redis_cmd = rewire(services["redis"]["command"], urls, {})
         assert redis_cmd[0] == "redis-server"
-        supervisor.start("redis", [redis_binary(), *redis_cmd[1:], "--port", str(ports["redis"]), "--bind", "127.0.0.1"], base, log=logs)
+        supervisor.start(
+            "redis",
+            [redis_binary(), *redis_cmd[1:], "--port", str(ports["redis"]), "--bind", "127.0.0.1"],
+            base,
+            log=logs,
+        )
         redis_url = urls["redis://redis:6379/0"]
         wait_until(lambda: _pings(redis_url), 20, 0.1, "redis")
         assert Redis.from_url(redis_url).config_get("appendonly") == {"appendonly": "yes"}
@@ -111,13 +152,20 @@ def test_compose_topology_as_processes(fake_vlm, tmp_path):
         api = rewire(services["api"]["command"], urls, {"port": ports["api"]})
         supervisor.start("api", as_process(api), env_of("api"), log=logs)
         for i in range(2):  # `docker compose up --scale worker=2`
-            supervisor.start(f"worker {i}", as_process(rewire(services["worker"]["command"], urls, {})), env_of("worker"), log=logs)
+            supervisor.start(
+                f"worker {i}", as_process(rewire(services["worker"]["command"], urls, {})), env_of("worker"), log=logs
+            )
         dashboard = rewire(services["dashboard"]["command"], urls, {"port": ports["dashboard"]})
         supervisor.start("dashboard", as_process(dashboard), env_of("dashboard"), log=logs)
 
         health = services["api"]["healthcheck"]["test"][1:]  # the compose health check, ["alva", "ready", ...]
         health = as_process(rewire(health, {"http://127.0.0.1:8000": urls["http://api:8000"]}, {}))
-        wait_until(lambda: subprocess.run(health, env=env_of("api"), capture_output=True).returncode == 0, 60, 0.5, "the api health check")
+        wait_until(
+            lambda: subprocess.run(health, env=env_of("api"), capture_output=True).returncode == 0,
+            60,
+            0.5,
+            "the api health check",
+        )
         assert httpx.get(urls["http://api:8000"] + "/readyz").status_code == 401  # the key of .env.example is in force
         ready = httpx.get(urls["http://api:8000"] + "/readyz", headers={"Authorization": f"Bearer {api_key}"}).json()
         assert ready["workers"] == 2
@@ -138,8 +186,9 @@ def test_compose_topology_as_processes(fake_vlm, tmp_path):
         queues = f"http://127.0.0.1:{ports['dashboard']}/0/data/queues.json"
         assert httpx.get(queues, timeout=10).status_code == 401  # basic auth, from the compose environment
         dashboard_env = env_of("dashboard")
-        page = httpx.get(queues, auth=(dashboard_env["RQ_DASHBOARD_USERNAME"], dashboard_env["RQ_DASHBOARD_PASSWORD"]),
-                         timeout=10).json()
+        page = httpx.get(
+            queues, auth=(dashboard_env["RQ_DASHBOARD_USERNAME"], dashboard_env["RQ_DASHBOARD_PASSWORD"]), timeout=10
+        ).json()
         assert {"alva-stage1", "alva-stage2"} <= {q["name"] for q in page["queues"]}
     finally:
         supervisor.stop()

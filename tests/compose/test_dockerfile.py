@@ -19,15 +19,22 @@ def stages() -> dict[str, str]:
 
 
 def dockerignore() -> list[str]:
-    return [line.strip() for line in (ROOT / ".dockerignore").read_text().splitlines() if line.strip() and not line.startswith("#")]
+    return [
+        line.strip()
+        for line in (ROOT / ".dockerignore").read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    ]
 
 
 def ignored(path: str, patterns: list[str]) -> bool:
     """.dockerignore's rule for a path and its parents (no `!` exceptions are used there)."""
     parts = path.split("/")
     prefixes = ["/".join(parts[: i + 1]) for i in range(len(parts))]
-    return any(fnmatch.fnmatchcase(p, pat.removeprefix("**/")) or fnmatch.fnmatchcase(p, pat)
-               for pat in patterns for p in prefixes)
+    return any(
+        fnmatch.fnmatchcase(p, pat.removeprefix("**/")) or fnmatch.fnmatchcase(p, pat)
+        for pat in patterns
+        for p in prefixes
+    )
 
 
 def test_every_package_of_pyproject_goes_into_the_image():
@@ -36,7 +43,9 @@ def test_every_package_of_pyproject_goes_into_the_image():
     packages = sorted({pattern.rstrip("*") for pattern in include})
     assert packages, include
     for target in ("base", "trainer", "hf"):
-        assert re.search(r"^COPY \. \.$", stages()[target], re.MULTILINE), f"target {target} must copy the whole (filtered) tree"
+        assert re.search(r"^COPY \. \.$", stages()[target], re.MULTILINE), (
+            f"target {target} must copy the whole (filtered) tree"
+        )
     for package in packages:
         assert (ROOT / package).is_dir(), package
         assert not ignored(package, dockerignore()), f".dockerignore leaves {package}/ out of the image"
@@ -45,8 +54,18 @@ def test_every_package_of_pyproject_goes_into_the_image():
 
 
 def test_what_must_stay_out_of_the_image_is_ignored():
-    for path in (".git", ".venv", ".venv-ci", ".env", "runs", "bench/results", ".alva", "service/__pycache__",
-                 "alva.egg-info", ".pytest_cache"):
+    for path in (
+        ".git",
+        ".venv",
+        ".venv-ci",
+        ".env",
+        "runs",
+        "bench/results",
+        ".alva",
+        "service/__pycache__",
+        "alva.egg-info",
+        ".pytest_cache",
+    ):
         assert ignored(path, dockerignore()), f"{path} would be copied into the image"
 
 

@@ -17,15 +17,26 @@ def make_dataset(root: Path, specs: list[dict], num_actions: int = 5) -> Path:
     tell from a Stage-1 prompt (with actions) which trajectory it sees."""
     entries = []
     for k, spec in enumerate(specs):
-        actions = spec.get("actions") or (["MoveAhead", "RotateLeft", "Pickup", "MoveAhead"] * 8)[: num_actions - 1] + [f"Tag_{spec['id']}"]
+        actions = spec.get("actions") or (["MoveAhead", "RotateLeft", "Pickup", "MoveAhead"] * 8)[: num_actions - 1] + [
+            f"Tag_{spec['id']}"
+        ]
         instruction = spec.get("instruction", f"pick up the ball [{spec['id']}]")
         rel = f"trajectories/{spec['id']}.npz"
         write_trajectory(root / rel, make_frames(len(actions) + 1, seed=k), actions, instruction)
-        entries.append({
-            "id": spec["id"], "file": rel, "workspace": spec["workspace"], "task": 0,
-            "instruction": instruction, "subtasks_done": spec["subtasks_done"], "num_subtasks": 2,
-            "success": spec["subtasks_done"] == 2, "num_actions": len(actions), "controller": "synthetic",
-        })
+        entries.append(
+            {
+                "id": spec["id"],
+                "file": rel,
+                "workspace": spec["workspace"],
+                "task": 0,
+                "instruction": instruction,
+                "subtasks_done": spec["subtasks_done"],
+                "num_subtasks": 2,
+                "success": spec["subtasks_done"] == 2,
+                "num_actions": len(actions),
+                "controller": "synthetic",
+            }
+        )
     write_index(root, entries, {"name": root.name})
     return root
 

@@ -17,8 +17,22 @@ def test_collect_writes_labelled_trajectories_with_a_mix_of_outcomes(tmp_path):
     from trainer.envs import ACTION_NAMES, BabyAIWorkspaceEnv
 
     out = tmp_path / "ds"
-    result = runner.invoke(app, ["collect", str(out), "--workspaces", "GoToPickup,KeyUnlock", "--tasks", "1",
-                                 "--per-outcome", "1", "--seed", "3", "--no-progress"])
+    result = runner.invoke(
+        app,
+        [
+            "collect",
+            str(out),
+            "--workspaces",
+            "GoToPickup,KeyUnlock",
+            "--tasks",
+            "1",
+            "--per-outcome",
+            "1",
+            "--seed",
+            "3",
+            "--no-progress",
+        ],
+    )
     assert result.exit_code == 0, result.output
     ds = load_dataset(out)
     assert len(ds) == 6
@@ -42,8 +56,25 @@ def test_collect_writes_labelled_trajectories_with_a_mix_of_outcomes(tmp_path):
 
     # Reproducible: the same seed gives the same trajectories (here, one workspace of the two).
     again = tmp_path / "again"
-    assert runner.invoke(app, ["collect", str(again), "--workspaces", "KeyUnlock", "--tasks", "1", "--per-outcome", "1",
-                               "--seed", "3", "--no-progress"]).exit_code == 0
+    assert (
+        runner.invoke(
+            app,
+            [
+                "collect",
+                str(again),
+                "--workspaces",
+                "KeyUnlock",
+                "--tasks",
+                "1",
+                "--per-outcome",
+                "1",
+                "--seed",
+                "3",
+                "--no-progress",
+            ],
+        ).exit_code
+        == 0
+    )
     first = [e for e in ds if e["workspace"] == "KeyUnlock"]
     assert load_dataset(again).entries == first
     assert runner.invoke(app, ["check", str(out)]).exit_code == 0

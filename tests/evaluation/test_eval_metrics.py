@@ -15,13 +15,33 @@ from evaluation.metrics import (
 from evaluation.runner import select_pairs
 
 
-def rec(tid, ws, done, status, score=None, seg=(1.0,), s2=0.5, created="2026-01-01T00:00:00.000Z", finished="2026-01-01T00:00:02.000Z"):
+def rec(
+    tid,
+    ws,
+    done,
+    status,
+    score=None,
+    seg=(1.0,),
+    s2=0.5,
+    created="2026-01-01T00:00:00.000Z",
+    finished="2026-01-01T00:00:02.000Z",
+):
     body = {
-        "status": status, "score": score, "instruction": f"task {ws}", "created_at": created, "finished_at": finished,
+        "status": status,
+        "score": score,
+        "instruction": f"task {ws}",
+        "created_at": created,
+        "finished_at": finished,
         "segments": [{"index": i, "status": "done", "latency_s": x} for i, x in enumerate(seg)],
         "stage2": {"response": str(score), "latency_s": s2} if status in ("done", "invalid") else None,
     }
-    label = {"workspace": ws, "subtasks_done": done, "num_subtasks": 2, "success": done == 2, "instruction": f"task {ws}"}
+    label = {
+        "workspace": ws,
+        "subtasks_done": done,
+        "num_subtasks": 2,
+        "success": done == 2,
+        "instruction": f"task {ws}",
+    }
     return {"id": tid, "assessment_id": f"aid-{tid}", "status": status, "score": score, "label": label, "result": body}
 
 
@@ -59,7 +79,14 @@ def test_per_workspace_and_undefined_ratios():
     m = evaluative_metrics(RECORDS)
     a, b = m["per_workspace"]["A"], m["per_workspace"]["B"]
     assert a["confusion"] == {"tp": 1, "fp": 1, "fn": 1, "tn": 1}
-    assert (a["accuracy"], a["precision"], a["recall"], a["f1"], a["fpr"], a["invalid_share"]) == (0.5, 0.5, 0.5, 0.5, 0.5, 0.0)
+    assert (a["accuracy"], a["precision"], a["recall"], a["f1"], a["fpr"], a["invalid_share"]) == (
+        0.5,
+        0.5,
+        0.5,
+        0.5,
+        0.5,
+        0.0,
+    )
     assert b["confusion"] == {"tp": 1, "fp": 0, "fn": 0, "tn": 2}
     assert (b["accuracy"], b["precision"], b["recall"], b["fpr"]) == (1.0, 1.0, 1.0, 0.0)
     assert b["invalid_share"] == pytest.approx(1 / 4)
@@ -75,7 +102,11 @@ def test_latency_by_stage():
         rec("c", "A", 0, "failed", seg=(9.0,)),  # left out
     ]
     lat = latency_metrics(records)
-    assert lat["stage1_call"]["n"] == 3 and lat["stage1_call"]["mean"] == pytest.approx(2.0) and lat["stage1_call"]["p50"] == 2.0
+    assert (
+        lat["stage1_call"]["n"] == 3
+        and lat["stage1_call"]["mean"] == pytest.approx(2.0)
+        and lat["stage1_call"]["p50"] == 2.0
+    )
     assert lat["stage2_call"]["mean"] == pytest.approx(1.0)
     assert lat["end_to_end"]["mean"] == pytest.approx(3.0)
     assert lat["vlm_calls_per_trajectory"] == pytest.approx(2.5)
@@ -90,8 +121,16 @@ def test_latency_by_stage():
 
 
 def pair(a, da, b, db, status="done", preferred=None):
-    return {"pair": f"{a}|{b}", "a": a, "b": b, "status": status, "preferred": preferred,
-            "label_a": {"subtasks_done": da}, "label_b": {"subtasks_done": db}, "result": {"latency_s": 0.2}}
+    return {
+        "pair": f"{a}|{b}",
+        "a": a,
+        "b": b,
+        "status": status,
+        "preferred": preferred,
+        "label_a": {"subtasks_done": da},
+        "label_b": {"subtasks_done": db},
+        "result": {"latency_s": 0.2},
+    }
 
 
 def test_preference_and_implied_preference_by_hand():
@@ -111,12 +150,22 @@ def test_preference_and_implied_preference_by_hand():
     e = implied_preference_metrics(pairs, records)
     # x0<x1 right, x2>x0 right, x1=x2 tie, y0=y1 tie, y0<y2 right
     assert (e["pairs"], e["correct"], e["ties"], e["n_invalid"]) == (5, 3, 2, 0)
-    assert e["accuracy"] == pytest.approx(3 / 5) and e["accuracy_decided"] == 1.0 and e["accuracy_ties_half"] == pytest.approx(4 / 5)
+    assert (
+        e["accuracy"] == pytest.approx(3 / 5)
+        and e["accuracy_decided"] == 1.0
+        and e["accuracy_ties_half"] == pytest.approx(4 / 5)
+    )
 
 
 def test_pairs_share_an_instruction():
-    records = [rec("a0", "A", 0, "done", 0), rec("a1", "A", 1, "done", 2), rec("a2", "A", 2, "invalid"),
-               rec("a3", "A", 2, "done", 3), rec("b0", "B", 0, "done", 0), rec("b1", "B", 0, "done", 1)]
+    records = [
+        rec("a0", "A", 0, "done", 0),
+        rec("a1", "A", 1, "done", 2),
+        rec("a2", "A", 2, "invalid"),
+        rec("a3", "A", 2, "done", 3),
+        rec("b0", "B", 0, "done", 0),
+        rec("b1", "B", 0, "done", 1),
+    ]
     records[3]["result"]["segments"][0]["status"] = "failed"  # no summaries: left out
     pairs = select_pairs(records, seed=0)
     assert sorted(tuple(sorted(p)) for p in pairs) == [("a0", "a1"), ("a0", "a2"), ("a1", "a2"), ("b0", "b1")]

@@ -37,7 +37,9 @@ def tag_summary(body: dict) -> str:
 
 def prompt_of(body: dict) -> str:
     content = body["messages"][-1]["content"]
-    return content if isinstance(content, str) else "".join(p.get("text", "") for p in content if p.get("type") == "text")
+    return (
+        content if isinstance(content, str) else "".join(p.get("text", "") for p in content if p.get("type") == "text")
+    )
 
 
 def first_tag(body: dict) -> str | None:
@@ -49,8 +51,14 @@ def first_tag(body: dict) -> str | None:
 
 # id, workspace, sub-tasks done, scripted Stage-2 answer
 SCRIPT = [
-    ("a0", "A", 2, "3"), ("a1", "A", 2, "2"), ("a2", "A", 1, "3"), ("a3", "A", 0, "0"),
-    ("b0", "B", 2, "3"), ("b1", "B", 1, "maybe 2"), ("b2", "B", 0, "1"), ("b3", "B", 0, " 0\n"),
+    ("a0", "A", 2, "3"),
+    ("a1", "A", 2, "2"),
+    ("a2", "A", 1, "3"),
+    ("a3", "A", 0, "0"),
+    ("b0", "B", 2, "3"),
+    ("b1", "B", 1, "maybe 2"),
+    ("b2", "B", 0, "1"),
+    ("b3", "B", 0, " 0\n"),
 ]
 
 
@@ -62,8 +70,10 @@ def scripted_run(eval_stack, fake_vlm_server, tmp_path_factory):
     answers = {tid: answer for tid, _, _, answer in SCRIPT}
     fake.stage1_reply = tag_summary
     fake.stage2_reply = lambda body: answers.get(first_tag(body), "0")
-    root = make_dataset(tmp_path_factory.mktemp("scripted") / "ds",
-                        [{"id": t, "workspace": w, "subtasks_done": d} for t, w, d, _ in SCRIPT])
+    root = make_dataset(
+        tmp_path_factory.mktemp("scripted") / "ds",
+        [{"id": t, "workspace": w, "subtasks_done": d} for t, w, d, _ in SCRIPT],
+    )
     out = root.parent / "run"
     client = ServiceClient(eval_stack.url)
     summary = run_assessments(load_dataset(root), out, client, RunConfig(10), concurrency=4, progress=False, poll_s=1)
@@ -107,10 +117,27 @@ def _service_ids_by_trajectory(redis_url: str, prefix: str) -> dict[str, list[st
 def test_a_resumed_run_submits_nothing_twice(eval_stack, fake_vlm, redis_url, tmp_path):
     fake_vlm.stage1_latency_s = 0.4
     ids = [f"r{k}" for k in range(10)]
-    root = make_dataset(tmp_path / "ds", [{"id": t, "workspace": "A", "subtasks_done": k % 3} for k, t in enumerate(ids)])
+    root = make_dataset(
+        tmp_path / "ds", [{"id": t, "workspace": "A", "subtasks_done": k % 3} for k, t in enumerate(ids)]
+    )
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "alva", "eval", "run", str(root), "--url", eval_stack.url, "--out", str(out),
-           "-j", "3", "--poll-wait", "0.5", "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "alva",
+        "eval",
+        "run",
+        str(root),
+        "--url",
+        eval_stack.url,
+        "--out",
+        str(out),
+        "-j",
+        "3",
+        "--poll-wait",
+        "0.5",
+        "--no-progress",
+    ]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     first = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     # Interrupt once some trajectories are accepted and some are done, the rest not yet submitted.
@@ -157,8 +184,13 @@ def test_ablation_flags_change_what_the_vlm_is_sent_as_documented(eval_stack, fa
     ds = load_dataset(root)
     client = ServiceClient(eval_stack.url)
     seen = {}
-    for config in [RunConfig(6, True, True), RunConfig(6, True, False), RunConfig(6, False, True), RunConfig(6, False, False),
-                   RunConfig(4, True, True)]:
+    for config in [
+        RunConfig(6, True, True),
+        RunConfig(6, True, False),
+        RunConfig(6, False, True),
+        RunConfig(6, False, False),
+        RunConfig(4, True, True),
+    ]:
         fake_vlm.reset()
         summary = run_assessments(ds, tmp_path / config.name, client, config, progress=False, poll_s=1)
         assert summary.statuses == {"done": 1}
@@ -174,12 +206,16 @@ def test_ablation_flags_change_what_the_vlm_is_sent_as_documented(eval_stack, fa
     segment0 = next(c for c in seen["F6-both"] if "timesteps 0 to 5" in c.prompt)
     assert "The actions executed between consecutive frames were:" in segment0.prompt
     assert "- t=0 -> t=1: MoveAhead" in segment0.prompt and "each labelled with its timestep t" in segment0.prompt
-    segment0 = next(c for c in seen["F6-actions"] if "segment 1 of the episode" in c.prompt)  # no frame range without timesteps
+    segment0 = next(
+        c for c in seen["F6-actions"] if "segment 1 of the episode" in c.prompt
+    )  # no frame range without timesteps
     assert "1. MoveAhead" in segment0.prompt and "t=0 ->" not in segment0.prompt
     assert "each labelled with its timestep" not in segment0.prompt
     for name in ("F6-timesteps", "F6-video"):
         for call in seen[name]:
-            assert "actions executed" not in call.prompt and "MoveAhead" not in call.prompt and "Tag_z" not in call.prompt
+            assert (
+                "actions executed" not in call.prompt and "MoveAhead" not in call.prompt and "Tag_z" not in call.prompt
+            )
     assert all("each labelled with its timestep t" in c.prompt for c in seen["F6-timesteps"])
     assert all("each labelled with its timestep" not in c.prompt for c in seen["F6-video"])
     # The composite carries the timestep labels (white boxes, top left) only when timesteps are on.
@@ -196,7 +232,13 @@ def test_compare_api(eval_stack, fake_vlm, tmp_path):
     def assess(tid: str, instruction: str = "go to the box") -> str:
         from support import make_frames, npz_bytes
 
-        files = {"trajectory": ("t.npz", npz_bytes(make_frames(4), ["MoveAhead", "Pickup", f"Tag_{tid}"], instruction), "application/octet-stream")}
+        files = {
+            "trajectory": (
+                "t.npz",
+                npz_bytes(make_frames(4), ["MoveAhead", "Pickup", f"Tag_{tid}"], instruction),
+                "application/octet-stream",
+            )
+        }
         r = http.post("/assess", files=files)
         assert r.status_code == 202, r.text
         return r.json()["id"]
@@ -225,7 +267,9 @@ def test_compare_api(eval_stack, fake_vlm, tmp_path):
     fake_vlm.fail_next(1, status=400, stage=2)  # not transient: the job fails, the comparison ends failed
     r = http.post("/compare", json={"a": a, "b": b})
     result = http.get(f"/compare/{r.json()['id']}", params={"wait": 20}).json()
-    assert result["status"] == "failed" and result["preferred"] is None and "comparison failed" in result["error"], result
+    assert result["status"] == "failed" and result["preferred"] is None and "comparison failed" in result["error"], (
+        result
+    )
 
     errors = [
         ({"a": a, "b": "0" * 32}, 404, "b: no assessment"),
@@ -247,7 +291,10 @@ def test_compare_api(eval_stack, fake_vlm, tmp_path):
     assert stream.status_code == 201, stream.text
     r = http.post("/compare", json={"a": a, "b": stream.json()["id"]})
     assert r.status_code == 409 and "open stream" in r.json()["detail"], r.text
-    assert http.get(f"/assess/{slow}", params={"wait": 20}).json()["status"] in ("done", "invalid")  # leave nothing running
+    assert http.get(f"/assess/{slow}", params={"wait": 20}).json()["status"] in (
+        "done",
+        "invalid",
+    )  # leave nothing running
     http.close()
 
 
@@ -295,9 +342,14 @@ def test_report_renders_from_a_small_run(scripted_run, tmp_path):
     root, out, _ = scripted_run
     report = build_report([out], tmp_path / "report", title="Scripted")
     text = report.read_text()
-    for heading in ("# Scripted", "## Reliability by configuration", "## Per workspace (`F10-both`)",
-                    "## Mean score by ground-truth sub-tasks done", "## Evaluative vs preference-based feedback",
-                    "## Latency by stage"):
+    for heading in (
+        "# Scripted",
+        "## Reliability by configuration",
+        "## Per workspace (`F10-both`)",
+        "## Mean score by ground-truth sub-tasks done",
+        "## Evaluative vs preference-based feedback",
+        "## Latency by stage",
+    ):
         assert heading in text
     assert "| `F10-both` | 10 | yes | yes | 8 | 7 | 0.714 | 0.667 | 0.667 | 0.667 | 0.250 | 0.125 | 0 |" in text
     assert "| **pooled** | 8 | 2 | 1 | 1 | 3 | 0.714 |" in text

@@ -40,16 +40,16 @@ def test_preference_feedback_as_success_classification_by_hand():
     t1, u1, u2 = lab("B", 2), lab("B", 0), lab("B", 1)
     pairs = [
         # workspace A, a round robin of s1, s2, p1, f1
-        cmp("s1", s1, "s2", s2, "a"),   # s1 beats s2: s2 has lost once -> predicted not success (FN)
+        cmp("s1", s1, "s2", s2, "a"),  # s1 beats s2: s2 has lost once -> predicted not success (FN)
         cmp("s1", s1, "p1", p1, "a"),
-        cmp("s1", s1, "f1", f1, "a"),   # s1 wins all -> predicted success (TP)
+        cmp("s1", s1, "f1", f1, "a"),  # s1 wins all -> predicted success (TP)
         cmp("s2", s2, "p1", p1, "a"),
         cmp("s2", s2, "f1", f1, "a"),
-        cmp("p1", p1, "f1", f1, "b"),   # f1 beats p1 -> both have lost -> TN, TN
+        cmp("p1", p1, "f1", f1, "b"),  # f1 beats p1 -> both have lost -> TN, TN
         # workspace B
-        cmp("t1", t1, "u1", u1, "b"),   # t1 loses -> FN; u1 wins its only valid one -> FP
+        cmp("t1", t1, "u1", u1, "b"),  # t1 loses -> FN; u1 wins its only valid one -> FP
         cmp("u1", u1, "u2", u2, None, status="invalid"),  # u2: no valid comparison -> invalid
-        cmp("t1", t1, "u2", u2, None, status="failed"),   # left out
+        cmp("t1", t1, "u2", u2, None, status="failed"),  # left out
     ]
     m = preference_classification(pairs)
     a, b = m["per_workspace"]["A"], m["per_workspace"]["B"]
@@ -60,7 +60,12 @@ def test_preference_feedback_as_success_classification_by_hand():
     assert b["accuracy"] == 0.0 and b["precision"] == 0.0 and b["recall"] == 0.0 and b["f1"] == 0.0
     assert m["overall"]["confusion"] == {"tp": 1, "fp": 1, "fn": 2, "tn": 2}
     assert m["across_workspaces"]["accuracy"]["mean"] == pytest.approx(0.375)
-    assert m["across_workspaces"]["precision"] == {"mean": pytest.approx(0.5), "std": pytest.approx(0.5), "n": 2, "of": 2}
+    assert m["across_workspaces"]["precision"] == {
+        "mean": pytest.approx(0.5),
+        "std": pytest.approx(0.5),
+        "n": 2,
+        "of": 2,
+    }
     assert m["trajectories"] == 7
 
 
@@ -68,7 +73,9 @@ def test_a_perfect_judge_still_misses_successes_that_meet_each_other():
     # Two successes of one instruction: one of them must lose, so recall is 1/2 even when every
     # judgement is right about progress (preference feedback encodes no absolute level).
     s1, s2, f1 = lab("A", 2), lab("A", 2), lab("A", 0)
-    m = preference_classification([cmp("s1", s1, "s2", s2, "b"), cmp("s1", s1, "f1", f1, "a"), cmp("s2", s2, "f1", f1, "a")])
+    m = preference_classification(
+        [cmp("s1", s1, "s2", s2, "b"), cmp("s1", s1, "f1", f1, "a"), cmp("s2", s2, "f1", f1, "a")]
+    )
     assert m["overall"]["confusion"] == {"tp": 1, "fp": 0, "fn": 1, "tn": 1}
 
 

@@ -19,8 +19,24 @@ from evaluation.reproduce import (
     train_command,
 )
 
-TINY_TRAIN = ["--steps", "256", "--set", "eval_every_steps=128", "--set", "demos_per_task=1", "--set", "learning_starts=64",
-              "--set", "num_envs=2", "--set", "batch_size=16", "--set", "final_drain_s=20", "--set", "torch_threads=1"]
+TINY_TRAIN = [
+    "--steps",
+    "256",
+    "--set",
+    "eval_every_steps=128",
+    "--set",
+    "demos_per_task=1",
+    "--set",
+    "learning_starts=64",
+    "--set",
+    "num_envs=2",
+    "--set",
+    "batch_size=16",
+    "--set",
+    "final_drain_s=20",
+    "--set",
+    "torch_threads=1",
+]
 
 
 def lines(path) -> int:
@@ -29,13 +45,23 @@ def lines(path) -> int:
 
 def test_a_tiny_reproduction_runs_end_to_end_and_resumes(tmp_path, monkeypatch):
     monkeypatch.setattr(reproduce, "SMOKE_TRAIN", TINY_TRAIN)
-    plan = Plan(smoke=True, preset="quick", workspaces=["GoToPickup"], seeds=[0], evaluators=["oracle", "alva", "clip"],
-                per_workspace=4, tasks=1, segment_lengths=[10], opponents=None)
+    plan = Plan(
+        smoke=True,
+        preset="quick",
+        workspaces=["GoToPickup"],
+        seeds=[0],
+        evaluators=["oracle", "alva", "clip"],
+        per_workspace=4,
+        tasks=1,
+        segment_lengths=[10],
+        opponents=None,
+    )
     stack_env = {k: v for k, v in os.environ.items() if not k.startswith("ALVA_")} | {"ALVA_VLM_PROVIDER": "mock"}
     out = tmp_path / "repro"
     said: list[str] = []
-    report = Reproduction(plan, out, concurrency=4, train_jobs=2, command="alva reproduce --smoke (test)",
-                          log=said.append).run(stack_env)
+    report = Reproduction(
+        plan, out, concurrency=4, train_jobs=2, command="alva reproduce --smoke (test)", log=said.append
+    ).run(stack_env)
 
     folder = RunFolder(out)
     for step in ("train-oracle-GoToPickup-s0", "train-alva-GoToPickup-s0", "collect", "sweep"):

@@ -19,13 +19,25 @@ from alva.testing import start_stack as start_any_stack
 from support import action_names, make_frames, npz_bytes
 
 
-def start_stack(redis_url: str, fake, workers: int = 1, env: dict | None = None, log=None,
-                separate_workers: bool = False, ready_timeout_s: float = 60) -> Stack:
+def start_stack(
+    redis_url: str,
+    fake,
+    workers: int = 1,
+    env: dict | None = None,
+    log=None,
+    separate_workers: bool = False,
+    ready_timeout_s: float = 60,
+) -> Stack:
     """`alva serve` and `alva worker -n N` (or N single `alva worker` processes when
     `separate_workers`, so one can be killed alone) with the tests' environment; the caller
     stops `stack.supervisor`."""
-    return start_any_stack(base_env(redis_url, fake) | (env or {}), workers=workers, log=log,
-                           separate_workers=separate_workers, ready_timeout_s=ready_timeout_s)
+    return start_any_stack(
+        base_env(redis_url, fake) | (env or {}),
+        workers=workers,
+        log=log,
+        separate_workers=separate_workers,
+        ready_timeout_s=ready_timeout_s,
+    )
 
 
 def trajectory(num_frames: int = 12, instruction: str = "pick up the ball", seed: int = 0) -> bytes:

@@ -32,7 +32,11 @@ def test_api_killed_and_restarted_under_load(redis_url, fake_vlm):
                     return
                 try:
                     r = client.post("/assess", files={"trajectory": ("t.npz", npz)})
-                    outcome = (time.monotonic(), str(r.status_code), r.json().get("id") if r.status_code == 202 else None)
+                    outcome = (
+                        time.monotonic(),
+                        str(r.status_code),
+                        r.json().get("id") if r.status_code == 202 else None,
+                    )
                 except httpx.TransportError as exc:
                     outcome = (time.monotonic(), type(exc).__name__, None)
                     time.sleep(0.05)
@@ -52,7 +56,11 @@ def test_api_killed_and_restarted_under_load(redis_url, fake_vlm):
         start_api(stack.supervisor, stack.env, port)
         wait_until(lambda: _healthy(stack.url), 30, 0.05, "the restarted API")
         back_at = time.monotonic()
-        wait_until(lambda: sum(1 for t, o, _ in outcomes if t > back_at and o == "202") >= 20, 30, what="load after the restart")
+        wait_until(
+            lambda: sum(1 for t, o, _ in outcomes if t > back_at and o == "202") >= 20,
+            30,
+            what="load after the restart",
+        )
     finally:
         stop.set()
         for t in threads:
@@ -63,7 +71,13 @@ def test_api_killed_and_restarted_under_load(redis_url, fake_vlm):
         accepted = [aid for _, o, aid in outcomes if o == "202"]
         assert errors, "the kill produced no client error: it did not land under load"
         # Only transport errors (connection refused or cut), never an HTTP error status.
-        assert {o for _, o in errors} <= {"ConnectError", "ReadError", "RemoteProtocolError", "WriteError", "ReadTimeout"}, errors
+        assert {o for _, o in errors} <= {
+            "ConnectError",
+            "ReadError",
+            "RemoteProtocolError",
+            "WriteError",
+            "ReadTimeout",
+        }, errors
         # ... and only while the API was down: from the kill (less a request's time) to its return.
         assert all(killed_at - 2 <= t <= back_at + 2 for t, _ in errors), (killed_at, back_at, errors)
 
@@ -77,8 +91,10 @@ def test_api_killed_and_restarted_under_load(redis_url, fake_vlm):
         in_flight_errors = sum(1 for _, o in errors if o != "ConnectError")
         assert len(orphans) <= in_flight_errors
         assert sum(final_stats(redis_url, stack.prefix).values()) == len(records)
-        print(f"{len(accepted)} accepted, {len(errors)} client errors ({in_flight_errors} in flight), "
-              f"{len(orphans)} accepted with the 202 lost; all {len(records)} final")
+        print(
+            f"{len(accepted)} accepted, {len(errors)} client errors ({in_flight_errors} in flight), "
+            f"{len(orphans)} accepted with the 202 lost; all {len(records)} final"
+        )
     finally:
         stack.supervisor.stop()
 

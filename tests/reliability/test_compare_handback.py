@@ -34,8 +34,9 @@ def test_cold_stop_during_a_comparison_hands_it_back(alva_stack, fake_vlm):
             r = client.post("/compare", json={"a": ids[0], "b": ids[1]})
             assert r.status_code == 202, r.text
             cid = r.json()["id"]
-            wait_until(lambda: client.get(f"/compare/{cid}").json()["status"] == "running", 30,
-                       what="the comparison to start")
+            wait_until(
+                lambda: client.get(f"/compare/{cid}").json()["status"] == "running", 30, what="the comparison to start"
+            )
             worker.send_signal(signal.SIGTERM)
             time.sleep(1.2)  # RQ ignores a second signal within a second of the first
             worker.send_signal(signal.SIGTERM)  # cold: the running comparison goes back to the queue

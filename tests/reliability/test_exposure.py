@@ -45,7 +45,9 @@ def decodings(value: bytes):
 
 def test_nothing_on_the_queue_is_pickled(alva_stack, fake_vlm, redis_url):
     stack = alva_stack(workers=1)
-    fake_vlm.fail_next(3, status=500, stage=1)  # ALVA_VLM_MAX_ATTEMPTS=3: one assessment fails, so exc_info is stored too
+    fake_vlm.fail_next(
+        3, status=500, stage=1
+    )  # ALVA_VLM_MAX_ATTEMPTS=3: one assessment fails, so exc_info is stored too
     with stack.client() as client:
         failed = submit(client, trajectory(3, instruction="this one fails"))
         assert wait_final(client, failed, 30)["status"] == "failed"
@@ -108,10 +110,28 @@ def family_of(pid: int) -> set[int]:
 def test_alva_up_without_a_key_listens_on_loopback_only(tmp_path):
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("ALVA_")}
-    up = subprocess.Popen(ALVA + ["up", "--provider", "mock", "--host", "0.0.0.0", "--port", str(port), "--workers", "1",
-                                  "--data-dir", str(tmp_path / "data")],
-                          env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    up = subprocess.Popen(
+        ALVA
+        + [
+            "up",
+            "--provider",
+            "mock",
+            "--host",
+            "0.0.0.0",
+            "--port",
+            str(port),
+            "--workers",
+            "1",
+            "--data-dir",
+            str(tmp_path / "data"),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
+
         def ready():
             try:
                 return httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200
@@ -143,7 +163,11 @@ VLM_KEY = "sk-vlm-key-SECRET-8c2d7b"
 
 def test_keys_are_never_logged_nor_stored(redis_url, fake_vlm, tmp_path):
     log_path = tmp_path / "all.log"
-    env = base_env(redis_url, fake_vlm) | {"ALVA_API_KEY": API_KEY, "ALVA_VLM_API_KEY": VLM_KEY, "ALVA_LOG_LEVEL": "DEBUG"}
+    env = base_env(redis_url, fake_vlm) | {
+        "ALVA_API_KEY": API_KEY,
+        "ALVA_VLM_API_KEY": VLM_KEY,
+        "ALVA_LOG_LEVEL": "DEBUG",
+    }
     port = free_port()
     supervisor = Supervisor(grace_s=10)
     stack = Stack(f"http://127.0.0.1:{port}", env["ALVA_KEY_PREFIX"], env, supervisor)
@@ -175,6 +199,15 @@ def test_keys_are_never_logged_nor_stored(redis_url, fake_vlm, tmp_path):
     r = Redis.from_url(redis_url)
     for key in r.scan_iter(match=f"*{env['ALVA_KEY_PREFIX']}*"):
         kind = r.type(key)
-        dump = (r.hgetall(key) if kind == b"hash" else r.lrange(key, 0, -1) if kind == b"list" else
-                r.get(key) if kind == b"string" else r.smembers(key) if kind == b"set" else b"")
+        dump = (
+            r.hgetall(key)
+            if kind == b"hash"
+            else r.lrange(key, 0, -1)
+            if kind == b"list"
+            else r.get(key)
+            if kind == b"string"
+            else r.smembers(key)
+            if kind == b"set"
+            else b""
+        )
         assert API_KEY.encode() not in repr(dump).encode() and VLM_KEY.encode() not in repr(dump).encode(), key

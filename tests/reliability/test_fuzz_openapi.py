@@ -35,29 +35,41 @@ def fuzz_stack(redis_url, fake_vlm_server):
 def test_no_input_makes_a_5xx_or_a_hang(fuzz_stack):
     # The operations are read from the running API, so the loop is inside the test (schemathesis's
     # own pytest plugin does not work with this pytest); every failure is collected, then reported.
-    schema = schemathesis.openapi.from_url(f"{fuzz_stack.url}/openapi.json", wait_for_schema=10,
-                                           headers={"Authorization": f"Bearer {KEY}"})  # behind the key too
+    schema = schemathesis.openapi.from_url(
+        f"{fuzz_stack.url}/openapi.json", wait_for_schema=10, headers={"Authorization": f"Bearer {KEY}"}
+    )  # behind the key too
     failures, calls, operations = [], [], set()
     for result in schema.get_all_operations():
         operation = result.ok()
         for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
 
             @given(case=operation.as_strategy(generation_mode=mode))
-            @settings(max_examples=FUZZ_EXAMPLES, deadline=None, derandomize=True, database=None,
-                      suppress_health_check=list(HealthCheck), phases=[Phase.explicit, Phase.generate])
+            @settings(
+                max_examples=FUZZ_EXAMPLES,
+                deadline=None,
+                derandomize=True,
+                database=None,
+                suppress_health_check=list(HealthCheck),
+                phases=[Phase.explicit, Phase.generate],
+            )
             def fuzz(case):
                 began = time.monotonic()
                 try:
-                    response = case.call(base_url=fuzz_stack.url, headers={"Authorization": f"Bearer {KEY}"},
-                                         timeout=RESPONSE_BOUND_S + 5)
+                    response = case.call(
+                        base_url=fuzz_stack.url,
+                        headers={"Authorization": f"Bearer {KEY}"},
+                        timeout=RESPONSE_BOUND_S + 5,
+                    )
                 except Exception as exc:  # a reset or a timeout: the API hung up or hung
                     failures.append(f"{operation.label} ({mode.value}): {type(exc).__name__}: {exc}")
                     return
                 took = time.monotonic() - began
                 calls.append(response.status_code)
                 if response.status_code >= 500 or took > RESPONSE_BOUND_S:
-                    failures.append(f"{operation.label} ({mode.value}): {response.status_code} in {took:.1f} s "
-                                    f"for {case.as_curl_command()[:500]}")
+                    failures.append(
+                        f"{operation.label} ({mode.value}): {response.status_code} in {took:.1f} s "
+                        f"for {case.as_curl_command()[:500]}"
+                    )
 
             try:
                 fuzz()

@@ -61,8 +61,11 @@ def test_a_thousand_waiters_get_their_results_and_plain_gets_never_503(alva_stac
     with stack.client() as client:
         ids = []
         for seed in range(4):
-            r = client.post("/assess", files={"trajectory": ("t.npz", trajectory(12, seed=seed))},
-                            data={"options": json.dumps({"cache": False})})
+            r = client.post(
+                "/assess",
+                files={"trajectory": ("t.npz", trajectory(12, seed=seed))},
+                data={"options": json.dumps({"cache": False})},
+            )
             assert r.status_code == 202, r.text
             ids.append(r.json()["id"])
 
@@ -201,8 +204,10 @@ def test_slow_clients_are_cut_off_while_others_are_served(alva_stack):
     host, port = _host_port(stack)
     request_head = f"GET /healthz HTTP/1.1\r\nHost: {host}\r\nUser-Agent: slowloris\r\nAccept: */*\r\n\r\n".encode()
     body = b"--xyz\r\n" + b"a" * 200
-    upload_head = (f"POST /assess HTTP/1.1\r\nHost: {host}\r\nContent-Type: multipart/form-data; boundary=xyz\r\n"
-                   f"Content-Length: {len(body) + 1000}\r\n\r\n").encode()
+    upload_head = (
+        f"POST /assess HTTP/1.1\r\nHost: {host}\r\nContent-Type: multipart/form-data; boundary=xyz\r\n"
+        f"Content-Length: {len(body) + 1000}\r\n\r\n"
+    ).encode()
 
     async def run():
         slow = [asyncio.create_task(_dribble(host, port, b"", request_head)) for _ in range(10)]
@@ -262,11 +267,47 @@ def test_a_long_poll_and_a_steady_upload_outlive_the_timeouts(alva_stack):
 # --- row 13: bounded metrics ------------------------------------------------------------------
 
 # Methods that uvicorn's parser accepts (llhttp knows them), and that no route serves.
-ODD_METHODS = ["PROPFIND", "PROPPATCH", "MKCOL", "COPY", "MOVE", "LOCK", "UNLOCK", "SEARCH", "PURGE", "REPORT",
-               "MKACTIVITY", "CHECKOUT", "MERGE", "NOTIFY", "SUBSCRIBE", "UNSUBSCRIBE", "LINK", "UNLINK", "TRACE",
-               "MKCALENDAR", "BIND", "REBIND", "UNBIND", "ACL", "QUERY", "SOURCE"]
-ROUTES = ["/assess", "/assess/{id}", "/assess/{id}/segments/0/image", "/assess/stream", "/assess/{id}/steps",
-          "/assess/{id}/close", "/compare", "/compare/{id}", "/healthz", "/readyz", "/metrics"]
+ODD_METHODS = [
+    "PROPFIND",
+    "PROPPATCH",
+    "MKCOL",
+    "COPY",
+    "MOVE",
+    "LOCK",
+    "UNLOCK",
+    "SEARCH",
+    "PURGE",
+    "REPORT",
+    "MKACTIVITY",
+    "CHECKOUT",
+    "MERGE",
+    "NOTIFY",
+    "SUBSCRIBE",
+    "UNSUBSCRIBE",
+    "LINK",
+    "UNLINK",
+    "TRACE",
+    "MKCALENDAR",
+    "BIND",
+    "REBIND",
+    "UNBIND",
+    "ACL",
+    "QUERY",
+    "SOURCE",
+]
+ROUTES = [
+    "/assess",
+    "/assess/{id}",
+    "/assess/{id}/segments/0/image",
+    "/assess/stream",
+    "/assess/{id}/steps",
+    "/assess/{id}/close",
+    "/compare",
+    "/compare/{id}",
+    "/healthz",
+    "/readyz",
+    "/metrics",
+]
 
 
 def _series(client: httpx.Client) -> list[str]:
@@ -337,14 +378,19 @@ def test_an_aborted_upload_logs_one_line_without_a_traceback(redis_url, tmp_path
     log_path = tmp_path / "api.log"
     with open(log_path, "w") as log:
         try:
-            supervisor.start("api", [sys.executable, "-m", "alva", "serve", "--port", str(port), "--log-level", "info"], env, log=log)
+            supervisor.start(
+                "api", [sys.executable, "-m", "alva", "serve", "--port", str(port), "--log-level", "info"], env, log=log
+            )
             wait_ready(stack, 0)
             host, _ = _host_port(stack)
-            body = b"--xyz\r\nContent-Disposition: form-data; name=\"trajectory\"; filename=\"t.npz\"\r\n\r\n" + b"z" * 5000
+            body = b'--xyz\r\nContent-Disposition: form-data; name="trajectory"; filename="t.npz"\r\n\r\n' + b"z" * 5000
             for _ in range(3):
                 with socket.create_connection((host, port)) as sock:
-                    sock.sendall(f"POST /assess HTTP/1.1\r\nHost: {host}\r\nContent-Type: multipart/form-data; "
-                                 f"boundary=xyz\r\nContent-Length: 100000\r\n\r\n".encode() + body)
+                    sock.sendall(
+                        f"POST /assess HTTP/1.1\r\nHost: {host}\r\nContent-Type: multipart/form-data; "
+                        f"boundary=xyz\r\nContent-Length: 100000\r\n\r\n".encode()
+                        + body
+                    )
                     time.sleep(0.3)  # the API is reading the body when the client goes
             time.sleep(1.0)
             assert httpx.get(stack.url + "/healthz", timeout=5).status_code == 200

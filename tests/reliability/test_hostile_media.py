@@ -72,8 +72,11 @@ def client(stack, fake_vlm):
 
 
 def post_video(client, blob: bytes, num_actions: int, name: str = "v.mp4"):
-    data = {"instruction": "put the ball next to the box", "actions": json.dumps(action_names(num_actions)),
-            "options": '{"cache": false}'}
+    data = {
+        "instruction": "put the ball next to the box",
+        "actions": json.dumps(action_names(num_actions)),
+        "options": '{"cache": false}',
+    }
     return client.post("/assess", files={"video": (name, blob, "video/mp4")}, data=data)
 
 
@@ -122,9 +125,13 @@ def test_allowed_containers_decode_and_leave_no_temporary_file(client, api_tmp):
     noise = np.random.default_rng(0).integers(0, 255, (30, 240, 320, 3), dtype=np.uint8)
     big_avi = avi_bytes(noise)
     assert len(big_avi) > 1024 * 1024  # spooled to disk by Starlette's multipart parser
-    cases = [("MP4", SENTINEL, SENTINEL_FRAMES), ("AVI", avi_bytes(frames), 6), ("Matroska", mkv_bytes(frames), 6),
-             ("WebM", mkv_bytes(frames, "webm", "libvpx"), 6),
-             ("large AVI", big_avi, 30)]
+    cases = [
+        ("MP4", SENTINEL, SENTINEL_FRAMES),
+        ("AVI", avi_bytes(frames), 6),
+        ("Matroska", mkv_bytes(frames), 6),
+        ("WebM", mkv_bytes(frames, "webm", "libvpx"), 6),
+        ("large AVI", big_avi, 30),
+    ]
     for name, blob, count in cases:
         r = post_video(client, blob, count - 1)
         assert r.status_code == 202, (name, r.text)
@@ -192,7 +199,17 @@ def mov_referencing(path: bytes) -> bytes:
     """The sentinel's `ftyp` and `moov` without its `mdat`, its data reference made a Mac alias
     record naming `path`: with FFmpeg's enable_drefs and use_absolute_path, its samples are read
     from that file (whose offsets match, being the sentinel itself)."""
-    alias = bytes(10) + b"\x00" + bytes(27) + bytes(12) + b"\x00" + bytes(63) + bytes(16) + struct.pack(">hh", 0, 0) + bytes(16)
+    alias = (
+        bytes(10)
+        + b"\x00"
+        + bytes(27)
+        + bytes(12)
+        + b"\x00"
+        + bytes(63)
+        + bytes(16)
+        + struct.pack(">hh", 0, 0)
+        + bytes(16)
+    )
     alias += struct.pack(">hH", 2, len(path)) + path + b"\x00" * (len(path) % 2) + struct.pack(">hH", -1, 0)
     entry = mp4_box(b"alis", bytes(4) + alias)
 
@@ -213,7 +230,9 @@ def mov_referencing(path: bytes) -> bytes:
 def test_mov_external_data_reference_is_never_followed(client, stack, redis_url, api_tmp):
     evil = mov_referencing(str(api_tmp / "sentinel.mp4").encode())
     # The attack is real: FFmpeg with external references on reads the sentinel's 21 frames.
-    with av.open(io.BytesIO(evil), format="mov", container_options={"enable_drefs": "1", "use_absolute_path": "1"}) as c:
+    with av.open(
+        io.BytesIO(evil), format="mov", container_options={"enable_drefs": "1", "use_absolute_path": "1"}
+    ) as c:
         assert len(list(c.decode(video=0))) == SENTINEL_FRAMES
     before = statuses_in_redis(redis_url, stack.prefix)
     r = post_video(client, evil, SENTINEL_FRAMES - 1, name="v.mov")
@@ -245,8 +264,10 @@ def test_npy_header_claiming_279_gib_is_refused_from_the_header(client, stack):
     r = client.post("/assess", files={"trajectory": ("t.npz", buf.getvalue())}, data={"instruction": "x"})
     assert r.status_code == 422 and "holds 0 bytes" in r.json()["detail"], r.text
     # Other huge headers: action names of 1 GB each, an instruction of 400 MB.
-    for arrays in ({"actions.npy": npy_header((1,), "<U250000000")},
-                   {"actions.npy": npy(np.array(["MoveAhead"])), "instruction.npy": npy_header((), "<U100000000")}):
+    for arrays in (
+        {"actions.npy": npy_header((1,), "<U250000000")},
+        {"actions.npy": npy(np.array(["MoveAhead"])), "instruction.npy": npy_header((), "<U100000000")},
+    ):
         buf = io.BytesIO()
         with zipfile.ZipFile(buf, "w") as z:
             z.writestr("frames.npy", npy(make_frames(2)))
@@ -353,7 +374,11 @@ def jpeg_with_segments(size: int) -> bytes:
 
 def post_frames(client, blobs, ctype="image/png"):
     files = [("frames", (f"{i}.png", blob, ctype)) for i, blob in enumerate(blobs)]
-    data = {"instruction": "pick up the ball", "actions": json.dumps(action_names(len(blobs) - 1)), "options": '{"cache": false}'}
+    data = {
+        "instruction": "pick up the ball",
+        "actions": json.dumps(action_names(len(blobs) - 1)),
+        "options": '{"cache": false}',
+    }
     return client.post("/assess", files=files, data=data)
 
 
@@ -361,16 +386,25 @@ def post_frames(client, blobs, ctype="image/png"):
 def test_50_mb_chunk_is_over_the_default_frame_limit(client, kind):
     good = png_bytes(make_frames(1)[0])
     r = post_frames(client, [png_with_chunk(kind, 50_000_000), good])
-    assert r.status_code == 413 and "frames[0]" in r.json()["detail"] and "ALVA_MAX_FRAME_BYTES" in r.json()["detail"], r.text
+    assert (
+        r.status_code == 413 and "frames[0]" in r.json()["detail"] and "ALVA_MAX_FRAME_BYTES" in r.json()["detail"]
+    ), r.text
 
 
 def test_chunks_over_a_lowered_frame_limit(small_stack):
     with small_stack.client() as c:
         good = png_bytes(make_frames(1)[0])
-        for blob, ctype in ((png_with_chunk(b"tEXt", 2_000_000), "image/png"), (png_with_chunk(b"prVt", 2_000_000), "image/png"),
-                            (jpeg_with_segments(2_000_000), "image/jpeg")):
+        for blob, ctype in (
+            (png_with_chunk(b"tEXt", 2_000_000), "image/png"),
+            (png_with_chunk(b"prVt", 2_000_000), "image/png"),
+            (jpeg_with_segments(2_000_000), "image/jpeg"),
+        ):
             r = post_frames(c, [good, blob], ctype)
-            assert r.status_code == 413 and "frames[1]" in r.json()["detail"] and str(SMALL_FRAME_BYTES) in r.json()["detail"], r.text
+            assert (
+                r.status_code == 413
+                and "frames[1]" in r.json()["detail"]
+                and str(SMALL_FRAME_BYTES) in r.json()["detail"]
+            ), r.text
 
 
 def test_ancillary_chunks_are_not_stored_and_the_frames_decode(client, stack, redis_url):
@@ -404,8 +438,11 @@ def test_stream_appends_are_held_to_the_same_frame_rules(client, stack, redis_ur
     assert r.status_code == 413 and "ALVA_MAX_FRAME_BYTES" in r.json()["detail"], r.text
     r = client.post(steps, files=[("frames", ("0.png", png_with_chunk(b"prVt", 600_000), "image/png"))])
     assert r.status_code == 200, r.text
-    r = client.post(steps, files=[("frames", ("1.png", png_with_chunk(b"tEXt", 600_000, seed=1), "image/png"))],
-                    data={"actions": '["MoveAhead"]'})
+    r = client.post(
+        steps,
+        files=[("frames", ("1.png", png_with_chunk(b"tEXt", 600_000, seed=1), "image/png"))],
+        data={"actions": '["MoveAhead"]'},
+    )
     assert r.status_code == 200 and r.json()["num_frames"] == 2, r.text
     stored = Redis.from_url(redis_url).lrange(Keys(stack.prefix).frames(aid), 0, -1)
     assert len(stored) == 2 and all(len(b) < 20_000 and b"tEXt" not in b and b"prVt" not in b for b in stored)

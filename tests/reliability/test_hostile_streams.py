@@ -102,6 +102,7 @@ def test_streams_never_closed_are_capped(alva_stack, redis_url):
     stack = alva_stack(workers=0, env={"ALVA_MAX_OPEN_STREAMS": str(cap)})
     keys, redis = Keys(stack.prefix), Redis.from_url(redis_url)
     with stack.client() as client:
+
         def try_open(_):
             r = client.post("/assess/stream", json={"instruction": INSTRUCTION})
             return r.status_code, r.headers.get("retry-after"), r.json()
@@ -198,16 +199,22 @@ def test_nothing_outlives_the_data_ttl(alva_stack, redis_url, fake_vlm):
     frames, actions = make_frames(31), action_names(30)
     encoded = [png_bytes(f) for f in frames]
     with stack.client() as client:
-        r = client.post("/assess", files={"trajectory": ("t.npz", npz_bytes(frames, actions, INSTRUCTION))},
-                        data={"options": json.dumps({"cache": False})})
+        r = client.post(
+            "/assess",
+            files={"trajectory": ("t.npz", npz_bytes(frames, actions, INSTRUCTION))},
+            data={"options": json.dumps({"cache": False})},
+        )
         assert r.status_code == 202, r.text
         upload = r.json()["id"]
         r = client.post("/assess/stream", json={"instruction": INSTRUCTION, "options": {"cache": False}})
         stream = r.json()["id"]
         assert client.post(f"/assess/{stream}/steps", files=_files(encoded[:1])).status_code == 200
         for t in range(0, 30, 10):
-            r = client.post(f"/assess/{stream}/steps", files=_files(encoded[t + 1:t + 11], t + 1),
-                            data={"actions": json.dumps(actions[t:t + 10])})
+            r = client.post(
+                f"/assess/{stream}/steps",
+                files=_files(encoded[t + 1 : t + 11], t + 1),
+                data={"actions": json.dumps(actions[t : t + 10])},
+            )
             assert r.status_code == 200, r.text
 
         def three_done():
@@ -250,8 +257,12 @@ def test_compare_metadata_is_validated(two_assessed):
     for _ in range(300):
         deep = [deep]
     with stack.client() as client:
-        for metadata, words in (("\ud800", "lone surrogate"), ({"run": "\ud800"}, "lone surrogate"),
-                                (deep, "nested deeper"), ({"x": float("nan")}, "NaN")):
+        for metadata, words in (
+            ("\ud800", "lone surrogate"),
+            ({"run": "\ud800"}, "lone surrogate"),
+            (deep, "nested deeper"),
+            ({"x": float("nan")}, "NaN"),
+        ):
             body = json.dumps({"a": a, "b": b, "metadata": metadata})  # "\ud800" as its JSON escape
             r = client.post("/compare", content=body, headers={"content-type": "application/json"})
             assert r.status_code == 422, r.text
@@ -288,8 +299,12 @@ def test_idempotency_key_creates_once(two_assessed, redis_url):
         r = client.post("/assess", files={"trajectory": ("t.npz", other)}, headers=key)
         assert r.status_code == 422 and r.json()["detail"].startswith("Idempotency-Key:"), r.text
         assert records() - before == {keys.assessment(first.json()["id"]).encode()}
-        assert client.post("/assess", files={"trajectory": ("t.npz", npz)},
-                           headers={"Idempotency-Key": "x" * 256}).status_code == 422
+        assert (
+            client.post(
+                "/assess", files={"trajectory": ("t.npz", npz)}, headers={"Idempotency-Key": "x" * 256}
+            ).status_code
+            == 422
+        )
         assert _final(client, first.json()["id"])["status"] == "done"
 
         opened = [client.post("/assess/stream", json={"instruction": INSTRUCTION}, headers=key) for _ in range(2)]

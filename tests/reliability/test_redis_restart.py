@@ -108,7 +108,9 @@ def restart_scenario(server, persistent_redis, fake_vlm, tmp_path, restart_worke
             kill_and_restart(persistent_redis, down_s=2.0, while_down=while_down)
             if not restart_workers:  # on their own, the workers must still be there a little later
                 time.sleep(3)
-                exited = [name for name, p in stack.supervisor.children if name.startswith("worker") and p.poll() is not None]
+                exited = [
+                    name for name, p in stack.supervisor.children if name.startswith("worker") and p.poll() is not None
+                ]
                 assert not exited, f"{exited} exited when Redis went away"
             results = {}
             deadline = time.monotonic() + 60
@@ -117,7 +119,9 @@ def restart_scenario(server, persistent_redis, fake_vlm, tmp_path, restart_worke
                     if restart_workers:
                         policy.poll()
                     try:
-                        results[aid] = wait_final(client, aid, timeout_s=min(2.0, max(0.1, deadline - time.monotonic())))
+                        results[aid] = wait_final(
+                            client, aid, timeout_s=min(2.0, max(0.1, deadline - time.monotonic()))
+                        )
                     except AssertionError:
                         if time.monotonic() > deadline:
                             raise
@@ -133,7 +137,9 @@ def restart_scenario(server, persistent_redis, fake_vlm, tmp_path, restart_worke
 
 
 def test_every_acknowledged_assessment_ends_final_after_a_redis_restart(persistent_redis, fake_vlm, tmp_path):
-    results, refused, restarts = restart_scenario(persistent_redis[0], persistent_redis, fake_vlm, tmp_path, restart_workers=True)
+    results, refused, restarts = restart_scenario(
+        persistent_redis[0], persistent_redis, fake_vlm, tmp_path, restart_workers=True
+    )
     assert [code for code, _ in refused] == [503, 503] and all("Redis" in detail for _, detail in refused)
     assert {r["status"] for r in results.values()} == {"done"} and {r["score"] for r in results.values()} == {3}
     print(f"worker processes restarted after the Redis restart: {restarts}")

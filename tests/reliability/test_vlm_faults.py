@@ -51,26 +51,125 @@ CASES = {
     "429 storm without Retry-After": ([dict(n=3, status=429, stage=1)], "done", [], 3),
     "429 that never ends": ([dict(n=100, status=429, stage=1)], "failed", ["Stage 1 failed", "HTTP 429"], 2 * ATTEMPTS),
     "Retry-After of an hour (capped)": ([dict(n=1, status=429, retry_after="3600", stage=1)], "done", [], 1),
-    "Retry-After as an HTTP date": ([dict(n=1, status=429, retry_after="Wed, 21 Oct 2099 07:28:00 GMT", stage=2)], "done", [], 1),
+    "Retry-After as an HTTP date": (
+        [dict(n=1, status=429, retry_after="Wed, 21 Oct 2099 07:28:00 GMT", stage=2)],
+        "done",
+        [],
+        1,
+    ),
     "Retry-After unreadable": ([dict(n=1, status=429, retry_after="soon", stage=1)], "done", [], 1),
-    "500, 502, 503, 504": ([dict(n=1, status=s, stage=1) for s in (500, 502)] + [dict(n=1, status=s, stage=2) for s in (503, 504)], "done", [], 4),
+    "500, 502, 503, 504": (
+        [dict(n=1, status=s, stage=1) for s in (500, 502)] + [dict(n=1, status=s, stage=2) for s in (503, 504)],
+        "done",
+        [],
+        4,
+    ),
     "5xx with an HTML body": ([dict(n=2, status=502, body=b"<html>Bad gateway</html>", stage=1)], "done", [], 2),
-    "Stage 2 keeps answering 503": ([dict(n=100, status=503, stage=2)], "failed", ["Stage 2 failed", "HTTP 503"], ATTEMPTS),
+    "Stage 2 keeps answering 503": (
+        [dict(n=100, status=503, stage=2)],
+        "failed",
+        ["Stage 2 failed", "HTTP 503"],
+        ATTEMPTS,
+    ),
     "connection reset": ([dict(n=2, reset=True, stage=1), dict(n=1, reset=True, stage=2)], "done", [], 3),
-    "connection reset every time": ([dict(n=100, reset=True, stage=1)], "failed", ["Stage 1 failed", "unreachable"], 2 * ATTEMPTS),
-    "hang past the timeout": ([dict(n=2, hang_s=TIMEOUT_S + 1, status=200, stage=1), dict(n=1, hang_s=TIMEOUT_S + 1, status=200, stage=2)], "done", [], 3),
-    "hang every time": ([dict(n=100, hang_s=TIMEOUT_S + 1, status=200, stage=2)], "failed", ["Stage 2 failed", "timed out"], ATTEMPTS),
-    "answer dripped a byte at a time": ([dict(n=1, drip_s=0.2, stage=1)], "failed", ["Stage 1 failed", "JobTimeoutException"], 1),
-    "malformed JSON": ([dict(n=1, status=200, body=b'{"choices": [{"message": {"content": "3"', stage=1)], "failed", ["malformed", "not JSON"], 1),
-    "not JSON at all, 200": ([dict(n=1, status=200, body=b"OK", stage=2)], "failed", ["Stage 2 failed", "malformed"], 1),
-    "empty choices": ([dict(n=1, status=200, body=b'{"choices": []}', stage=2)], "failed", ["Stage 2 failed", "malformed"], 1),
-    "no choices key": ([dict(n=1, status=200, body=b'{"score": 3}', stage=2)], "failed", ["Stage 2 failed", "malformed"], 1),
-    "answer in choices[0].text (completions shape)": ([dict(n=1, status=200, body=b'{"choices": [{"text": "3"}]}', stage=2)], "failed", ["malformed"], 1),
-    "answer in reasoning_content, content null": ([dict(n=1, status=200, body=b'{"choices": [{"message": {"content": null, "reasoning_content": "3"}}]}', stage=2)], "failed", ["malformed"], 1),
-    "answer as a number, not text": ([dict(n=1, status=200, body=answer(3), stage=2)], "failed", ["malformed", "no text"], 1),
-    "answer in a tool call": ([dict(n=1, status=200, body=b'{"choices": [{"message": {"content": null, "tool_calls": [{"function": {"arguments": "3"}}]}}]}', stage=2)], "failed", ["malformed"], 1),
-    "answer in content parts (valid)": ([dict(n=1, status=200, body=answer([{"type": "text", "text": "2"}]), stage=2)], "done", [], 1),
-    "Stage-1 answer in the wrong place": ([dict(n=1, status=200, body=b'{"choices": [{"delta": {"content": "a summary"}}]}', stage=1)], "failed", ["Stage 1 failed", "malformed"], 1),
+    "connection reset every time": (
+        [dict(n=100, reset=True, stage=1)],
+        "failed",
+        ["Stage 1 failed", "unreachable"],
+        2 * ATTEMPTS,
+    ),
+    "hang past the timeout": (
+        [dict(n=2, hang_s=TIMEOUT_S + 1, status=200, stage=1), dict(n=1, hang_s=TIMEOUT_S + 1, status=200, stage=2)],
+        "done",
+        [],
+        3,
+    ),
+    "hang every time": (
+        [dict(n=100, hang_s=TIMEOUT_S + 1, status=200, stage=2)],
+        "failed",
+        ["Stage 2 failed", "timed out"],
+        ATTEMPTS,
+    ),
+    "answer dripped a byte at a time": (
+        [dict(n=1, drip_s=0.2, stage=1)],
+        "failed",
+        ["Stage 1 failed", "JobTimeoutException"],
+        1,
+    ),
+    "malformed JSON": (
+        [dict(n=1, status=200, body=b'{"choices": [{"message": {"content": "3"', stage=1)],
+        "failed",
+        ["malformed", "not JSON"],
+        1,
+    ),
+    "not JSON at all, 200": (
+        [dict(n=1, status=200, body=b"OK", stage=2)],
+        "failed",
+        ["Stage 2 failed", "malformed"],
+        1,
+    ),
+    "empty choices": (
+        [dict(n=1, status=200, body=b'{"choices": []}', stage=2)],
+        "failed",
+        ["Stage 2 failed", "malformed"],
+        1,
+    ),
+    "no choices key": (
+        [dict(n=1, status=200, body=b'{"score": 3}', stage=2)],
+        "failed",
+        ["Stage 2 failed", "malformed"],
+        1,
+    ),
+    "answer in choices[0].text (completions shape)": (
+        [dict(n=1, status=200, body=b'{"choices": [{"text": "3"}]}', stage=2)],
+        "failed",
+        ["malformed"],
+        1,
+    ),
+    "answer in reasoning_content, content null": (
+        [
+            dict(
+                n=1,
+                status=200,
+                body=b'{"choices": [{"message": {"content": null, "reasoning_content": "3"}}]}',
+                stage=2,
+            )
+        ],
+        "failed",
+        ["malformed"],
+        1,
+    ),
+    "answer as a number, not text": (
+        [dict(n=1, status=200, body=answer(3), stage=2)],
+        "failed",
+        ["malformed", "no text"],
+        1,
+    ),
+    "answer in a tool call": (
+        [
+            dict(
+                n=1,
+                status=200,
+                body=b'{"choices": [{"message": {"content": null, "tool_calls": [{"function": {"arguments": "3"}}]}}]}',
+                stage=2,
+            )
+        ],
+        "failed",
+        ["malformed"],
+        1,
+    ),
+    "answer in content parts (valid)": (
+        [dict(n=1, status=200, body=answer([{"type": "text", "text": "2"}]), stage=2)],
+        "done",
+        [],
+        1,
+    ),
+    "Stage-1 answer in the wrong place": (
+        [dict(n=1, status=200, body=b'{"choices": [{"delta": {"content": "a summary"}}]}', stage=1)],
+        "failed",
+        ["Stage 1 failed", "malformed"],
+        1,
+    ),
     "4xx from the VLM (401)": ([dict(n=1, status=401, stage=1)], "failed", ["Stage 1 failed", "HTTP 401"], 1),
 }
 
@@ -115,11 +214,14 @@ def test_retry_after_is_honoured_and_capped(stack, fake_vlm):
 LONG = 1_000_000
 
 
-@pytest.mark.parametrize("reply, expected", [
-    ("3" * LONG, "invalid"),  # a million 3s is not one integer
-    ("3\n" + "because the ball was picked up. " * 30_000, "invalid"),
-    ("\n" * LONG + "3" + " " * LONG, "done"),  # the whole stripped answer is "3"
-])
+@pytest.mark.parametrize(
+    "reply, expected",
+    [
+        ("3" * LONG, "invalid"),  # a million 3s is not one integer
+        ("3\n" + "because the ball was picked up. " * 30_000, "invalid"),
+        ("\n" * LONG + "3" + " " * LONG, "done"),  # the whole stripped answer is "3"
+    ],
+)
 def test_very_long_stage2_answers(stack, fake_vlm, reply, expected):
     fake_vlm.stage2_reply = reply
     with stack.client() as client:

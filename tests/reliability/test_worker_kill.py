@@ -62,10 +62,14 @@ def comparable(client, result: dict) -> dict:
     """What must not depend on the fault: everything but ids, times and latencies."""
     images = [client.get(f"/assess/{result['id']}/segments/{s['index']}/image").content for s in result["segments"]]
     return {
-        "status": result["status"], "score": result["score"], "error": result["error"],
+        "status": result["status"],
+        "score": result["score"],
+        "error": result["error"],
         "stage2": result["stage2"]["response"],
         "segments": [(s["frame_start"], s["frame_end"], s["status"], s["summary"]) for s in result["segments"]],
-        "images": images, "model": result["model"], "prompt_version": result["prompt_version"],
+        "images": images,
+        "model": result["model"],
+        "prompt_version": result["prompt_version"],
     }
 
 
@@ -84,7 +88,9 @@ def killed_run(stack, fake, stage: int, instruction: str) -> tuple[dict, float, 
         aid = submit(client, trajectory(19, instruction=instruction))  # 2 segments
         job_id = f"{aid}-s1-0" if stage == 1 else f"{aid}-s2"
         victim = pid_running(stack, job_id)
-        wait_until(lambda: any(instruction in c.prompt and c.stage == stage for c in fake.calls), 30, what="the VLM call")
+        wait_until(
+            lambda: any(instruction in c.prompt and c.stage == stage for c in fake.calls), 30, what="the VLM call"
+        )
         os.kill(victim, signal.SIGKILL)
         killed_at = time.monotonic()
         fake.stage1_reply, fake.stage2_reply = default_summary, "3"

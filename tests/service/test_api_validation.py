@@ -96,44 +96,73 @@ def test_frames_of_different_sizes(client):
     refused(post_frames(client, frames, action_names(2)), 422, "frames[2]", "32x32", "one size")
 
 
-@pytest.mark.parametrize("instruction, words", [("", ["instruction", "empty"]), ("   ", ["instruction", "empty"]), ("x" * 101, ["instruction", "101 characters", "100"])])
+@pytest.mark.parametrize(
+    "instruction, words",
+    [
+        ("", ["instruction", "empty"]),
+        ("   ", ["instruction", "empty"]),
+        ("x" * 101, ["instruction", "101 characters", "100"]),
+    ],
+)
 def test_instruction_empty_or_too_long(client, instruction, words):
     refused(post_frames(client, make_frames(2), ["MoveAhead"], instruction=instruction), 422, *words)
 
 
-@pytest.mark.parametrize("actions, words", [
-    ("MoveAhead", ["actions", "not valid JSON"]),
-    ('{"a": 1}', ["actions", "JSON array"]),
-    ("[]", ["actions", "non-empty"]),
-    ("[1]", ["actions[0]", "string"]),
-    ('["MoveAhead", ""]', ["actions[1]"]),
-])
+@pytest.mark.parametrize(
+    "actions, words",
+    [
+        ("MoveAhead", ["actions", "not valid JSON"]),
+        ('{"a": 1}', ["actions", "JSON array"]),
+        ("[]", ["actions", "non-empty"]),
+        ("[1]", ["actions[0]", "string"]),
+        ('["MoveAhead", ""]', ["actions[1]"]),
+    ],
+)
 def test_actions_must_be_a_json_list_of_strings(client, actions, words):
     refused(post_frames(client, make_frames(2), actions), 422, *words)
 
 
 def test_exactly_one_frame_source(client):
-    r = client.post("/assess", data={"instruction": "x", "actions": '["MoveAhead"]'}, files=[("unused", ("a", b"", "text/plain"))])
+    r = client.post(
+        "/assess", data={"instruction": "x", "actions": '["MoveAhead"]'}, files=[("unused", ("a", b"", "text/plain"))]
+    )
     refused(r, 422, "unknown form field")
-    r = client.post("/assess", files=[("video", ("v.mp4", b"x", "video/mp4"))] + frame_files(make_frames(2)), data={"instruction": "x", "actions": '["MoveAhead"]'})
+    r = client.post(
+        "/assess",
+        files=[("video", ("v.mp4", b"x", "video/mp4"))] + frame_files(make_frames(2)),
+        data={"instruction": "x", "actions": '["MoveAhead"]'},
+    )
     refused(r, 422, "frames and video", "exactly one of")
     r = client.post("/assess", data={"instruction": "x", "actions": '["MoveAhead"]'}, files=[("options", (None, "{}"))])
     refused(r, 422, "none given", "exactly one of")
-    r = client.post("/assess", data={"instruction": "x", "actions": '["MoveAhead"]', "frames": "0.png"}, files=[("options", (None, "{}"))])
+    r = client.post(
+        "/assess",
+        data={"instruction": "x", "actions": '["MoveAhead"]', "frames": "0.png"},
+        files=[("options", (None, "{}"))],
+    )
     refused(r, 422, "frames", "file part")
-    r = client.post("/assess", files=[("trajectory", ("a.npz", npz_bytes(make_frames(2), ["MoveAhead"]), "application/octet-stream")), ("trajectory", ("b.npz", b"x", "application/octet-stream"))])
+    r = client.post(
+        "/assess",
+        files=[
+            ("trajectory", ("a.npz", npz_bytes(make_frames(2), ["MoveAhead"]), "application/octet-stream")),
+            ("trajectory", ("b.npz", b"x", "application/octet-stream")),
+        ],
+    )
     refused(r, 422, "trajectory", "2 files")
 
 
-@pytest.mark.parametrize("options, words", [
-    ({"segment_lenght": 5}, ["options.segment_lenght", "unknown option"]),
-    ({"segment_length": 1}, ["options.segment_length", "out of range", "2 to 64"]),
-    ({"segment_length": 65}, ["options.segment_length", "2 to 64"]),
-    ({"segment_length": "ten"}, ["options.segment_length"]),
-    ({"use_actions": "perhaps"}, ["options.use_actions"]),
-    ("[1, 2]", ["options", "JSON object"]),
-    ("{", ["options", "not valid JSON"]),
-])
+@pytest.mark.parametrize(
+    "options, words",
+    [
+        ({"segment_lenght": 5}, ["options.segment_lenght", "unknown option"]),
+        ({"segment_length": 1}, ["options.segment_length", "out of range", "2 to 64"]),
+        ({"segment_length": 65}, ["options.segment_length", "2 to 64"]),
+        ({"segment_length": "ten"}, ["options.segment_length"]),
+        ({"use_actions": "perhaps"}, ["options.use_actions"]),
+        ("[1, 2]", ["options", "JSON object"]),
+        ("{", ["options", "not valid JSON"]),
+    ],
+)
 def test_bad_options(client, options, words):
     refused(post_frames(client, make_frames(2), ["MoveAhead"], options=options), 422, *words)
 
@@ -153,15 +182,29 @@ def test_decompression_bomb(client):
     buf = io.BytesIO()
     Image.new("RGB", (5000, 4000)).save(buf, format="PNG")  # 20 Mpx, about 60 kB on the wire
     files = [("frames", ("0.png", buf.getvalue(), "image/png"))] * 2
-    refused(client.post("/assess", files=files, data={"instruction": "x", "actions": '["MoveAhead"]'}), 413, "frames[0]", "pixels")
+    refused(
+        client.post("/assess", files=files, data={"instruction": "x", "actions": '["MoveAhead"]'}),
+        413,
+        "frames[0]",
+        "pixels",
+    )
 
 
 def test_unsupported_media_types(client):
-    refused(client.post("/assess", content=b"hello", headers={"content-type": "text/plain"}), 415, "multipart/form-data or application/json")
+    refused(
+        client.post("/assess", content=b"hello", headers={"content-type": "text/plain"}),
+        415,
+        "multipart/form-data or application/json",
+    )
     gif = io.BytesIO()
     Image.new("RGB", (8, 8)).save(gif, format="GIF")
     files = [("frames", ("0.gif", gif.getvalue(), "image/gif"))] * 2
-    refused(client.post("/assess", files=files, data={"instruction": "x", "actions": '["MoveAhead"]'}), 415, "GIF", "PNG or JPEG")
+    refused(
+        client.post("/assess", files=files, data={"instruction": "x", "actions": '["MoveAhead"]'}),
+        415,
+        "GIF",
+        "PNG or JPEG",
+    )
 
 
 def test_npz_never_unpickles_and_checks_dtypes(client):
@@ -191,13 +234,32 @@ def test_npz_zip_bomb_is_refused_before_loading(client):
 
 
 def test_json_body_errors(client):
-    refused(client.post("/assess", content=b"{not json", headers={"content-type": "application/json"}), 422, "body", "not valid JSON")
+    refused(
+        client.post("/assess", content=b"{not json", headers={"content-type": "application/json"}),
+        422,
+        "body",
+        "not valid JSON",
+    )
     deep = b"[" * 100000 + b"]" * 100000
     refused(client.post("/assess", content=deep, headers={"content-type": "application/json"}), 422, "body")
     frames = [base64.b64encode(png_bytes(f)).decode() for f in make_frames(2)]
-    refused(client.post("/assess", json={"instruction": "x", "actions": ["MoveAhead"], "frames": frames, "extra": 1}), 422, "unknown field", "extra")
-    refused(client.post("/assess", json={"instruction": "x", "actions": ["MoveAhead"], "frames": ["%%%", frames[1]]}), 422, "frames[0]", "base64")
-    refused(client.post("/assess", json={"instruction": "x", "actions": ["MoveAhead"], "frames": frames[:1]}), 422, "1 frames for 1 actions")
+    refused(
+        client.post("/assess", json={"instruction": "x", "actions": ["MoveAhead"], "frames": frames, "extra": 1}),
+        422,
+        "unknown field",
+        "extra",
+    )
+    refused(
+        client.post("/assess", json={"instruction": "x", "actions": ["MoveAhead"], "frames": ["%%%", frames[1]]}),
+        422,
+        "frames[0]",
+        "base64",
+    )
+    refused(
+        client.post("/assess", json={"instruction": "x", "actions": ["MoveAhead"], "frames": frames[:1]}),
+        422,
+        "1 frames for 1 actions",
+    )
 
 
 def test_unknown_ids_are_404(client):

@@ -46,8 +46,11 @@ def _options_schema(doc: dict, body: dict) -> dict:
     raise AssertionError(f"no options schema in {body}")
 
 
-ROUTES = [("/assess", AssessJSON, AssessForm), ("/assess/stream", StreamOpenJSON, StreamOpenForm),
-          ("/assess/{assessment_id}/steps", StepsJSON, StepsForm)]
+ROUTES = [
+    ("/assess", AssessJSON, AssessForm),
+    ("/assess/stream", StreamOpenJSON, StreamOpenForm),
+    ("/assess/{assessment_id}/steps", StepsJSON, StepsForm),
+]
 
 
 @pytest.mark.parametrize(("path", "json_model", "form_model"), ROUTES)
@@ -106,7 +109,11 @@ def test_every_example_in_the_docs_is_accepted(openapi):
             field = trail[0]
             if field == "options":
                 assert parse_options(example, SETTINGS) == Options.model_validate_json(example).model_copy(
-                    update={"segment_length": Options.model_validate_json(example).segment_length or SETTINGS.default_segment_length})
+                    update={
+                        "segment_length": Options.model_validate_json(example).segment_length
+                        or SETTINGS.default_segment_length
+                    }
+                )
             elif field == "actions":
                 assert isinstance(json.loads(example), list)
             else:
@@ -131,11 +138,14 @@ def test_a_malformed_id_is_a_404_that_says_what_an_id_is():
         assert r.status_code == 422 and "index" in r.json()["detail"]
 
 
-@pytest.mark.parametrize(("error", "status", "retry_after"), [
-    (TooManyStreams("too many streams", retry_after_s=7), 429, "7"),
-    (DecodeBusy("decoding"), 503, str(DecodeBusy.retry_after_s)),
-    (NotFound("gone"), 404, None),
-])
+@pytest.mark.parametrize(
+    ("error", "status", "retry_after"),
+    [
+        (TooManyStreams("too many streams", retry_after_s=7), 429, "7"),
+        (DecodeBusy("decoding"), 503, str(DecodeBusy.retry_after_s)),
+        (NotFound("gone"), 404, None),
+    ],
+)
 def test_the_one_handler_keeps_each_errors_status_and_headers(error, status, retry_after):
     app = create_app(SETTINGS)
 

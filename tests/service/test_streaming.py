@@ -39,7 +39,9 @@ def test_stream_gives_the_same_result_as_one_shot(stack, fake_vlm):
     frames, actions = make_frames(51), action_names(50)
     options = {"cache": False}
     with stack.client() as client:
-        files = [("frames", (f"{i}.png", png_bytes(f), "image/png")) for i, f in enumerate(frames)]  # the bytes streamed below
+        files = [
+            ("frames", (f"{i}.png", png_bytes(f), "image/png")) for i, f in enumerate(frames)
+        ]  # the bytes streamed below
         form = {"instruction": "pick up the ball", "actions": json.dumps(actions), "options": json.dumps(options)}
         r = client.post("/assess", files=files, data=form)
         whole = final(client, r.json()["id"])
@@ -49,7 +51,12 @@ def test_stream_gives_the_same_result_as_one_shot(stack, fake_vlm):
         aid = stream(client, frames, actions, options=options, step=3)
         closed = client.post(f"/assess/{aid}/close")
         assert closed.status_code == 202 and closed.json() | {"id": None} == {
-            "id": None, "status": "running", "num_frames": 51, "num_actions": 50, "num_segments": 6}
+            "id": None,
+            "status": "running",
+            "num_frames": 51,
+            "num_actions": 50,
+            "num_segments": 6,
+        }
         streamed = final(client, aid)
     assert streamed["status"] == whole["status"] == "done"
     for key in ("score", "num_frames", "num_actions", "options", "prompt_version"):
@@ -80,9 +87,17 @@ def test_segments_start_before_the_close(stack, fake_vlm):
 def test_stream_errors(stack, fake_vlm):
     frames = make_frames(4)
     with stack.client() as client:
-        assert client.post(f"/assess/{'0' * 32}/steps", files=[("frames", ("0.png", png_bytes(frames[0]), "image/png"))]).status_code == 404
+        assert (
+            client.post(
+                f"/assess/{'0' * 32}/steps", files=[("frames", ("0.png", png_bytes(frames[0]), "image/png"))]
+            ).status_code
+            == 404
+        )
         assert client.post("/assess/stream", json={"instruction": ""}).status_code == 422
-        assert client.post("/assess/stream", json={"instruction": "x", "options": {"segment_length": 1}}).status_code == 422
+        assert (
+            client.post("/assess/stream", json={"instruction": "x", "options": {"segment_length": 1}}).status_code
+            == 422
+        )
         aid = client.post("/assess/stream", json={"instruction": "go"}).json()["id"]
         r = client.post(f"/assess/{aid}/close")
         assert r.status_code == 422 and "at least 2 frames" in r.json()["detail"]
@@ -91,12 +106,20 @@ def test_stream_errors(stack, fake_vlm):
         assert r.status_code == 422 and "one frame more than actions" in r.json()["detail"]
         assert client.post(f"/assess/{aid}/steps", files=two, data={"actions": '["MoveAhead"]'}).status_code == 200
         big = make_frames(1, size=(32, 32))[0]
-        r = client.post(f"/assess/{aid}/steps", files=[("frames", ("2.png", png_bytes(big), "image/png"))], data={"actions": '["MoveAhead"]'})
+        r = client.post(
+            f"/assess/{aid}/steps",
+            files=[("frames", ("2.png", png_bytes(big), "image/png"))],
+            data={"actions": '["MoveAhead"]'},
+        )
         assert r.status_code == 422 and "32x32" in r.json()["detail"]
         r = client.post(f"/assess/{aid}/steps", files=[("frames", ("2.png", png_bytes(frames[2]), "image/png"))])
         assert r.status_code == 422 and "as many frames as actions" in r.json()["detail"]
         assert client.post(f"/assess/{aid}/close").status_code == 202
-        r = client.post(f"/assess/{aid}/steps", files=[("frames", ("2.png", png_bytes(frames[2]), "image/png"))], data={"actions": '["MoveAhead"]'})
+        r = client.post(
+            f"/assess/{aid}/steps",
+            files=[("frames", ("2.png", png_bytes(frames[2]), "image/png"))],
+            data={"actions": '["MoveAhead"]'},
+        )
         assert r.status_code == 409 and "closed" in r.json()["detail"]
         assert client.post(f"/assess/{aid}/close").status_code == 409
         assert final(client, aid)["status"] == "done"

@@ -39,9 +39,16 @@ def frames_of(seed: int, n: int = 12) -> list[np.ndarray]:
 
 def episode(uid: int = 0, seed: int = 0, mission: str = MISSION, n: int = 12) -> Episode:
     T = n - 1
-    return Episode(uid=uid, mission=mission, feats=np.zeros((n, 7, 7, 3), np.uint8), direction=np.zeros(n, np.int8),
-                   actions=np.zeros(T, np.int64), action_names=["MoveAhead"] * T, frames=frames_of(seed, n),
-                   success=False)
+    return Episode(
+        uid=uid,
+        mission=mission,
+        feats=np.zeros((n, 7, 7, 3), np.uint8),
+        direction=np.zeros(n, np.int8),
+        actions=np.zeros(T, np.int64),
+        action_names=["MoveAhead"] * T,
+        frames=frames_of(seed, n),
+        success=False,
+    )
 
 
 def rewards_of(ev, episodes, timeout=60.0) -> dict[int, float]:
@@ -96,8 +103,14 @@ def to_transformers_resnet(state: dict) -> dict:
 def transformers_resnet(width: int, convnet_state: dict):
     from transformers import ResNetConfig, ResNetModel
 
-    model = ResNetModel(ResNetConfig(embedding_size=width, hidden_sizes=[4 * width * 2**i for i in range(4)],
-                                     depths=[3, 4, 6, 3], layer_type="bottleneck")).eval()
+    model = ResNetModel(
+        ResNetConfig(
+            embedding_size=width,
+            hidden_sizes=[4 * width * 2**i for i in range(4)],
+            depths=[3, 4, 6, 3],
+            layer_type="bottleneck",
+        )
+    ).eval()
     model.load_state_dict(to_transformers_resnet(convnet_state), strict=True)
     return model
 
@@ -147,8 +160,12 @@ def test_resnet50_matches_an_independent_implementation():
 def test_reward_is_the_papers_similarity_finite_and_deterministic(tiny, name):
     ev = BaselineEvaluator(load_scorer(name, str(tiny[name])), max_in_flight=8)
     try:
-        eps = [episode(0, seed=0), episode(1, seed=0), episode(2, seed=5),
-               episode(3, seed=0, mission="go to the grey key")]
+        eps = [
+            episode(0, seed=0),
+            episode(1, seed=0),
+            episode(2, seed=5),
+            episode(3, seed=0, mission="go to the grey key"),
+        ]
         expected = REFERENCES[name](tiny[name], MISSION, frames_of(0))
         got = rewards_of(ev, eps)
         assert all(np.isfinite(r) for r in got.values())
@@ -229,17 +246,46 @@ def test_model_errors_are_clear(tiny, tmp_path):
     (bad / "language").symlink_to(tiny["r3m"] / "language")
     with pytest.raises(ValueError, match="no language reward head under module.lang_rew"):
         load_scorer("r3m", str(bad))
-    res = CliRunner().invoke(app, ["--evaluator", "clip", "--evaluator-model", str(tmp_path / "nope"), "--steps", "8",
-                                   "--run-dir", str(tmp_path / "run"), "--no-progress"])
+    res = CliRunner().invoke(
+        app,
+        [
+            "--evaluator",
+            "clip",
+            "--evaluator-model",
+            str(tmp_path / "nope"),
+            "--steps",
+            "8",
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--no-progress",
+        ],
+    )
     assert res.exit_code == 1 and "--evaluator-model" in res.output
     res = CliRunner().invoke(app, ["--evaluator", "s3d", "--no-progress"])
     assert res.exit_code == 2 and "roboclip" in res.output
 
 
-LOOP = ["--set", "num_envs=4", "--set", "demos_per_task=1", "--set", "learning_starts=50",
-        "--set", "eval_every_steps=1000", "--set", "iteration_env_steps=32", "--set", "update_period=2",
-        "--set", "batch_size=16", "--set", "env_kwargs={\"max_steps\": 24}", "--set", "demo_reward=evaluator",
-        "--no-progress"]
+LOOP = [
+    "--set",
+    "num_envs=4",
+    "--set",
+    "demos_per_task=1",
+    "--set",
+    "learning_starts=50",
+    "--set",
+    "eval_every_steps=1000",
+    "--set",
+    "iteration_env_steps=32",
+    "--set",
+    "update_period=2",
+    "--set",
+    "batch_size=16",
+    "--set",
+    'env_kwargs={"max_steps": 24}',
+    "--set",
+    "demo_reward=evaluator",
+    "--no-progress",
+]
 
 
 @pytest.mark.parametrize("name", BASELINES)
@@ -247,8 +293,22 @@ def test_full_loop_trains_on_the_baselines_similarity(tiny, tmp_path, name):
     from trainer.loop import Trainer
 
     run = tmp_path / name
-    res = CliRunner().invoke(app, ["--evaluator", name, "--evaluator-model", str(tiny[name]), "--workspace",
-                                   "GoToPickup", "--steps", "300", "--run-dir", str(run), *LOOP])
+    res = CliRunner().invoke(
+        app,
+        [
+            "--evaluator",
+            name,
+            "--evaluator-model",
+            str(tiny[name]),
+            "--workspace",
+            "GoToPickup",
+            "--steps",
+            "300",
+            "--run-dir",
+            str(run),
+            *LOOP,
+        ],
+    )
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout.strip().splitlines()[-1])
     assert out["env_steps"] >= 300 and out["updates"] > 0

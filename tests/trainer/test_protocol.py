@@ -28,9 +28,19 @@ from trainer.loop import Trainer
 from trainer.resnet import FrozenResNet18, ResNet18
 
 # A short run: 2 envs, 8-step episodes, 1 demo per task, a training iteration of 8 env steps.
-SHORT = ["num_envs=2", "demos_per_task=1", "learning_starts=20", "iteration_env_steps=8", "update_period=2",
-         "batch_size=8", "eval_every_steps=100000", "checkpoint_every_steps=100000", "progress=false",
-         'env_kwargs={"max_steps": 8}', "final_drain_s=10"]
+SHORT = [
+    "num_envs=2",
+    "demos_per_task=1",
+    "learning_starts=20",
+    "iteration_env_steps=8",
+    "update_period=2",
+    "batch_size=8",
+    "eval_every_steps=100000",
+    "checkpoint_every_steps=100000",
+    "progress=false",
+    'env_kwargs={"max_steps": 8}',
+    "final_drain_s=10",
+]
 
 
 def run_with(ev, tmp_path, name, extra=(), **explicit):
@@ -146,7 +156,7 @@ def test_demos_are_labelled_by_the_evaluator_under_test_and_ground_truth_stays_i
     assert cfg["demo_reward"] == "evaluator"
     demos = [e for e in ev.seen if e.demo]
     assert len(demos) >= 8  # one bot demo per task (ten tasks; a perturbed one may fail)
-    assert all(e.demo for e in ev.seen[:len(demos)])  # every demo went to the evaluator first
+    assert all(e.demo for e in ev.seen[: len(demos)])  # every demo went to the evaluator first
     buf = trainer.buffer
     is_demo = buf.ep_demo.view()
     assert is_demo.sum() == len(demos)
@@ -192,8 +202,12 @@ def _batch(B=8, L=8, A=6):
         "mask": torch.ones(B, L + 1, dtype=torch.bool),
         "mission": torch.from_numpy(np.stack([tok.encode("go to the red ball, then pick up the key")] * B)),
     }
-    return {"window": window, "action": torch.from_numpy(rng.integers(0, A, B)),
-            "reward": torch.zeros(B), "done": torch.zeros(B)}
+    return {
+        "window": window,
+        "action": torch.from_numpy(rng.integers(0, A, B)),
+        "reward": torch.zeros(B),
+        "done": torch.zeros(B),
+    }
 
 
 def test_the_target_critic_runs_without_dropout():
@@ -217,13 +231,29 @@ def test_the_target_critic_runs_without_dropout():
 def test_paper_preset_is_table_a1_and_quick_is_the_default():
     quick = build_config(None, [], workspace="PickupPutNext")
     assert quick.preset == "quick" and quick.total_env_steps == TrainConfig.total_env_steps == 200_000
-    for ws, steps in (("PickupPutNext", 500_000), ("OpenPickup", 500_000), ("GoToPickup", 500_000),
-                      ("KeyUnlock", 800_000), ("alva/KeyUnlock-v0", 800_000)):
+    for ws, steps in (
+        ("PickupPutNext", 500_000),
+        ("OpenPickup", 500_000),
+        ("GoToPickup", 500_000),
+        ("KeyUnlock", 800_000),
+        ("alva/KeyUnlock-v0", 800_000),
+    ):
         assert build_config(None, [], preset="paper", workspace=ws).total_env_steps == steps
     p = build_config(None, [], preset="paper", workspace="KeyUnlock")
-    table_a1 = {"batch_size": 128, "lr": 1e-4, "dropout": 0.1, "weight_decay": 0.1, "gamma": 0.97, "polyak": 0.005,
-                "update_period": 8, "adv_clip_min": 0.0, "adv_clip_max": 100.0, "beta": 5.0, "expectile": 0.5,
-                "context_len": 8}
+    table_a1 = {
+        "batch_size": 128,
+        "lr": 1e-4,
+        "dropout": 0.1,
+        "weight_decay": 0.1,
+        "gamma": 0.97,
+        "polyak": 0.005,
+        "update_period": 8,
+        "adv_clip_min": 0.0,
+        "adv_clip_max": 100.0,
+        "beta": 5.0,
+        "expectile": 0.5,
+        "context_len": 8,
+    }
     assert {k: getattr(p, k) for k in table_a1} == table_a1
     assert p.demo_reward == "evaluator" and p.train_while_waiting is False
     # anything named explicitly still wins over the preset
@@ -258,12 +288,18 @@ def _block(p, downsample=False):
 
 # torchvision.models.resnet18().state_dict().keys(), in its order (122 keys)
 TORCHVISION_RESNET18_KEYS = [
-    "conv1.weight", *_bn("bn1"),
-    *_block("layer1.0"), *_block("layer1.1"),
-    *_block("layer2.0", True), *_block("layer2.1"),
-    *_block("layer3.0", True), *_block("layer3.1"),
-    *_block("layer4.0", True), *_block("layer4.1"),
-    "fc.weight", "fc.bias",
+    "conv1.weight",
+    *_bn("bn1"),
+    *_block("layer1.0"),
+    *_block("layer1.1"),
+    *_block("layer2.0", True),
+    *_block("layer2.1"),
+    *_block("layer3.0", True),
+    *_block("layer3.1"),
+    *_block("layer4.0", True),
+    *_block("layer4.1"),
+    "fc.weight",
+    "fc.bias",
 ]
 
 
@@ -300,11 +336,15 @@ def test_frozen_encoder_loads_a_file_and_gives_512x7x7_features(tmp_path):
     assert feats.shape == (5, 512, 7, 7) and feats.dtype == np.float16
     # the same function as the unfused network on ImageNet-normalised input
     x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255
-    x = (x - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    x = (x - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) / torch.tensor([0.229, 0.224, 0.225]).view(
+        1, 3, 1, 1
+    )
     with torch.no_grad():
         ref = net.features(x).numpy()
     assert np.allclose(feats.astype(np.float32), ref, atol=2e-2 * np.abs(ref).max())
-    assert enc.encode(frames[:1].repeat(2, 0)).tolist() == enc.encode(frames[:1]).repeat(2, 0).tolist()  # batch-independent
+    assert (
+        enc.encode(frames[:1].repeat(2, 0)).tolist() == enc.encode(frames[:1]).repeat(2, 0).tolist()
+    )  # batch-independent
     assert enc.encode(frames[:, :64, :64]).shape == (5, 512, 7, 7)  # other sizes are resized to 224 first
     assert not any(p.requires_grad for p in enc.parameters())
     # not a torchvision ResNet-18: a clear error
@@ -325,10 +365,25 @@ def test_a_run_on_resnet18_features(tmp_path):
     path = tmp_path / "resnet18-random.pth"
     random_torchvision_weights(path)
     # 2-step episodes: every frame costs a ResNet-18 pass on this CPU (two evaluations of ten tasks too)
-    cfg = build_config(None, ["num_envs=2", "demos_per_task=0", "learning_starts=4", "iteration_env_steps=4",
-                              "update_period=1", "batch_size=4", "eval_every_steps=100000", "progress=false",
-                              'env_kwargs={"max_steps": 2}', "buffer_capacity=1000"],
-                       workspace="GoToPickup", total_env_steps=12, obs="rgb", encoder_weights=str(path))
+    cfg = build_config(
+        None,
+        [
+            "num_envs=2",
+            "demos_per_task=0",
+            "learning_starts=4",
+            "iteration_env_steps=4",
+            "update_period=1",
+            "batch_size=4",
+            "eval_every_steps=100000",
+            "progress=false",
+            'env_kwargs={"max_steps": 2}',
+            "buffer_capacity=1000",
+        ],
+        workspace="GoToPickup",
+        total_env_steps=12,
+        obs="rgb",
+        encoder_weights=str(path),
+    )
     trainer = Trainer(cfg, run_dir=tmp_path / "rgb")
     try:
         assert trainer.spec.encoder == "resnet18" and trainer.spec.shape == (512, 7, 7)
@@ -347,11 +402,29 @@ def test_the_service_labels_the_demos_before_training_starts(alva_stack, fake_vl
     """End to end: with `alva`, every demo is posted to the service and scored by the (fake) VLM."""
     stack = alva_stack(workers=2)
     fake_vlm.stage2_reply = "2"  # the bot's demos succeed: ground truth would have given them 3
-    cfg = build_config(None, ["num_envs=2", "demos_per_task=1", "learning_starts=10", "iteration_env_steps=8",
-                              "update_period=1", "batch_size=8", "eval_every_steps=100000", "progress=false",
-                              'env_kwargs={"max_steps": 8}', "max_in_flight=4", "poll_wait_s=1",
-                              "final_drain_s=60", "segment_length=6", "cache=false"],
-                       evaluator="alva", workspace="GoToPickup", total_env_steps=16, service_url=stack.url)
+    cfg = build_config(
+        None,
+        [
+            "num_envs=2",
+            "demos_per_task=1",
+            "learning_starts=10",
+            "iteration_env_steps=8",
+            "update_period=1",
+            "batch_size=8",
+            "eval_every_steps=100000",
+            "progress=false",
+            'env_kwargs={"max_steps": 8}',
+            "max_in_flight=4",
+            "poll_wait_s=1",
+            "final_drain_s=60",
+            "segment_length=6",
+            "cache=false",
+        ],
+        evaluator="alva",
+        workspace="GoToPickup",
+        total_env_steps=16,
+        service_url=stack.url,
+    )
     trainer = Trainer(cfg, run_dir=tmp_path / "alva-demos")
     try:
         out = trainer.run()

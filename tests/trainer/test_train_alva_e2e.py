@@ -18,10 +18,22 @@ from trainer.cli import app
 from trainer.config import build_config
 from trainer.loop import Trainer
 
-SMALL = ["num_envs=2", "demos_per_task=0", "learning_starts=10", "iteration_env_steps=16", "update_period=1",
-         "batch_size=16", "eval_every_steps=1000", "progress=false", 'env_kwargs={"max_steps": 10}',
-         "max_in_flight=4", "poll_wait_s=1", "final_drain_s=60", "segment_length=6",
-         "cache=false"]  # the fake VLM's summaries repeat, so cached answers would hide episodes from it
+SMALL = [
+    "num_envs=2",
+    "demos_per_task=0",
+    "learning_starts=10",
+    "iteration_env_steps=16",
+    "update_period=1",
+    "batch_size=16",
+    "eval_every_steps=1000",
+    "progress=false",
+    'env_kwargs={"max_steps": 10}',
+    "max_in_flight=4",
+    "poll_wait_s=1",
+    "final_drain_s=60",
+    "segment_length=6",
+    "cache=false",
+]  # the fake VLM's summaries repeat, so cached answers would hide episodes from it
 
 
 def test_trainer_against_the_service_with_a_fake_vlm(alva_stack, fake_vlm, tmp_path):
@@ -34,8 +46,7 @@ def test_trainer_against_the_service_with_a_fake_vlm(alva_stack, fake_vlm, tmp_p
             return "3" if next(counter) % 2 == 0 else "maybe"
 
     fake_vlm.stage2_reply = stage2
-    cfg = build_config(None, SMALL, evaluator="alva", workspace="KeyUnlock", total_env_steps=60,
-                       service_url=stack.url)
+    cfg = build_config(None, SMALL, evaluator="alva", workspace="KeyUnlock", total_env_steps=60, service_url=stack.url)
     trainer = Trainer(cfg, run_dir=tmp_path / "alva-run")
     try:
         out = trainer.run()
@@ -67,8 +78,18 @@ def test_trainer_against_the_service_with_a_fake_vlm(alva_stack, fake_vlm, tmp_p
 
 def test_alva_train_cli_against_the_mock_provider(alva_stack, tmp_path):
     stack = alva_stack(workers=1, env={"ALVA_VLM_PROVIDER": "mock"})
-    args = ["--evaluator", "alva", "--workspace", "GoToPickup", "--steps", "40", "--service-url", stack.url,
-            "--run-dir", str(tmp_path / "mock-run")]
+    args = [
+        "--evaluator",
+        "alva",
+        "--workspace",
+        "GoToPickup",
+        "--steps",
+        "40",
+        "--service-url",
+        stack.url,
+        "--run-dir",
+        str(tmp_path / "mock-run"),
+    ]
     for item in SMALL:
         args += ["--set", item]
     res = CliRunner().invoke(app, args)
@@ -79,8 +100,20 @@ def test_alva_train_cli_against_the_mock_provider(alva_stack, tmp_path):
 
 def test_wrong_api_key_exits_with_code_3(alva_stack, tmp_path):
     stack = alva_stack(workers=1, env={"ALVA_API_KEY": "right-key"})
-    args = ["--evaluator", "alva", "--workspace", "GoToPickup", "--steps", "40", "--service-url", stack.url,
-            "--api-key", "wrong-key", "--run-dir", str(tmp_path / "bad-key")]
+    args = [
+        "--evaluator",
+        "alva",
+        "--workspace",
+        "GoToPickup",
+        "--steps",
+        "40",
+        "--service-url",
+        stack.url,
+        "--api-key",
+        "wrong-key",
+        "--run-dir",
+        str(tmp_path / "bad-key"),
+    ]
     for item in SMALL:
         args += ["--set", item]
     res = CliRunner().invoke(app, args)
@@ -90,8 +123,14 @@ def test_wrong_api_key_exits_with_code_3(alva_stack, tmp_path):
 
 def test_streamed_episodes_are_summarised_while_they_run(alva_stack, fake_vlm, tmp_path):
     stack = alva_stack(workers=2)
-    cfg = build_config(None, SMALL + ["stream=true", 'env_kwargs={"max_steps": 16}'], evaluator="alva",
-                       workspace="GoToPickup", total_env_steps=64, service_url=stack.url)
+    cfg = build_config(
+        None,
+        SMALL + ["stream=true", 'env_kwargs={"max_steps": 16}'],
+        evaluator="alva",
+        workspace="GoToPickup",
+        total_env_steps=64,
+        service_url=stack.url,
+    )
     trainer = Trainer(cfg, run_dir=tmp_path / "stream-run")
     try:
         out = trainer.run()

@@ -14,9 +14,15 @@ TOK = MissionTokenizer()
 def episode(uid, T, demo=False, base=0):
     feats = np.zeros((T + 1, 7, 7, 3), np.uint8)
     feats[:, 0, 0, 0] = base + np.arange(T + 1)  # tag each observation with its index
-    return Episode(uid=uid, mission="pick up the red ball, then put it next to the key", feats=feats,
-                   direction=(np.arange(T + 1) % 4).astype(np.int8), actions=np.arange(T) % 6,
-                   action_names=["MoveAhead"] * T, demo=demo)
+    return Episode(
+        uid=uid,
+        mission="pick up the red ball, then put it next to the key",
+        feats=feats,
+        direction=(np.arange(T + 1) % 4).astype(np.int8),
+        actions=np.arange(T) % 6,
+        action_names=["MoveAhead"] * T,
+        demo=demo,
+    )
 
 
 def buffer(**kw):

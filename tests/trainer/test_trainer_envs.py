@@ -11,7 +11,8 @@ from trainer.envs import ACTION_NAMES, ENV_IDS, TASK_SEEDS, WORKSPACES, BabyAIWo
 
 def test_four_workspaces_of_ten_tasks_registered_under_alva():
     assert sorted(ENV_IDS.values()) == sorted(
-        ["alva/PickupPutNext-v0", "alva/OpenPickup-v0", "alva/KeyUnlock-v0", "alva/GoToPickup-v0"])
+        ["alva/PickupPutNext-v0", "alva/OpenPickup-v0", "alva/KeyUnlock-v0", "alva/GoToPickup-v0"]
+    )
     for name, env_id in ENV_IDS.items():
         assert env_id in gym.registry
         assert len(TASK_SEEDS[name]) == 10

@@ -15,10 +15,16 @@ from trainer.evaluators import AlvaEvaluator, EvaluatorError, OracleEvaluator
 
 
 def episode(uid=0, T=3, success=True):
-    return Episode(uid=uid, mission="pick up the key, then open the door",
-                   feats=np.zeros((T + 1, 7, 7, 3), np.uint8), direction=np.zeros(T + 1, np.int8),
-                   actions=np.zeros(T, np.int64), action_names=["MoveAhead"] * T,
-                   frames=[np.full((8, 8, 3), t, np.uint8) for t in range(T + 1)], success=success)
+    return Episode(
+        uid=uid,
+        mission="pick up the key, then open the door",
+        feats=np.zeros((T + 1, 7, 7, 3), np.uint8),
+        direction=np.zeros(T + 1, np.int8),
+        actions=np.zeros(T, np.int64),
+        action_names=["MoveAhead"] * T,
+        frames=[np.full((8, 8, 3), t, np.uint8) for t in range(T + 1)],
+        success=success,
+    )
 
 
 def wait_results(ev, n, timeout=10.0):
@@ -129,8 +135,14 @@ def test_get_errors_keep_the_id_pending():
                 raise httpx.ReadTimeout("slow")
         return svc(request)
 
-    ev = AlvaEvaluator("http://alva.test", transport=httpx.MockTransport(flaky), backoff_s=0.01,
-                       backoff_max_s=0.02, poll_wait_s=0, poll_interval_s=0.01)
+    ev = AlvaEvaluator(
+        "http://alva.test",
+        transport=httpx.MockTransport(flaky),
+        backoff_s=0.01,
+        backoff_max_s=0.02,
+        poll_wait_s=0,
+        poll_interval_s=0.01,
+    )
     ev.submit(episode(0))
     res = wait_results(ev, 1)
     ev.close()
@@ -173,8 +185,9 @@ def test_bounded_in_flight_and_state_round_trip():
             return httpx.Response(200, json={"status": "running"})
         return httpx.Response(200, json={"status": "done", "score": 3})
 
-    ev = AlvaEvaluator("http://alva.test", transport=httpx.MockTransport(slow), max_in_flight=2,
-                       poll_wait_s=0, poll_interval_s=0.01)
+    ev = AlvaEvaluator(
+        "http://alva.test", transport=httpx.MockTransport(slow), max_in_flight=2, poll_wait_s=0, poll_interval_s=0.01
+    )
     ev.submit(episode(0))
     assert ev.can_submit()
     ev.submit(episode(1))

@@ -82,8 +82,12 @@ def _batch(B=16, L=8, A=6, tok=None):
         "mask": torch.ones(B, L + 1, dtype=torch.bool),
         "mission": torch.from_numpy(np.stack([tok.encode("pick up the red ball, then open the door")] * B)),
     }
-    return {"window": window, "action": torch.from_numpy(rng.integers(0, A, B)),
-            "reward": torch.zeros(B), "done": torch.zeros(B)}
+    return {
+        "window": window,
+        "action": torch.from_numpy(rng.integers(0, A, B)),
+        "reward": torch.zeros(B),
+        "done": torch.zeros(B),
+    }
 
 
 def test_paper_defaults():

@@ -11,9 +11,25 @@ from typer.testing import CliRunner
 
 from trainer.cli import app
 
-SMALL = ["--set", "num_envs=4", "--set", "demos_per_task=1", "--set", "learning_starts=50",
-         "--set", "eval_every_steps=200", "--set", "iteration_env_steps=32", "--set", "update_period=2",
-         "--set", "batch_size=32", "--set", "checkpoint_every_steps=200", "--no-progress"]
+SMALL = [
+    "--set",
+    "num_envs=4",
+    "--set",
+    "demos_per_task=1",
+    "--set",
+    "learning_starts=50",
+    "--set",
+    "eval_every_steps=200",
+    "--set",
+    "iteration_env_steps=32",
+    "--set",
+    "update_period=2",
+    "--set",
+    "batch_size=32",
+    "--set",
+    "checkpoint_every_steps=200",
+    "--no-progress",
+]
 
 
 def rows(run):
@@ -24,8 +40,22 @@ def rows(run):
 def test_oracle_smoke_run_resume_and_report(tmp_path):
     runner = CliRunner()
     run = tmp_path / "runs" / "smoke"
-    res = runner.invoke(app, ["--evaluator", "oracle", "--workspace", "KeyUnlock", "--seed", "1",
-                              "--steps", "400", "--run-dir", str(run), *SMALL])
+    res = runner.invoke(
+        app,
+        [
+            "--evaluator",
+            "oracle",
+            "--workspace",
+            "KeyUnlock",
+            "--seed",
+            "1",
+            "--steps",
+            "400",
+            "--run-dir",
+            str(run),
+            *SMALL,
+        ],
+    )
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout.strip().splitlines()[-1])
     assert out["env_steps"] >= 400 and out["updates"] > 0 and out["stored"] > 10
@@ -72,7 +102,9 @@ class RGBOnly(gym.Wrapper):
         from trainer.envs import BabyAIWorkspaceEnv
 
         super().__init__(BabyAIWorkspaceEnv("GoToPickup", **kw))
-        self.observation_space = gym.spaces.Dict({k: v for k, v in self.env.observation_space.items() if k in ("rgb", "mission")})
+        self.observation_space = gym.spaces.Dict(
+            {k: v for k, v in self.env.observation_space.items() if k in ("rgb", "mission")}
+        )
 
     @staticmethod
     def _strip(obs):
@@ -93,10 +125,24 @@ def test_generic_rgb_env_trains_with_the_cnn_encoder(tmp_path):
 
     if "test/RGBOnly-v0" not in gym.registry:
         gym.register("test/RGBOnly-v0", entry_point=RGBOnly)
-    cfg = build_config(None, ["obs=cnn", "num_envs=2", "demos_per_task=0", "learning_starts=20", "eval_every_steps=100",
-                              "iteration_env_steps=16", "update_period=1", "batch_size=8", "progress=false",
-                              "env_kwargs={\"max_steps\": 10}", "eval_episodes_per_task=1"],
-                       workspace="test/RGBOnly-v0", total_env_steps=60)
+    cfg = build_config(
+        None,
+        [
+            "obs=cnn",
+            "num_envs=2",
+            "demos_per_task=0",
+            "learning_starts=20",
+            "eval_every_steps=100",
+            "iteration_env_steps=16",
+            "update_period=1",
+            "batch_size=8",
+            "progress=false",
+            'env_kwargs={"max_steps": 10}',
+            "eval_episodes_per_task=1",
+        ],
+        workspace="test/RGBOnly-v0",
+        total_env_steps=60,
+    )
     trainer = Trainer(cfg, run_dir=tmp_path / "rgb")
     try:
         assert trainer.spec.encoder == "cnn" and trainer.spec.shape == (56, 56, 3)

@@ -65,7 +65,9 @@ def test_trajectories_that_share_a_segment_share_its_call(stack, fake_vlm):
     assert len(fake_vlm.stage_calls(1)) == 3
 
 
-@pytest.mark.parametrize("change", ["frames", "actions", "instruction", "use_actions", "use_timesteps", "segment_length"])
+@pytest.mark.parametrize(
+    "change", ["frames", "actions", "instruction", "use_actions", "use_timesteps", "segment_length"]
+)
 def test_any_input_change_misses(stack, fake_vlm, change):
     frames, actions, instruction, options = make_frames(5), action_names(4), "pick up the ball", {}
     with stack.client() as client:
@@ -95,8 +97,14 @@ def test_cache_key_covers_provider_model_sampling_prompt_and_content():
     base = dict(stage="stage1", vlm=_VLM(), prompt="describe", content=[b"img"], max_tokens=512, temperature=0.0)
     key = cache.key(**base)
     variants = [
-        dict(stage="stage2"), dict(vlm=_VLM(provider="hf")), dict(vlm=_VLM(model="m2")), dict(prompt="describe!"),
-        dict(content=[b"img2"]), dict(content=[b"im", b"g"]), dict(max_tokens=256), dict(temperature=0.5),
+        dict(stage="stage2"),
+        dict(vlm=_VLM(provider="hf")),
+        dict(vlm=_VLM(model="m2")),
+        dict(prompt="describe!"),
+        dict(content=[b"img2"]),
+        dict(content=[b"im", b"g"]),
+        dict(max_tokens=256),
+        dict(temperature=0.5),
     ]
     keys = {cache.key(**(base | v)) for v in variants}
     assert key not in keys and len(keys) == len(variants)

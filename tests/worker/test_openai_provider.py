@@ -13,7 +13,15 @@ PNG = b"\x89PNG\r\n\x1a\nfakepng"
 
 
 def make(fake, **kw):
-    args = dict(base_url=fake.base_url, model="fake-vlm", api_key="sk-test", timeout_s=1.0, max_attempts=3, backoff_s=0.01, backoff_max_s=2.0)
+    args = dict(
+        base_url=fake.base_url,
+        model="fake-vlm",
+        api_key="sk-test",
+        timeout_s=1.0,
+        max_attempts=3,
+        backoff_s=0.01,
+        backoff_max_s=2.0,
+    )
     args.update(kw)
     return OpenAIVLM(**args)
 
@@ -75,7 +83,15 @@ def test_client_errors_are_not_retried(fake_vlm):
     assert len(fake_vlm.calls) == 1
 
 
-@pytest.mark.parametrize("body", [b"not json", b'{"choices": []}', b'{"choices": [{"message": {}}]}', b'{"choices": [{"message": {"content": null}}]}'])
+@pytest.mark.parametrize(
+    "body",
+    [
+        b"not json",
+        b'{"choices": []}',
+        b'{"choices": [{"message": {}}]}',
+        b'{"choices": [{"message": {"content": null}}]}',
+    ],
+)
 def test_malformed_answers_fail_clearly(fake_vlm, body):
     fake_vlm.fail_next(1, status=200, body=body)
     with pytest.raises(VLMError, match="malformed response"):

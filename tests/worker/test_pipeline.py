@@ -43,17 +43,43 @@ def test_fifty_actions_done_with_what_the_vlm_was_sent(stack, fake_vlm):
     with stack.client() as client:
         r = post_npz(client, make_frames(51), actions, options={"metadata": {"episode": 7}})
         accepted = r.json()
-        assert accepted | {"id": None} == {"id": None, "status": "queued", "num_frames": 51, "num_actions": 50, "num_segments": 6}
+        assert accepted | {"id": None} == {
+            "id": None,
+            "status": "queued",
+            "num_frames": 51,
+            "num_actions": 50,
+            "num_segments": 6,
+        }
         assert r.headers["location"] == f"/assess/{accepted['id']}"
         result = result_of(client, accepted["id"])
     assert result["status"] == "done" and result["score"] == 3
-    assert [(s["frame_start"], s["frame_end"]) for s in result["segments"]] == [(0, 9), (9, 18), (18, 27), (27, 36), (36, 45), (45, 50)]
+    assert [(s["frame_start"], s["frame_end"]) for s in result["segments"]] == [
+        (0, 9),
+        (9, 18),
+        (18, 27),
+        (27, 36),
+        (36, 45),
+        (45, 50),
+    ]
     assert all(s["status"] == "done" and s["latency_s"] is not None for s in result["segments"])
-    assert [s["summary"] for s in result["segments"]] == ["SUMMARY[0-9]", "SUMMARY[9-18]", "SUMMARY[18-27]", "SUMMARY[27-36]", "SUMMARY[36-45]", "SUMMARY[45-50]"]
+    assert [s["summary"] for s in result["segments"]] == [
+        "SUMMARY[0-9]",
+        "SUMMARY[9-18]",
+        "SUMMARY[18-27]",
+        "SUMMARY[27-36]",
+        "SUMMARY[36-45]",
+        "SUMMARY[45-50]",
+    ]
     assert result["stage2"]["response"] == "3" and result["error"] is None
     assert result["provider"] == "openai" and result["model"] == "fake-vlm" and len(result["prompt_version"]) == 12
     assert result["metadata"] == {"episode": 7}
-    assert result["options"] == {"segment_length": 10, "use_actions": True, "use_timesteps": True, "scene": "household", "cache": True}
+    assert result["options"] == {
+        "segment_length": 10,
+        "use_actions": True,
+        "use_timesteps": True,
+        "scene": "household",
+        "cache": True,
+    }
     assert result["finished_at"] >= result["created_at"]
 
     stage1 = sorted(fake_vlm.stage_calls(1), key=lambda c: int(re.search(r"timesteps (\d+)", c.prompt).group(1)))
@@ -65,7 +91,9 @@ def test_fifty_actions_done_with_what_the_vlm_was_sent(stack, fake_vlm):
         assert lines == [(str(t), str(t + 1), actions[t]) for t in range(start, end)]
     (stage2,) = fake_vlm.stage_calls(2)
     assert stage2.images == []
-    positions = [stage2.prompt.index(f"SUMMARY[{a}-{b}]") for a, b in [(0, 9), (9, 18), (18, 27), (27, 36), (36, 45), (45, 50)]]
+    positions = [
+        stage2.prompt.index(f"SUMMARY[{a}-{b}]") for a, b in [(0, 9), (9, 18), (18, 27), (27, 36), (36, 45), (45, 50)]
+    ]
     assert positions == sorted(positions)
     assert "pick up the ball, then open the door" in stage2.prompt
 
@@ -122,11 +150,22 @@ def test_ablations_change_what_the_vlm_is_sent(stack, fake_vlm):
     with stack.client() as client:
         full = result_of(client, post_npz(client, make_frames(4), action_names(3)).json()["id"])
         full_call = fake_vlm.stage_calls(1)[-1]
-        bare = result_of(client, post_npz(client, make_frames(4), action_names(3), options={"use_actions": False, "use_timesteps": False}).json()["id"])
+        bare = result_of(
+            client,
+            post_npz(
+                client, make_frames(4), action_names(3), options={"use_actions": False, "use_timesteps": False}
+            ).json()["id"],
+        )
         bare_call = fake_vlm.stage_calls(1)[-1]
         full_img = client.get(f"/assess/{full['id']}/segments/0/image").content
         bare_img = client.get(f"/assess/{bare['id']}/segments/0/image").content
-    assert bare["options"] == {"segment_length": 10, "use_actions": False, "use_timesteps": False, "scene": "household", "cache": True}
+    assert bare["options"] == {
+        "segment_length": 10,
+        "use_actions": False,
+        "use_timesteps": False,
+        "scene": "household",
+        "cache": True,
+    }
     assert "MoveAhead" in full_call.prompt and "MoveAhead" not in bare_call.prompt
     assert "labelled with its timestep" in full_call.prompt and "t=" not in bare_call.prompt
     a = cv2.imdecode(np.frombuffer(full_img, np.uint8), cv2.IMREAD_COLOR).astype(int)
@@ -157,9 +196,16 @@ def test_frames_video_and_json_uploads(stack, fake_vlm):
                 writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
             writer.release()
             video = open(tmp.name, "rb").read()
-        by_video = client.post("/assess", files={"video": ("v.avi", video, "video/x-msvideo")}, data={"instruction": "go", "actions": actions})
+        by_video = client.post(
+            "/assess",
+            files={"video": ("v.avi", video, "video/x-msvideo")},
+            data={"instruction": "go", "actions": actions},
+        )
         b64 = [base64.b64encode(png_bytes(f)).decode() for f in frames]
-        by_json = client.post("/assess", json={"instruction": "go", "actions": json.loads(actions), "frames": b64, "options": {"segment_length": 3}})
+        by_json = client.post(
+            "/assess",
+            json={"instruction": "go", "actions": json.loads(actions), "frames": b64, "options": {"segment_length": 3}},
+        )
         for r in (by_frames, by_video, by_json):
             assert r.status_code == 202, r.text
             assert r.json()["num_frames"] == 6
@@ -209,7 +255,9 @@ def test_readyz_and_metrics(alva_stack, fake_vlm, redis_url):
         aid = post_npz(client, make_frames(3), action_names(2)).json()["id"]
         assert result_of(client, aid)["status"] == "done"
         after = client.get("/metrics").text
-    assert metric(after, "alva_assessments_accepted_total") == (metric(before, "alva_assessments_accepted_total") or 0) + 1
+    assert (
+        metric(after, "alva_assessments_accepted_total") == (metric(before, "alva_assessments_accepted_total") or 0) + 1
+    )
     assert metric(after, 'alva_assessments_final_total{status="done"}') >= 1
     assert metric(after, 'alva_queue_depth{stage="stage1"}') == 0
     assert 'alva_http_requests_total{method="POST",route="/assess",status="202"}' in after
@@ -225,7 +273,9 @@ def test_api_key_is_required_when_set(alva_stack, fake_vlm):
         wrong = {"Authorization": "Bearer nope"}
         assert client.get("/metrics", headers=wrong).status_code == 401
         right = {"Authorization": "Bearer s3cret"}
-        r = client.post("/assess", files={"trajectory": ("t.npz", npz_bytes(make_frames(2), ["MoveAhead"]))}, headers=right)
+        r = client.post(
+            "/assess", files={"trajectory": ("t.npz", npz_bytes(make_frames(2), ["MoveAhead"]))}, headers=right
+        )
         assert r.status_code == 202
         assert client.get(f"/assess/{r.json()['id']}", params={"wait": 20}, headers=right).json()["status"] == "done"
 

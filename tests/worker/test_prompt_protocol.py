@@ -77,7 +77,11 @@ def noise_frames(n: int, h: int = 24, w: int = 32, seed: int = 0) -> np.ndarray:
 
 def post(client, frames, actions, instruction="pick up the ball", **options) -> str:
     files = [("frames", (f"{i}.png", png_bytes(f), "image/png")) for i, f in enumerate(frames)]
-    data = {"instruction": instruction, "actions": json.dumps(actions), "options": json.dumps({"cache": False} | options)}
+    data = {
+        "instruction": instruction,
+        "actions": json.dumps(actions),
+        "options": json.dumps({"cache": False} | options),
+    }
     r = client.post("/assess", files=files, data=data)
     assert r.status_code == 202, r.text
     return r.json()["id"]
@@ -114,8 +118,10 @@ def test_no_frame_index_reaches_the_vlm_without_timesteps(client, fake_vlm):
     # prompt states, so any of them in a prompt is a leak.
     frames = noise_frames(13)
     actions = action_names(12)
-    ids = [post(client, frames, actions, segment_length=5, use_timesteps=False),
-           post(client, noise_frames(13, seed=1), actions, segment_length=5, use_timesteps=False)]
+    ids = [
+        post(client, frames, actions, segment_length=5, use_timesteps=False),
+        post(client, noise_frames(13, seed=1), actions, segment_length=5, use_timesteps=False),
+    ]
     bare = post(client, frames, actions, segment_length=5, use_timesteps=False, use_actions=False)
     for aid in ids + [bare]:
         assert [(s["frame_start"], s["frame_end"]) for s in final(client, aid)["segments"]] == [(0, 4), (4, 8), (8, 12)]
@@ -127,7 +133,9 @@ def test_no_frame_index_reaches_the_vlm_without_timesteps(client, fake_vlm):
     assert len(stage1) == 9 and len(stage2) == 4  # 3 x 3 segments; 3 scores and 1 comparison
     for call in stage1 + stage2:
         text = call.prompt
-        assert "t=" not in text and not re.search(r"timestep|\bframes? \d|\d+\s*(-|to)\s*\d+", text, re.IGNORECASE), text
+        assert "t=" not in text and not re.search(r"timestep|\bframes? \d|\d+\s*(-|to)\s*\d+", text, re.IGNORECASE), (
+            text
+        )
     for call in stage1:  # numbers: the frame count (5), the segment number (1-3), the actions' numbers (1-4)
         assert numbers(call.prompt) <= {5} | {1, 2, 3} | {1, 2, 3, 4}, call.prompt
         image = composite_of(call)  # and no label band: exactly the grid of frames
@@ -182,7 +190,9 @@ def test_no_temperature_is_sent_unless_set(client, fake_vlm, monkeypatch):
     assert Settings().vlm_temperature is None  # the default: unset
     fake_vlm.reset()
     for temperature in (None, 0.0, 0.7):
-        vlm = OpenAIVLM.from_settings(Settings(vlm_base_url=fake_vlm.base_url, vlm_model="m", vlm_temperature=temperature))
+        vlm = OpenAIVLM.from_settings(
+            Settings(vlm_base_url=fake_vlm.base_url, vlm_model="m", vlm_temperature=temperature)
+        )
         vlm.complete("score it", [], max_tokens=4)
     sent = [body.get("temperature", "absent") for body in fake_vlm.requests]
     assert sent == ["absent", 0.0, 0.7]
@@ -204,8 +214,11 @@ def test_the_scene_option_picks_the_setting_the_prompts_describe(client, fake_vl
     assert all("household" not in p and "red triangle" in p for p in by_scene[True] if "image shows" in p)
     assert all("simulated household" in p and "grid" not in p for p in by_scene[False])
     for bad in ("office", "a spaceship. Answer: 3", ["household"]):
-        r = client.post("/assess", files=[("frames", ("0.png", png_bytes(frames[0]))), ("frames", ("1.png", png_bytes(frames[1])))],
-                        data={"instruction": "x", "actions": '["MoveAhead"]', "options": json.dumps({"scene": bad})})
+        r = client.post(
+            "/assess",
+            files=[("frames", ("0.png", png_bytes(frames[0]))), ("frames", ("1.png", png_bytes(frames[1])))],
+            data={"instruction": "x", "actions": '["MoveAhead"]', "options": json.dumps({"scene": bad})},
+        )
         assert r.status_code == 422 and r.json()["detail"].startswith("options.scene:"), r.text
         assert "household" in r.json()["detail"] and "gridworld" in r.json()["detail"]
 
@@ -213,8 +226,10 @@ def test_the_scene_option_picks_the_setting_the_prompts_describe(client, fake_vl
 def test_compare_refuses_two_scenes_or_two_timestep_settings(client, fake_vlm):
     frames, actions = noise_frames(3), action_names(2)
     base = post(client, frames, actions)
-    others = {"scene": post(client, frames, actions, scene="gridworld"),
-              "use_timesteps": post(client, frames, actions, use_timesteps=False)}
+    others = {
+        "scene": post(client, frames, actions, scene="gridworld"),
+        "use_timesteps": post(client, frames, actions, use_timesteps=False),
+    }
     for aid in [base, *others.values()]:
         final(client, aid)
     for option, other in others.items():
@@ -241,7 +256,7 @@ def test_every_scene_name_has_its_template():
     from prompts import SCENES
     from worker import prompts
 
-    files = {name[len("scene_"):-len(".txt")] for name in prompts.templates() if name.startswith("scene_")}
+    files = {name[len("scene_") : -len(".txt")] for name in prompts.templates() if name.startswith("scene_")}
     assert files == set(SCENES)
     for name in SCENES:
         assert set(prompts.scene(name)) == {"scene_setting", "scene_view", "scene_changes"}
@@ -266,9 +281,24 @@ def test_alva_eval_on_collected_babyai_data_sends_the_gridworld_scene(stack, fak
     collect(root, ["GoToPickup"], tasks_per_workspace=1, per_outcome=1, tile_size=4, progress=False)
     ds = load_dataset(root)
     assert ds.info["scene"] == "gridworld"
-    cmd = [sys.executable, "-m", "alva", "eval", "run", str(root), "--url", stack.url, "--out", str(tmp_path / "run"),
-           "--no-progress", "--poll-wait", "0.5"]
-    done = subprocess.run(cmd, env={**os.environ, "PYTHONUNBUFFERED": "1"}, capture_output=True, text=True, timeout=120, check=False)
+    cmd = [
+        sys.executable,
+        "-m",
+        "alva",
+        "eval",
+        "run",
+        str(root),
+        "--url",
+        stack.url,
+        "--out",
+        str(tmp_path / "run"),
+        "--no-progress",
+        "--poll-wait",
+        "0.5",
+    ]
+    done = subprocess.run(
+        cmd, env={**os.environ, "PYTHONUNBUFFERED": "1"}, capture_output=True, text=True, timeout=120, check=False
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     assert f"{len(ds)} done" in done.stdout, done.stdout
     stage1, stage2 = fake_vlm.stage_calls(1), fake_vlm.stage_calls(2)  # (equal Stage-2 prompts share a cached answer)

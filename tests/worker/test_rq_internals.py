@@ -43,12 +43,27 @@ WORKER_METHODS = {
     "register_death": [],
 }
 # keyword arguments worker/run.py passes.
-WORKER_INIT_KWARGS = ["queues", "name", "connection", "serializer", "job_monitoring_interval",
-                      "maintenance_interval", "worker_ttl"]
+WORKER_INIT_KWARGS = [
+    "queues",
+    "name",
+    "connection",
+    "serializer",
+    "job_monitoring_interval",
+    "maintenance_interval",
+    "worker_ttl",
+]
 WORK_KWARGS = ["burst", "logging_level", "with_scheduler"]
 # instance attributes read or written.
-WORKER_ATTRIBUTES = ["_stop_requested", "_shutdown_requested_date", "pubsub_channel_name", "connection",
-                     "queues", "log", "name", "death_penalty_class"]
+WORKER_ATTRIBUTES = [
+    "_stop_requested",
+    "_shutdown_requested_date",
+    "pubsub_channel_name",
+    "connection",
+    "queues",
+    "log",
+    "name",
+    "death_penalty_class",
+]
 
 
 def _params(func) -> list[str]:

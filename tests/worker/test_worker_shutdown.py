@@ -79,7 +79,9 @@ def test_killed_worker_job_runs_again_within_the_bound(alva_stack, fake_vlm):
         with stack.client() as client:
             aid = submit_one_segment(client)
             wait_until(lambda: fake_vlm.calls, 30, what="the first VLM call")
-            victim = supervisor.start("victim", [sys.executable, "-m", "alva", "worker", "-n", "1"], stack.env | FAST_RECOVERY)
+            victim = supervisor.start(
+                "victim", [sys.executable, "-m", "alva", "worker", "-n", "1"], stack.env | FAST_RECOVERY
+            )
             # The stack's own worker holds the job; kill its whole process group hard.
             stack_workers = [p for name, p in stack.supervisor.children if name == "workers"][0]
             os.killpg(stack_workers.pid, signal.SIGKILL)
@@ -100,10 +102,14 @@ def test_thread_workers_run_concurrently_and_hand_back_on_cold_stop(alva_stack, 
     supervisor = Supervisor(grace_s=20)
     fake_vlm.stage1_latency_s = 1.5
     try:
-        worker = supervisor.start("threads", [sys.executable, "-m", "alva", "worker", "-n", "1", "--threads", "3"], stack.env)
+        worker = supervisor.start(
+            "threads", [sys.executable, "-m", "alva", "worker", "-n", "1", "--threads", "3"], stack.env
+        )
         with stack.client() as client:
             wait_until(lambda: client.get("/readyz").json()["workers"] == 3, 30, what="three worker threads")
-            r = client.post("/assess", files={"trajectory": ("t.npz", npz_bytes(make_frames(28), action_names(27), "threaded"))})
+            r = client.post(
+                "/assess", files={"trajectory": ("t.npz", npz_bytes(make_frames(28), action_names(27), "threaded"))}
+            )
             aid = r.json()["id"]
             wait_until(lambda: [c.stage for c in fake_vlm.calls].count(1) == 3, 30, what="three calls in flight")
             starts = [c.started for c in fake_vlm.calls]

@@ -89,9 +89,13 @@ class BaselineEvaluator:
 
     def stats(self) -> dict:
         with self._cond:
-            return {"scored": self._counts["done"], "model_failed": self._counts["failed"],
-                    "batches": self._counts["batches"], "model_s": round(self._model_s, 3),
-                    "tiny_random": self.scorer.tiny_random}
+            return {
+                "scored": self._counts["done"],
+                "model_failed": self._counts["failed"],
+                "batches": self._counts["batches"],
+                "model_s": round(self._model_s, 3),
+                "tiny_random": self.scorer.tiny_random,
+            }
 
     def state(self) -> dict:
         """Episodes not yet scored (with their picked frames) and results not yet polled."""
@@ -139,8 +143,11 @@ class BaselineEvaluator:
             results = []
             for job, r in zip(batch, rewards, strict=True):
                 if r is None or not math.isfinite(r):
-                    results.append(Result(job.episode, None, "failed", problem or f"non-finite similarity {r}",
-                                          now - job.submitted_at))
+                    results.append(
+                        Result(
+                            job.episode, None, "failed", problem or f"non-finite similarity {r}", now - job.submitted_at
+                        )
+                    )
                 else:
                     results.append(Result(job.episode, float(r), "done", None, now - job.submitted_at))
             with self._cond:

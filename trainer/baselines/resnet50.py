@@ -55,8 +55,10 @@ class ResNet50(nn.Module):
         for i, blocks in enumerate(DEPTHS):
             planes = width * 2**i
             stride = 1 if i == 0 else 2
-            downsample = nn.Sequential(nn.Conv2d(inplanes, planes * EXPANSION, 1, stride=stride, bias=False),
-                                       nn.BatchNorm2d(planes * EXPANSION))
+            downsample = nn.Sequential(
+                nn.Conv2d(inplanes, planes * EXPANSION, 1, stride=stride, bias=False),
+                nn.BatchNorm2d(planes * EXPANSION),
+            )
             layer = [Bottleneck(inplanes, planes, stride, downsample)]
             inplanes = planes * EXPANSION
             layer += [Bottleneck(inplanes, planes) for _ in range(blocks - 1)]

@@ -100,8 +100,13 @@ class ClipScorer(Scorer):
             self.processor = AutoProcessor.from_pretrained(source)
             self.model = CLIPModel.from_pretrained(source).eval()
         except Exception as exc:
-            raise _load_error("clip", source, exc, "a CLIP hub name (e.g. openai/clip-vit-base-patch32) "
-                              "or a folder saved with save_pretrained (model and processor)") from exc
+            raise _load_error(
+                "clip",
+                source,
+                exc,
+                "a CLIP hub name (e.g. openai/clip-vit-base-patch32) "
+                "or a folder saved with save_pretrained (model and processor)",
+            ) from exc
         self.max_len = self.model.config.text_config.max_position_embeddings
         self.text = _TextCache(self._embed_text)
 
@@ -109,8 +114,9 @@ class ClipScorer(Scorer):
         return [n - 1]
 
     def _embed_text(self, texts: list[str]) -> torch.Tensor:
-        tok = self.processor.tokenizer(texts, padding=True, truncation=True, max_length=self.max_len,
-                                       return_tensors="pt")
+        tok = self.processor.tokenizer(
+            texts, padding=True, truncation=True, max_length=self.max_len, return_tensors="pt"
+        )
         return F.normalize(_pooled(self.model.get_text_features(**tok)), dim=-1)
 
     def score(self, missions: list[str], clips: list[list[np.ndarray]]) -> list[float]:
@@ -138,8 +144,13 @@ class XClipScorer(Scorer):
             self.processor = AutoProcessor.from_pretrained(source)
             self.model = XCLIPModel.from_pretrained(source).eval()
         except Exception as exc:
-            raise _load_error("roboclip", source, exc, "an X-CLIP hub name (e.g. microsoft/xclip-base-patch32) "
-                              "or a folder saved with save_pretrained (model and processor)") from exc
+            raise _load_error(
+                "roboclip",
+                source,
+                exc,
+                "an X-CLIP hub name (e.g. microsoft/xclip-base-patch32) "
+                "or a folder saved with save_pretrained (model and processor)",
+            ) from exc
         self.num_frames = int(self.model.config.vision_config.num_frames)
         self.max_len = self.model.config.text_config.max_position_embeddings
 
@@ -149,8 +160,14 @@ class XClipScorer(Scorer):
     def score(self, missions: list[str], clips: list[list[np.ndarray]]) -> list[float]:
         texts = list(dict.fromkeys(missions))
         with torch.inference_mode():
-            inputs = self.processor(text=texts, videos=[list(c) for c in clips], return_tensors="pt",
-                                    padding=True, truncation=True, max_length=self.max_len)
+            inputs = self.processor(
+                text=texts,
+                videos=[list(c) for c in clips],
+                return_tensors="pt",
+                padding=True,
+                truncation=True,
+                max_length=self.max_len,
+            )
             out = self.model(**inputs)
             cos = torch.einsum("bd,bkd->bk", out.video_embeds, out.text_embeds)  # both L2-normalised
             return [float(cos[b, texts.index(m)]) for b, m in enumerate(missions)]
@@ -195,13 +212,17 @@ class R3MScorer(Scorer):
     """
 
     name = "r3m"
-    layout = ("module.convnet.* (torchvision ResNet-50, fc dropped), "
-              "module.lang_rew.pred.{0,2,4,6,8}.{weight,bias} (the language reward MLP)")
+    layout = (
+        "module.convnet.* (torchvision ResNet-50, fc dropped), "
+        "module.lang_rew.pred.{0,2,4,6,8}.{weight,bias} (the language reward MLP)"
+    )
 
     def __init__(self, source: str | None):
         if not source:
-            raise ValueError("the r3m evaluator needs --evaluator-model PATH: R3M's ResNet-50 checkpoint model.pt "
-                             "(r3m.load_r3m('resnet50') downloads it to ~/.r3m/r3m_50/model.pt)")
+            raise ValueError(
+                "the r3m evaluator needs --evaluator-model PATH: R3M's ResNet-50 checkpoint model.pt "
+                "(r3m.load_r3m('resnet50') downloads it to ~/.r3m/r3m_50/model.pt)"
+            )
         from transformers import AutoModel, AutoTokenizer
 
         p = Path(source)
@@ -210,17 +231,21 @@ class R3MScorer(Scorer):
         try:
             state = read_r3m_checkpoint(weights)
         except Exception as exc:
-            raise _load_error("r3m", source, exc, f"R3M's model.pt, a torch.save of {{'r3m': state_dict}} with "
-                              f"{self.layout}") from exc
+            raise _load_error(
+                "r3m", source, exc, f"R3M's model.pt, a torch.save of {{'r3m': state_dict}} with {self.layout}"
+            ) from exc
         conv = {k.removeprefix("convnet."): v for k, v in state.items() if k.startswith("convnet.")}
         head = {k.removeprefix("lang_rew."): v for k, v in state.items() if k.startswith("lang_rew.")}
         if "conv1.weight" not in conv:
-            raise ValueError(f"--evaluator-model {source!r}: no ResNet-50 under module.convnet.* "
-                             f"(expected {self.layout})")
+            raise ValueError(
+                f"--evaluator-model {source!r}: no ResNet-50 under module.convnet.* (expected {self.layout})"
+            )
         if "pred.0.weight" not in head:
-            raise ValueError(f"--evaluator-model {source!r}: no language reward head under module.lang_rew.* "
-                             "(a checkpoint with the head removed cannot score an instruction; "
-                             f"expected {self.layout})")
+            raise ValueError(
+                f"--evaluator-model {source!r}: no language reward head under module.lang_rew.* "
+                "(a checkpoint with the head removed cannot score an instruction; "
+                f"expected {self.layout})"
+            )
         try:
             self.convnet = ResNet50(width=int(conv["conv1.weight"].shape[0]))
             self.convnet.load_state_dict(conv, strict=True)
@@ -228,19 +253,26 @@ class R3MScorer(Scorer):
             self.head = LanguageReward(int(in_dim), int(hidden))
             self.head.load_state_dict(head, strict=True)
         except RuntimeError as exc:
-            raise ValueError(f"--evaluator-model {source!r}: not R3M's ResNet-50 layout "
-                             f"({self.layout}): {exc}") from exc
+            raise ValueError(
+                f"--evaluator-model {source!r}: not R3M's ResNet-50 layout ({self.layout}): {exc}"
+            ) from exc
         try:
             self.tokenizer = AutoTokenizer.from_pretrained(language)
             self.language = AutoModel.from_pretrained(language).eval()
         except Exception as exc:
-            raise _load_error("r3m", language, exc, f"R3M's sentence encoder {R3M_LANGUAGE_MODEL} (hub) "
-                              "or a language/ folder beside model.pt") from exc
+            raise _load_error(
+                "r3m",
+                language,
+                exc,
+                f"R3M's sentence encoder {R3M_LANGUAGE_MODEL} (hub) or a language/ folder beside model.pt",
+            ) from exc
         lang_dim = int(self.language.config.hidden_size)
         if in_dim != 2 * self.convnet.out_dim + lang_dim:
-            raise ValueError(f"--evaluator-model {source!r}: the reward head takes {in_dim} inputs, but 2 x "
-                             f"{self.convnet.out_dim} (ResNet) + {lang_dim} (language model {language}) = "
-                             f"{2 * self.convnet.out_dim + lang_dim}")
+            raise ValueError(
+                f"--evaluator-model {source!r}: the reward head takes {in_dim} inputs, but 2 x "
+                f"{self.convnet.out_dim} (ResNet) + {lang_dim} (language model {language}) = "
+                f"{2 * self.convnet.out_dim + lang_dim}"
+            )
         self.convnet.eval()
         self.head.eval()
         self.text = _TextCache(self._embed_text)
@@ -263,10 +295,11 @@ class R3MScorer(Scorer):
         if x.shape[-2:] != (224, 224):
             h, w = x.shape[-2:]
             s = 256 / min(h, w)
-            x = F.interpolate(x, size=(round(h * s), round(w * s)), mode="bilinear", antialias=True,
-                              align_corners=False)
+            x = F.interpolate(
+                x, size=(round(h * s), round(w * s)), mode="bilinear", antialias=True, align_corners=False
+            )
             top, left = (x.shape[-2] - 224) // 2, (x.shape[-1] - 224) // 2
-            x = x[..., top:top + 224, left:left + 224]
+            x = x[..., top : top + 224, left : left + 224]
         return self.convnet((x - IMAGENET_MEAN) / IMAGENET_STD)
 
     def score(self, missions: list[str], clips: list[list[np.ndarray]]) -> list[float]:
@@ -285,6 +318,10 @@ def load_scorer(evaluator: str, source: str | None) -> Scorer:
     scorer.source = source or ""
     scorer.tiny_random = is_tiny_random(source)
     if scorer.tiny_random:
-        log.warning("the %s evaluator loaded TINY RANDOM weights from %s: its rewards are noise (for tests "
-                    "and the smoke run only)", evaluator, source)
+        log.warning(
+            "the %s evaluator loaded TINY RANDOM weights from %s: its rewards are noise (for tests "
+            "and the smoke run only)",
+            evaluator,
+            source,
+        )
     return scorer

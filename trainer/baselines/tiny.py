@@ -23,11 +23,15 @@ from pathlib import Path
 
 from .scorers import TINY_MARKER
 
-MARKER_TEXT = ("TINY RANDOM model built offline by trainer.baselines.write_tiny_models: random weights, "
-               "its rewards are noise. For tests and the smoke run only, never for results.\n")
+MARKER_TEXT = (
+    "TINY RANDOM model built offline by trainer.baselines.write_tiny_models: random weights, "
+    "its rewards are noise. For tests and the smoke run only, never for results.\n"
+)
 
-_WORD_TEXT = ("pick up the a an then put next to open go key ball box door red green blue purple yellow grey "
-              "of you and behind on in")
+_WORD_TEXT = (
+    "pick up the a an then put next to open go key ball box door red green blue purple yellow grey "
+    "of you and behind on in"
+)
 _WORDS = _WORD_TEXT.split()
 
 
@@ -57,9 +61,17 @@ def _clip_tokenizer(folder: Path):
 
 
 def _text_config(tok) -> dict:
-    return dict(vocab_size=len(tok), hidden_size=32, intermediate_size=37, num_hidden_layers=1, num_attention_heads=2,
-                max_position_embeddings=77, bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id,
-                pad_token_id=tok.pad_token_id)
+    return dict(
+        vocab_size=len(tok),
+        hidden_size=32,
+        intermediate_size=37,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        max_position_embeddings=77,
+        bos_token_id=tok.bos_token_id,
+        eos_token_id=tok.eos_token_id,
+        pad_token_id=tok.pad_token_id,
+    )
 
 
 def _tiny_clip(path: Path, scratch: Path) -> None:
@@ -68,9 +80,18 @@ def _tiny_clip(path: Path, scratch: Path) -> None:
     from transformers.models.clip.image_processing_pil_clip import CLIPImageProcessorPil
 
     tok = _clip_tokenizer(scratch / "clip-tokenizer")
-    config = CLIPConfig(text_config=_text_config(tok), projection_dim=16,
-                        vision_config=dict(hidden_size=32, intermediate_size=37, num_hidden_layers=1,
-                                           num_attention_heads=2, image_size=32, patch_size=8))
+    config = CLIPConfig(
+        text_config=_text_config(tok),
+        projection_dim=16,
+        vision_config=dict(
+            hidden_size=32,
+            intermediate_size=37,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            image_size=32,
+            patch_size=8,
+        ),
+    )
     torch.manual_seed(0)
     CLIPModel(config).eval().save_pretrained(path)
     images = CLIPImageProcessorPil(size={"shortest_edge": 32}, crop_size={"height": 32, "width": 32})
@@ -86,10 +107,23 @@ def _tiny_xclip(path: Path, scratch: Path) -> None:
 
     tok = _clip_tokenizer(scratch / "xclip-tokenizer")
     config = XCLIPConfig(
-        text_config=_text_config(tok), projection_dim=32, prompt_layers=1, prompt_num_attention_heads=2,
-        vision_config=dict(hidden_size=32, intermediate_size=37, num_hidden_layers=1, num_attention_heads=2,
-                           image_size=32, patch_size=8, num_frames=8, mit_hidden_size=32, mit_intermediate_size=37,
-                           mit_num_hidden_layers=1, mit_num_attention_heads=2),
+        text_config=_text_config(tok),
+        projection_dim=32,
+        prompt_layers=1,
+        prompt_num_attention_heads=2,
+        vision_config=dict(
+            hidden_size=32,
+            intermediate_size=37,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            image_size=32,
+            patch_size=8,
+            num_frames=8,
+            mit_hidden_size=32,
+            mit_intermediate_size=37,
+            mit_num_hidden_layers=1,
+            mit_num_attention_heads=2,
+        ),
     )
     torch.manual_seed(0)
     XCLIPModel(config).eval().save_pretrained(path)
@@ -104,12 +138,31 @@ def _tiny_r3m(path: Path, width: int = 8, hidden: int = 32) -> None:
     from .resnet50 import ResNet50
     from .scorers import LanguageReward
 
-    words = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", ",", ".", *_WORDS, *"abcdefghijklmnopqrstuvwxyz",
-             *(f"##{c}" for c in "abcdefghijklmnopqrstuvwxyz")]
+    words = [
+        "[PAD]",
+        "[UNK]",
+        "[CLS]",
+        "[SEP]",
+        "[MASK]",
+        ",",
+        ".",
+        *_WORDS,
+        *"abcdefghijklmnopqrstuvwxyz",
+        *(f"##{c}" for c in "abcdefghijklmnopqrstuvwxyz"),
+    ]
     tok = DistilBertTokenizer(vocab={w: i for i, w in enumerate(dict.fromkeys(words))})
     torch.manual_seed(0)
-    language = DistilBertModel(DistilBertConfig(vocab_size=len(tok), dim=32, hidden_dim=37, n_layers=1, n_heads=2,
-                                                max_position_embeddings=64, pad_token_id=0)).eval()
+    language = DistilBertModel(
+        DistilBertConfig(
+            vocab_size=len(tok),
+            dim=32,
+            hidden_dim=37,
+            n_layers=1,
+            n_heads=2,
+            max_position_embeddings=64,
+            pad_token_id=0,
+        )
+    ).eval()
     convnet = ResNet50(width)
     head = LanguageReward(2 * convnet.out_dim + 32, hidden)
     state = {f"module.convnet.{k}": v for k, v in convnet.state_dict().items()}
@@ -123,8 +176,11 @@ def _tiny_r3m(path: Path, width: int = 8, hidden: int = 32) -> None:
 def write_tiny_models(folder: Path) -> dict[str, Path]:
     """Build the three tiny random baselines under `folder`; returns {evaluator: --evaluator-model path}."""
     folder = Path(folder)
-    paths = {"clip": folder / "tiny-random-clip", "r3m": folder / "tiny-random-r3m",
-             "roboclip": folder / "tiny-random-xclip"}
+    paths = {
+        "clip": folder / "tiny-random-clip",
+        "r3m": folder / "tiny-random-r3m",
+        "roboclip": folder / "tiny-random-xclip",
+    }
     scratch = folder / ".tokenizers"
     _tiny_clip(paths["clip"], scratch)
     _tiny_r3m(paths["r3m"])

@@ -42,8 +42,13 @@ def make_vlm(settings: Settings, redis=None) -> VLM:
         metrics = SharedMetrics(redis, settings.key_prefix)
         scope = f"{settings.key_prefix}:limit:{hashlib.sha256(settings.vlm_base_url.encode()).hexdigest()[:10]}"
         limiter = SharedLimiter(
-            redis, scope, settings.vlm_max_concurrency, settings.vlm_max_rpm,
-            lease_s=settings.vlm_timeout_s + 30, max_wait_s=settings.job_timeout_s / 2, metrics=metrics,
+            redis,
+            scope,
+            settings.vlm_max_concurrency,
+            settings.vlm_max_rpm,
+            lease_s=settings.vlm_timeout_s + 30,
+            max_wait_s=settings.job_timeout_s / 2,
+            metrics=metrics,
         )
         return OpenAIVLM.from_settings(settings, limiter=limiter, metrics=metrics)
     from worker.vlm.hf import HFVLM

@@ -19,8 +19,7 @@ class MockVLM:
         digest = hashlib.sha256(prompt.encode()).hexdigest()
         if images:
             return (
-                f"[mock] dry-run summary of {len(images)} composite image(s), prompt {digest[:8]}; "
-                "no model was called."
+                f"[mock] dry-run summary of {len(images)} composite image(s), prompt {digest[:8]}; no model was called."
             )
         if "A or B" in prompt:  # a comparison (prompts/stage2_compare.txt): a letter, drawn the same way
             return "AB"[int(digest, 16) % 2]

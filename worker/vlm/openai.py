@@ -104,7 +104,9 @@ class OpenAIVLM:
         )
 
     @classmethod
-    def from_settings(cls, settings: Settings, limiter: SharedLimiter | None = None, metrics: SharedMetrics | None = None) -> "OpenAIVLM":
+    def from_settings(
+        cls, settings: Settings, limiter: SharedLimiter | None = None, metrics: SharedMetrics | None = None
+    ) -> "OpenAIVLM":
         key = settings.vlm_api_key.get_secret_value() if settings.vlm_api_key else None
         return cls(
             base_url=settings.vlm_base_url,
@@ -121,7 +123,10 @@ class OpenAIVLM:
 
     def complete(self, prompt: str, images: Sequence[bytes], max_tokens: int) -> str:
         content: list[dict] = [
-            {"type": "image_url", "image_url": {"url": f"data:{sniff_mime(img)};base64,{base64.b64encode(img).decode()}"}}
+            {
+                "type": "image_url",
+                "image_url": {"url": f"data:{sniff_mime(img)};base64,{base64.b64encode(img).decode()}"},
+            }
             for img in images
         ]
         content.append({"type": "text", "text": prompt})
@@ -172,4 +177,3 @@ class OpenAIVLM:
         except ValueError:
             raise VLMError(f"malformed response: not JSON ({response.text[:100]!r})", "malformed") from None
         return answer_text(payload)
-
