@@ -107,7 +107,6 @@ def serve(
         )
         raise typer.Exit(2)
     from alva.logs import configure_logging
-
     from service.http_protocol import protocol_path
 
     configure_logging(settings.log_format, log_level, "api")

@@ -30,11 +30,10 @@ import httpx
 import numpy as np
 from PIL import Image
 
+from alva.client import FINAL_STATUSES, write_npz
 from alva.processes import Supervisor, descendants
 from alva.redis_server import EmbeddedRedis, free_port
 from alva.testing import Stack, clean_env, start_stack
-
-from alva.client import FINAL_STATUSES, write_npz
 
 ROOT = Path(__file__).resolve().parent.parent
 

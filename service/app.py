@@ -32,10 +32,10 @@ from alva.settings import Settings, get_settings
 from alva.store import Keys
 from service.deps import require_api_key
 from service.errors import AlvaError
-from service.schemas import request_schemas
 from service.limits import BodyLimits
 from service.metrics import REGISTRY, QueueCollector, RequestMetrics
 from service.routes import assess, compare, health, streams
+from service.schemas import request_schemas
 from service.waiters import CompletionWaiters
 
 DESCRIPTION = """

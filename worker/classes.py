@@ -30,7 +30,6 @@ from rq.timeouts import TimerDeathPenalty
 from rq.utils import now
 from rq.worker import WorkerStatus
 
-
 # A job's execution stays in RQ's StartedJobRegistry for this many heartbeats without a renewal:
 # three lets two beats go missing (a slow Redis, a long GC pause) before the job counts as abandoned.
 HEARTBEAT_TTL_BEATS = 3

@@ -12,8 +12,8 @@ import uuid
 from redis import Redis
 from redis.exceptions import RedisError
 from rq import Queue
-from rq.worker import WorkerStatus
 from rq.serializers import JSONSerializer
+from rq.worker import WorkerStatus
 
 from alva import records
 from alva.logs import configure_logging

@@ -8,7 +8,7 @@
 Nothing here is used by the service itself; it exists to exercise it.
 """
 
-from alva.testing.fakevlm import Fault, FakeVLM, default_summary, image_urls, prompt_text
+from alva.testing.fakevlm import FakeVLM, Fault, default_summary, image_urls, prompt_text
 from alva.testing.stack import (
     ALVA,
     Stack,

@@ -11,10 +11,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from support import ROOT, action_names, make_frames, npz_bytes, wait_until
 
 from alva.processes import descendants
 from alva.redis_server import free_port
-from support import ROOT, action_names, make_frames, npz_bytes, wait_until
 
 EXAMPLE = ROOT / "examples" / "pickup_ball.npz"
 

@@ -39,8 +39,9 @@ from pathlib import Path
 import base_image
 import httpx
 import pytest
-from alva.testing.fakevlm import FakeVLM
 from support import ROOT, wait_until
+
+from alva.testing.fakevlm import FakeVLM
 
 pytestmark = [pytest.mark.docker, pytest.mark.timeout(1800)]
 

@@ -20,10 +20,10 @@ from pathlib import Path
 import httpx
 import pytest
 from redis import Redis
+from support import ROOT, wait_until
 
 from alva.processes import Supervisor
 from alva.redis_server import free_port, redis_binary
-from support import ROOT, wait_until
 
 COMPOSE = shutil.which("docker-compose") or str(Path(sys.executable).parent / "docker-compose")
 SERVICES_RUN_HERE = {"redis", "api", "worker", "trainer", "dashboard"}

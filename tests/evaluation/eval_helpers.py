@@ -5,8 +5,9 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from evaluation.dataset import write_index, write_trajectory
 from support import make_frames
+
+from evaluation.dataset import write_index, write_trajectory
 
 TAG = re.compile(r"Tag_(\w+?)\b")
 

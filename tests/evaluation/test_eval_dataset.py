@@ -101,6 +101,7 @@ def test_check_names_the_line_at_fault(tmp_path):
 
 def test_one_run_folder_serves_one_process_at_a_time(tmp_path):
     from eval_helpers import make_dataset
+
     from alva.client import Client as ServiceClient
     from evaluation.runner import RunConfig, RunStore, run_assessments
 

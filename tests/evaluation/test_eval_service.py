@@ -17,15 +17,15 @@ import sys
 import cv2
 import numpy as np
 import pytest
-from redis import Redis
-
 from eval_helpers import make_dataset, tags
+from redis import Redis
+from support import wait_until
+
 from alva.client import Client as ServiceClient
 from evaluation.dataset import load_dataset
 from evaluation.metrics import evaluative_metrics, implied_preference_metrics, preference_metrics
 from evaluation.report import build_report
 from evaluation.runner import RunConfig, RunStore, run_assessments, run_pairs
-from support import wait_until
 
 
 def tag_summary(body: dict) -> str:

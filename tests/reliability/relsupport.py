@@ -12,11 +12,11 @@ import time
 
 import httpx
 from redis import Redis
+from support import action_names, make_frames, npz_bytes
 
 from alva.store import FINAL_STATUSES
 from alva.testing import ALVA, Stack, auth, base_env, start_api, wait_ready  # noqa: F401 (re-exported)
 from alva.testing import start_stack as start_any_stack
-from support import action_names, make_frames, npz_bytes
 
 
 def start_stack(

@@ -10,10 +10,10 @@ import threading
 import time
 
 import httpx
-
-from alva.store import FINAL_STATUSES
 from relsupport import final_stats, start_api, start_stack, statuses_in_redis, trajectory, wait_final
 from support import wait_until
+
+from alva.store import FINAL_STATUSES
 
 CLIENTS, MAX_POSTS_PER_CLIENT = 8, 200
 

@@ -19,11 +19,11 @@ from pathlib import Path
 
 import httpx
 from redis import Redis
+from relsupport import ALVA, auth, submit, trajectory, wait_final, wait_ready
+from support import Stack, base_env, wait_until
 
 from alva.processes import Supervisor
 from alva.redis_server import free_port
-from relsupport import ALVA, auth, submit, trajectory, wait_final, wait_ready
-from support import Stack, base_env, wait_until
 
 PICKLE_PROTOCOLS = tuple(bytes([0x80, n]) for n in range(2, 6))
 

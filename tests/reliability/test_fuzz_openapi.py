@@ -15,9 +15,8 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis.errors import Unsatisfiable
-from schemathesis import GenerationMode
-
 from relsupport import start_stack
+from schemathesis import GenerationMode
 
 FUZZ_EXAMPLES = int(os.environ.get("ALVA_FUZZ_EXAMPLES", "40"))
 RESPONSE_BOUND_S = 10

@@ -23,11 +23,11 @@ import uuid
 import httpx
 import pytest
 from redis import Redis
+from relsupport import ALVA, auth, start_stack, submit, trajectory, wait_ready
+from support import Stack, base_env, make_frames, png_bytes, wait_until
 
 from alva.processes import Supervisor
 from alva.redis_server import EmbeddedRedis, free_port
-from relsupport import ALVA, auth, start_stack, submit, trajectory, wait_ready
-from support import Stack, base_env, make_frames, png_bytes, wait_until
 
 pytestmark = pytest.mark.timeout(180)
 

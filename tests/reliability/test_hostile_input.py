@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image, PngImagePlugin
-
-from alva.store import FINAL_STATUSES
 from relsupport import start_stack, statuses_in_redis, wait_final
 from support import ROOT, action_names, make_frames, png_bytes, wait_until
+
+from alva.store import FINAL_STATUSES
 
 PWNED = Path("/tmp/alva-reliability-pwned")
 

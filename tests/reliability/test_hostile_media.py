@@ -28,11 +28,11 @@ import httpx
 import numpy as np
 import pytest
 from redis import Redis
+from relsupport import start_stack, statuses_in_redis, wait_final
+from support import ROOT, action_names, make_frames, png_bytes, wait_until
 
 from alva.store import FINAL_STATUSES, Keys
-from relsupport import start_stack, statuses_in_redis, wait_final
 from alva.testing.trajectories import npy, npy_header, zero_bomb
-from support import ROOT, action_names, make_frames, png_bytes, wait_until
 
 SENTINEL = (ROOT / "examples" / "put_ball_next_to_box.mp4").read_bytes()  # 21 frames of 224 x 224
 SENTINEL_FRAMES = 21

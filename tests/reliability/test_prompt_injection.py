@@ -20,10 +20,10 @@ import json
 import re
 
 import pytest
-from alva.testing.fakevlm import prompt_text
 from relsupport import start_stack, wait_final
 from support import action_names, make_frames, npz_bytes, png_bytes
 
+from alva.testing.fakevlm import prompt_text
 from worker.prompts import compare_prompt, stage1_prompt, stage2_prompt
 
 HEADER = re.compile(r"Segment (\d+)(?: \(timesteps (\d+)-(\d+)\))?:")

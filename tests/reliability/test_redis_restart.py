@@ -17,10 +17,10 @@ import time
 import httpx
 import pytest
 from redis import Redis
-
-from alva.redis_server import EmbeddedRedis
 from relsupport import ALVA, final_stats, start_stack, statuses_in_redis, submit, trajectory, wait_final
 from support import ROOT, wait_until
+
+from alva.redis_server import EmbeddedRedis
 
 FAST_RECOVERY = {"ALVA_JOB_HEARTBEAT_S": "1", "ALVA_MAINTENANCE_INTERVAL_S": "2"}
 

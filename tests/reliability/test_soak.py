@@ -10,7 +10,6 @@ import importlib.util
 import json
 
 import pytest
-
 from support import ROOT
 
 # bench/ is scripts, not a package: load bench/soak.py by its path.

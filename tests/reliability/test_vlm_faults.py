@@ -19,7 +19,6 @@ import json
 import time
 
 import pytest
-
 from relsupport import start_stack, submit, trajectory, wait_final
 
 TIMEOUT_S, ATTEMPTS, BACKOFF_MAX_S, JOB_TIMEOUT_S = 0.5, 3, 0.5, 4

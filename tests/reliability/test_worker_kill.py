@@ -15,12 +15,12 @@ import time
 
 import pytest
 from redis import Redis
+from relsupport import start_stack, submit, trajectory, wait_final
 from rq.job import Job
 from rq.serializers import JSONSerializer
+from support import wait_until
 
 from alva.testing.fakevlm import default_summary
-from relsupport import start_stack, submit, trajectory, wait_final
-from support import wait_until
 
 HEARTBEAT_S, MAINTENANCE_S = 1, 2
 FAST_RECOVERY = {"ALVA_JOB_HEARTBEAT_S": str(HEARTBEAT_S), "ALVA_MAINTENANCE_INTERVAL_S": str(MAINTENANCE_S)}

@@ -12,7 +12,6 @@ import zipfile
 import numpy as np
 import pytest
 from PIL import Image
-
 from support import action_names, make_frames, npz_bytes, png_bytes
 
 LIMITS = {"ALVA_MAX_UPLOAD_BYTES": str(3 * 1024 * 1024), "ALVA_MAX_FRAMES": "40", "ALVA_MAX_INSTRUCTION_CHARS": "100"}
@@ -21,11 +20,13 @@ LIMITS = {"ALVA_MAX_UPLOAD_BYTES": str(3 * 1024 * 1024), "ALVA_MAX_FRAMES": "40"
 @pytest.fixture(scope="module")
 def api(redis_url, fake_vlm_server, tmp_path_factory):
     # Module-scoped: one API process for every case here (alva_stack is per test).
+    import sys
+
+    import httpx
+    from support import Stack, base_env, wait_until
+
     from alva.processes import Supervisor
     from alva.redis_server import free_port
-    from support import Stack, base_env, wait_until
-    import httpx
-    import sys
 
     env = base_env(redis_url, fake_vlm_server) | LIMITS
     port = free_port()

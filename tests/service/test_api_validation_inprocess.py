@@ -13,12 +13,12 @@ import pytest
 from fastapi.testclient import TestClient
 from redis import Redis
 
-from alva.settings import Settings
-from service.app import create_app
-
 # The same cases, collected again here with this module's `api` and `client` fixtures.
 from test_api_validation import *  # noqa: F401,F403
 from test_api_validation import LIMITS
+
+from alva.settings import Settings
+from service.app import create_app
 
 
 @dataclass

@@ -5,7 +5,6 @@ import json
 import time
 
 import pytest
-
 from support import action_names, make_frames, npz_bytes, png_bytes
 
 

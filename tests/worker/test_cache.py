@@ -4,8 +4,8 @@ import json
 import time
 
 import pytest
-
 from support import action_names, make_frames, npz_bytes
+
 from worker.cache import AnswerCache
 
 

@@ -11,9 +11,9 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("transformers")
 
 from PIL import Image  # noqa: E402
+from tiny_idefics3 import build_tiny_idefics3  # noqa: E402
 
 from alva.settings import Settings  # noqa: E402
-from tiny_idefics3 import build_tiny_idefics3  # noqa: E402
 from worker.vlm import VLMError, make_vlm  # noqa: E402
 
 torch.set_num_threads(1)

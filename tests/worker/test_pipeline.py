@@ -5,7 +5,6 @@ Checks what the VLM was sent in each stage, every final status, the three upload
 """
 
 import base64
-import io
 import json
 import re
 import tempfile
@@ -14,9 +13,8 @@ import time
 import cv2
 import numpy as np
 import pytest
-from PIL import Image
+from support import action_names, make_frames, npz_bytes, png_bytes
 
-from support import action_names, make_frames, npz_bytes, png_bytes, wait_until
 from worker.composite import band_height
 
 
@@ -281,8 +279,9 @@ def test_api_key_is_required_when_set(alva_stack, fake_vlm):
 
 
 def test_redis_down_gives_503_and_nothing_is_half_written(alva_stack, fake_vlm, tmp_path):
-    from alva.redis_server import EmbeddedRedis
     from redis import Redis
+
+    from alva.redis_server import EmbeddedRedis
 
     own = EmbeddedRedis(tmp_path / "r", persist=False).start()
     try:

@@ -11,9 +11,8 @@ from __future__ import annotations
 import inspect
 
 import pytest
-from redis import Redis
-
 import rq
+from redis import Redis
 from rq import Queue, SimpleWorker, Worker
 from rq.job import Job
 from rq.registry import StartedJobRegistry

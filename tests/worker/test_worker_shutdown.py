@@ -7,8 +7,9 @@ import subprocess
 import sys
 import time
 
-from alva.processes import Supervisor
 from support import action_names, make_frames, npz_bytes, wait_until
+
+from alva.processes import Supervisor
 
 FAST_RECOVERY = {"ALVA_JOB_HEARTBEAT_S": "1", "ALVA_MAINTENANCE_INTERVAL_S": "2"}
 
