@@ -50,15 +50,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     if not settings.redis_url:
         raise RuntimeError("ALVA_REDIS_URL is not set: the API needs the Redis its workers use (or run `alva up`)")
+    redis_url: str = settings.redis_url  # checked just above; the closure below needs it narrowed
     keys = Keys(settings.key_prefix)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        app.state.redis = Redis.from_url(settings.redis_url, socket_timeout=10, socket_connect_timeout=3)
+        app.state.redis = Redis.from_url(redis_url, socket_timeout=10, socket_connect_timeout=3)
         # A blocking pool: a burst of requests beyond its size waits for a free connection
         # instead of failing with MaxConnectionsError (a 503 with Redis healthy).
         pool = aioredis.BlockingConnectionPool.from_url(
-            settings.redis_url,
+            redis_url,
             max_connections=settings.redis_max_connections,
             timeout=10,
             socket_timeout=10,
@@ -85,7 +86,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="0.1.0",
         description=DESCRIPTION,
         lifespan=lifespan,
-        **({} if docs_open else {"openapi_url": None, "docs_url": None, "redoc_url": None}),
+        # FastAPI's defaults when open; None turns the route off (_docs_behind_key adds it back).
+        openapi_url="/openapi.json" if docs_open else None,
+        docs_url="/docs" if docs_open else None,
+        redoc_url="/redoc" if docs_open else None,
     )
     app.dependency_overrides[get_settings] = lambda: settings
     _with_request_schemas(app)
@@ -140,16 +144,16 @@ def _with_request_schemas(app: FastAPI) -> None:
 def _docs_behind_key(app: FastAPI) -> None:
     """/openapi.json, /docs and /redoc, each needing the key (a browser cannot send it: use
     `curl -H "Authorization: Bearer ..." .../openapi.json`, or ALVA_PUBLIC_DOCS=true)."""
-    guarded = {"include_in_schema": False, "dependencies": [Depends(require_api_key)]}
+    guarded = [Depends(require_api_key)]
 
-    @app.get("/openapi.json", **guarded)
+    @app.get("/openapi.json", include_in_schema=False, dependencies=guarded)
     async def openapi() -> JSONResponse:
         return JSONResponse(app.openapi())
 
-    @app.get("/docs", **guarded)
+    @app.get("/docs", include_in_schema=False, dependencies=guarded)
     async def docs() -> HTMLResponse:
         return get_swagger_ui_html(openapi_url="/openapi.json", title=f"{app.title} - Swagger UI")
 
-    @app.get("/redoc", **guarded)
+    @app.get("/redoc", include_in_schema=False, dependencies=guarded)
     async def redoc() -> HTMLResponse:
         return get_redoc_html(openapi_url="/openapi.json", title=f"{app.title} - ReDoc")
