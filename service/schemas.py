@@ -12,7 +12,8 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, Json
+from pydantic import BaseModel, ConfigDict, Field, Json, JsonValue
+from pydantic.config import JsonDict
 from pydantic.json_schema import models_json_schema
 
 from service.trajectory import Options
@@ -112,17 +113,27 @@ class ComparisonOut(BaseModel):
 # --- request bodies (schema only: the routes parse them with service/intake.py) ----------------
 
 # Two 8x8 PNGs (red, then green), so the examples are real requests the API accepts.
-EXAMPLE_PNGS = [
+EXAMPLE_PNGS: list[JsonValue] = [
     "iVBORw0KGgoAAAANSUhEUgAAAAgAAAAICAIAAABLbSncAAAAFUlEQVR42mM8ISfHgA0wMeAAg1MCANDKARQfGKMRAAAAAElFTkSuQmCC",
     "iVBORw0KGgoAAAANSUhEUgAAAAgAAAAICAIAAABLbSncAAAAFUlEQVR42mOUOyHHgA0wMeAAg1MCANAgARQp/SkaAAAAAElFTkSuQmCC",
 ]
-_BASE64_IMAGES = {"items": {"type": "string", "format": "byte"}}
+_BASE64_IMAGES: JsonDict = {"items": {"type": "string", "format": "byte"}}
 
 
-def _form_fields(schema: dict) -> None:
-    """A form field is sent or left out, never null: its schema names its type alone."""
-    for prop in schema["properties"].values():
+def _form_fields(schema: JsonDict) -> None:
+    """A form field is sent or left out, never null: its schema names its type alone (an
+    optional field's `anyOf: [type, null]` becomes the type, and the null default goes)."""
+    properties = schema["properties"]
+    assert isinstance(properties, dict)
+    for prop in properties.values():
+        assert isinstance(prop, dict)
         prop.pop("default", None)
+        branches = prop.get("anyOf")
+        if isinstance(branches, list) and {"type": "null"} in branches:
+            types = [b for b in branches if b != {"type": "null"}]
+            if len(types) == 1 and isinstance(types[0], dict):
+                del prop["anyOf"]
+                prop.update(types[0])
 
 
 _FORM = ConfigDict(extra="forbid", json_schema_extra=_form_fields)
@@ -158,20 +169,20 @@ class AssessForm(BaseModel):
 
     model_config = _FORM
 
-    instruction: str = Field(
+    instruction: str | None = Field(
         None,
         description="The task (may come from the .npz instead).",
         examples=["pick up the red ball, then open the door"],
     )
-    actions: str = Field(
+    actions: str | None = Field(
         None, description=_ACTIONS_TEXT + " (May come from the .npz instead.)", examples=['["MoveAhead","Pickup"]']
     )
-    frames: list[bytes] = Field(None, description="One PNG/JPEG file part per frame, in order (T+1 for T actions).")
-    video: bytes = Field(None, description="One video; every decoded frame is one I_t.")
-    trajectory: bytes = Field(
+    frames: list[bytes] | None = Field(None, description="One PNG/JPEG file part per frame, in order (T+1 for T actions).")
+    video: bytes | None = Field(None, description="One video; every decoded frame is one I_t.")
+    trajectory: bytes | None = Field(
         None, description=".npz with frames uint8 [T+1,H,W,3], actions [T] str, optional instruction."
     )
-    options: Json[Options] = Field(
+    options: Json[Options] | None = Field(
         None,
         description=_OPTIONS_TEXT,
         examples=['{"segment_length": 10, "use_actions": true, "use_timesteps": true, "metadata": {"run": "demo"}}'],
@@ -196,7 +207,7 @@ class StreamOpenForm(BaseModel):
     model_config = _FORM
 
     instruction: str = Field(description="The task the agent was given.", examples=["go to the red ball"])
-    options: Json[Options] = Field(None, description=_OPTIONS_TEXT, examples=['{"segment_length": 10}'])
+    options: Json[Options] | None = Field(None, description=_OPTIONS_TEXT, examples=['{"segment_length": 10}'])
 
 
 class StepsJSON(BaseModel):
@@ -218,7 +229,7 @@ class StepsForm(BaseModel):
     model_config = _FORM
 
     frames: list[bytes] = Field(description="One PNG/JPEG file part per frame, in order.")
-    actions: str = Field(None, description=_ACTIONS_TEXT, examples=['["MoveAhead"]'])
+    actions: str | None = Field(None, description=_ACTIONS_TEXT, examples=['["MoveAhead"]'])
 
 
 REQUEST_MODELS: tuple[type[BaseModel], ...] = (
