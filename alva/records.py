@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 from redis import Redis
 from rq import Queue, Retry
@@ -55,14 +55,18 @@ COMPARE_FAILURE = "worker.compare.on_compare_failure"
 # --- decoding ------------------------------------------------------------------------------------
 
 
-def _text(value: Any) -> str | None:
-    if value is None:
-        return None
+def _str(value: Any) -> str:
+    """A Redis reply that is present (a hash's field or value, a key) as text."""
     return value.decode() if isinstance(value, bytes) else str(value)
 
 
+def _text(value: Any) -> str | None:
+    """A Redis reply that may be missing (nil) as text, or None."""
+    return None if value is None else _str(value)
+
+
 def _decode_hash(raw: dict) -> dict[str, str]:
-    return {_text(k): _text(v) for k, v in raw.items()}
+    return {_str(k): _str(v) for k, v in raw.items()}
 
 
 # --- the job graph -------------------------------------------------------------------------------
@@ -194,7 +198,7 @@ class Progress:
     """What POST /compare checks of an assessment: its meta, status, and each segment's (status, error)."""
 
     meta: dict
-    status: str
+    status: str | None
     segments: list[tuple[str | None, str | None]]
 
 
@@ -242,7 +246,7 @@ def assemble(assessment_hash: dict, segment_hashes: list[dict]) -> dict[str, Any
     meta = json.loads(a["meta"])
     result = json.loads(a["result"]) if a.get("result") else {}
     segments = []
-    for (k, (start, end)), raw in zip(enumerate(meta["segments"]), segment_hashes):
+    for (k, (start, end)), raw in zip(enumerate(meta["segments"]), segment_hashes, strict=True):
         s = _decode_hash(raw)
         latency = s.get("latency_s")
         segments.append(
@@ -280,7 +284,7 @@ def assemble(assessment_hash: dict, segment_hashes: list[dict]) -> dict[str, Any
 
 def final_counts(redis: Redis, keys: Keys) -> dict[str, int]:
     """Assessments by final status, since the counts began (for /metrics)."""
-    return {_text(status): int(count) for status, count in redis.hgetall(keys.final_stats).items()}
+    return {_str(status): int(count) for status, count in redis.hgetall(keys.final_stats).items()}
 
 
 def all_statuses(redis: Redis, keys: Keys) -> dict[str, str]:
@@ -288,7 +292,7 @@ def all_statuses(redis: Redis, keys: Keys) -> dict[str, str]:
     bench/soak.py, not for a request path)."""
     statuses = {}
     for key in redis.scan_iter(match=keys.assessment("*"), count=1000):
-        aid = _text(key)[len(keys.assessment("")) :]
+        aid = _str(key)[len(keys.assessment("")) :]
         if ":" not in aid:  # not a frames or segment key
             statuses[aid] = _text(redis.hget(key, "status")) or "?"
     return statuses
@@ -361,8 +365,8 @@ def _expired_result(settings: Settings) -> str:
             "provider": None,
             "model": None,
             "prompt_version": None,
-            "error": f"stream expired after {settings.stream_idle_s} s without an append (ALVA_STREAM_IDLE_S); its frames "
-            "were deleted: open a new stream and send the episode again",
+            "error": f"stream expired after {settings.stream_idle_s} s without an append (ALVA_STREAM_IDLE_S); "
+            "its frames were deleted: open a new stream and send the episode again",
             "finished_at": utcnow(),
         }
     )
@@ -488,7 +492,8 @@ def mark_assessment_running(redis: Redis, keys: Keys, aid: str, provider: str, m
 
 def read_frames(redis: Redis, keys: Keys, aid: str, start: int, end: int) -> list[bytes]:
     """The encoded frames start..end (inclusive); empty when they are gone."""
-    return redis.lrange(keys.frames(aid), start, end)
+    # bytes: the connections do not decode replies (redis's stubs cannot know that).
+    return cast("list[bytes]", redis.lrange(keys.frames(aid), start, end))
 
 
 def segment_started(redis: Redis, keys: Keys, aid: str, index: int, image_format: str, ttl: int) -> None:
@@ -595,7 +600,7 @@ def read_summaries(redis: Redis, keys: Keys, aid: str) -> tuple[dict, list[tuple
         summary = redis.hget(keys.segment(aid, k), "summary")
         if summary is None:
             raise LookupError(f"assessment {aid}: segment {k} has no summary")
-        segments.append((start, end, summary.decode()))
+        segments.append((start, end, _str(summary)))
     return meta, segments
 
 
@@ -671,4 +676,4 @@ def unregister_worker_vlm(redis: Redis, keys: Keys, worker_name: str) -> None:
 
 def worker_vlms(redis: Redis, keys: Keys, live: set[str]) -> list[str]:
     """The distinct "provider:model" of the workers named in `live`."""
-    return sorted({_text(v) for name, v in redis.hgetall(keys.worker_vlms).items() if _text(name) in live})
+    return sorted({_str(v) for name, v in redis.hgetall(keys.worker_vlms).items() if _str(name) in live})
