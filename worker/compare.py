@@ -17,14 +17,13 @@ import logging
 import time
 
 from redis import Redis
-from rq import get_current_job
 from rq.job import Job
 
 from alva import records
 from alva.settings import get_settings
 from alva.store import Keys
 from prompts import DEFAULT_SCENE
-from worker.jobs import failure_reason, safe_prompt_version, will_run_again
+from worker.jobs import current_connection, failure_reason, safe_prompt_version, will_run_again
 from worker.prompts import compare_prompt, prompt_version
 from worker.vlm import get_vlm
 
@@ -40,7 +39,7 @@ def parse_preference(response: str) -> str | None:
 def compare_pair(comparison_id: str) -> dict:
     """The job: one text-only VLM call over both trajectories' summaries."""
     settings = get_settings()
-    redis = get_current_job().connection
+    redis = current_connection()
     keys = Keys(settings.key_prefix)
     meta = records.read_comparison_meta(redis, keys, comparison_id)
     if meta is None:

@@ -81,9 +81,17 @@ def _answer(
     return answer, round(time.perf_counter() - began, 4), False, images[0] if images else None
 
 
+def current_connection() -> Redis:
+    """The Redis of the RQ job that is running (the job functions run only inside one)."""
+    job = get_current_job()
+    if job is None:
+        raise RuntimeError("no current RQ job: this function runs only as an RQ job, in a worker")
+    return job.connection
+
+
 def _context() -> tuple[Redis, Keys, int]:
     settings = get_settings()
-    return get_current_job().connection, Keys(settings.key_prefix), settings.data_ttl_s
+    return current_connection(), Keys(settings.key_prefix), settings.data_ttl_s
 
 
 def _meta(redis: Redis, keys: Keys, aid: str) -> dict:
@@ -143,7 +151,7 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
         settings.vlm_max_tokens_stage1,
         options.get("cache", True),
     )
-    if cached:
+    if cached and image is not None:  # a Stage-1 cache hit always has its image (see _answer)
         records.store_composite(redis, keys, assessment_id, index, image, ttl)
     records.segment_done(redis, keys, assessment_id, index, summary, latency, cached)
     log.info(
@@ -170,9 +178,12 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
             status = job.get_status()
         except NoSuchJobError:
             job, status = None, None
-        if status == JobStatus.FINISHED:
+        if job is not None and status == JobStatus.FINISHED:
+            result = job.return_value()
+            if result is None:
+                raise LookupError(f"assessment {assessment_id}: the result of Stage-1 job {job_id} is gone from Redis")
             start, end = meta["segments"][k]
-            summaries.append((start, end, job.return_value()["summary"]))
+            summaries.append((start, end, result["summary"]))
         else:
             reason = records.segment_error(redis, keys, assessment_id, k)
             failures.append(f"segment {k}: {reason or f'Stage-1 job ended {status}'}")
