@@ -20,11 +20,12 @@
 
 from __future__ import annotations
 
+import logging
 import threading
 from datetime import timedelta
 
 from redis.exceptions import RedisError
-from rq import SimpleWorker, Worker
+from rq import Queue, SimpleWorker, Worker
 from rq.exceptions import StopRequested
 from rq.timeouts import TimerDeathPenalty
 from rq.utils import now
@@ -47,6 +48,9 @@ class JobHandedBack(BaseException):
 
 class AlvaWorkerMixin:
     heartbeat_s: float = 10.0
+    # Set by the RQ Worker this is mixed into (declared for the type checker).
+    queues: list[Queue]
+    log: logging.Logger
 
     def subscribe(self):
         self.pubsub = self.connection.pubsub()

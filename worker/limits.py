@@ -35,7 +35,9 @@ redis.call('ZREMRANGEBYSCORE', inflight, '-inf', now)
 redis.call('ZREMRANGEBYSCORE', window, '-inf', now - window_s)
 if cap > 0 and redis.call('ZCARD', inflight) >= cap then return 'concurrency' end
 if rpm > 0 and redis.call('ZCARD', window) >= rpm then return 'rpm' end
-if cap > 0 then redis.call('ZADD', inflight, now + lease, token); redis.call('EXPIRE', inflight, math.ceil(lease) + margin_s) end
+if cap > 0 then
+  redis.call('ZADD', inflight, now + lease, token); redis.call('EXPIRE', inflight, math.ceil(lease) + margin_s)
+end
 if rpm > 0 then redis.call('ZADD', window, now, token); redis.call('EXPIRE', window, window_s + margin_s) end
 return 'ok'
 """

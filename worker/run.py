@@ -19,7 +19,7 @@ from alva import records
 from alva.logs import configure_logging
 from alva.settings import Settings
 from alva.store import Keys
-from worker.classes import AlvaForkWorker, AlvaSimpleWorker, AlvaThreadWorker
+from worker.classes import AlvaForkWorker, AlvaSimpleWorker, AlvaThreadWorker, AlvaWorkerMixin
 from worker.vlm import get_vlm
 
 log = logging.getLogger("alva.worker")
@@ -42,6 +42,7 @@ def run_worker(settings: Settings, burst: bool = False, threads: int = 1) -> Non
     vlm = get_vlm()  # fail fast on a bad configuration; a local model loads here, once
     redis = Redis.from_url(settings.redis_url)
     keys = Keys(settings.key_prefix)
+    worker_class: type[AlvaWorkerMixin]
     if threads > 1:
         worker_class = AlvaThreadWorker
     else:
@@ -117,7 +118,7 @@ def _run_threads(make, threads: int, redis: Redis, keys: Keys, label: str, burst
     """Run workers in threads; the first SIGTERM/SIGINT lets each finish its job, the second hands
     the running jobs back to their queues and exits at once."""
     stopping = threading.Event()
-    slots = [{} for _ in range(threads)]
+    slots: list[dict] = [{} for _ in range(threads)]
     signals = 0
 
     def current():
