@@ -177,7 +177,9 @@ class AssessForm(BaseModel):
     actions: str | None = Field(
         None, description=_ACTIONS_TEXT + " (May come from the .npz instead.)", examples=['["MoveAhead","Pickup"]']
     )
-    frames: list[bytes] | None = Field(None, description="One PNG/JPEG file part per frame, in order (T+1 for T actions).")
+    frames: list[bytes] | None = Field(
+        None, description="One PNG/JPEG file part per frame, in order (T+1 for T actions)."
+    )
     video: bytes | None = Field(None, description="One video; every decoded frame is one I_t.")
     trajectory: bytes | None = Field(
         None, description=".npz with frames uint8 [T+1,H,W,3], actions [T] str, optional instruction."

@@ -12,16 +12,17 @@ running pixel total, so ALVA_MAX_TOTAL_PIXELS holds for the whole stream however
 arrive) and the jobs of newly full segments are written together, or not at all (409 on a
 concurrent append).
 
-Open streams are bounded in number and in idle time (the scripts are alva/records.py's). `{p}:streams:open` is a sorted set of the
-open streams by the time of their last append. Opening one runs a Lua script that first expires
-the oldest idle ones (at most SWEEP_BATCH per call, so the script stays short), then refuses
-with 429 if ALVA_MAX_OPEN_STREAMS are still open, else creates the stream. A stream idle past
-ALVA_STREAM_IDLE_S ends `failed` with an error saying it expired, its frames deleted (its
-segments' summaries stay until the data TTL); an append or close to it answers 410. An append or
-a close first expires its own stream if it has been idle too long, so the rule holds even when
-no one opens a stream, and each API process sweeps every ALVA_STREAM_IDLE_S / 4 (at most 30 s),
-so a GET of a stream nobody touches shows it expired soon after. Expiring changes the record, so an append racing with it fails its WATCH
-(409) and its retry sees the 410.
+Open streams are bounded in number and in idle time (the scripts are alva/records.py's).
+`{p}:streams:open` is a sorted set of the open streams by the time of their last append. Opening
+one runs a Lua script that first expires the oldest idle ones (at most SWEEP_BATCH per call, so
+the script stays short), then refuses with 429 if ALVA_MAX_OPEN_STREAMS are still open, else
+creates the stream. A stream idle past ALVA_STREAM_IDLE_S ends `failed` with an error saying it
+expired, its frames deleted (its segments' summaries stay until the data TTL); an append or
+close to it answers 410. An append or a close first expires its own stream if it has been idle
+too long, so the rule holds even when no one opens a stream, and each API process sweeps every
+ALVA_STREAM_IDLE_S / 4 (at most 30 s), so a GET of a stream nobody touches shows it expired soon
+after. Expiring changes the record, so an append racing with it fails its WATCH (409) and its
+retry sees the 410.
 """
 
 from __future__ import annotations
@@ -80,8 +81,11 @@ def open_stream(
             idempotency.stored(opened) if idempotency else "",
         )
     if outcome == "replay":
+        # The script replays only under an idempotency key, with the answer stored there.
+        assert idempotency is not None and answer is not None
         return idempotency.replay(answer), True
     if outcome == "full":
+        assert answer is not None  # the oldest open stream's last-append time
         wait = max(1, math.ceil(float(answer) + settings.stream_idle_s - now))
         raise TooManyStreams(
             f"{settings.max_open_streams} streams are open (ALVA_MAX_OPEN_STREAMS); close finished ones "
@@ -144,7 +148,8 @@ def append_steps(redis: Redis, settings: Settings, aid: str, frames: list[Frame]
             num_frames = meta["num_frames"] + len(frames)
             if num_frames > settings.max_frames:
                 raise PayloadTooLarge(
-                    f"frames: the stream would hold {num_frames} frames, over the limit of {settings.max_frames} (ALVA_MAX_FRAMES)"
+                    f"frames: the stream would hold {num_frames} frames, "
+                    f"over the limit of {settings.max_frames} (ALVA_MAX_FRAMES)"
                 )
             pixels = meta.get("pixels", 0) + width * height * len(frames)
             if pixels > settings.max_total_pixels:

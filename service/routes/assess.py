@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
@@ -21,7 +22,7 @@ from service.waiters import long_poll
 router = APIRouter(tags=["assessments"])
 log = logging.getLogger("alva.api")
 
-ERRORS = {
+ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorOut, "description": text}
     for code, text in {
         401: "Missing or wrong API key (when ALVA_API_KEY is set).",

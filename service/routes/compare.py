@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import uuid
+from typing import Any
 
 from fastapi import APIRouter, Header, Query, Response
 from starlette.concurrency import run_in_threadpool
@@ -26,12 +27,13 @@ from service.waiters import long_poll
 router = APIRouter(tags=["comparisons"])
 
 
-_POST_ERRORS = {
+_POST_ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorOut, "description": text}
     for code, text in {
         401: "Missing or wrong API key (when ALVA_API_KEY is set).",
         404: "`a` or `b` names no assessment (never existed, or expired).",
-        409: "An assessment's Stage-1 summaries are not all ready (retry later), or one of its segments failed (never).",
+        409: "An assessment's Stage-1 summaries are not all ready (retry later), "
+        "or one of its segments failed (never).",
         422: "Malformed body or metadata, `a` equal to `b`, the two assessments have different instructions, "
         "scenes or use_timesteps, or an `Idempotency-Key` already used for another request.",
         503: "The queue (Redis) cannot be reached; nothing was stored.",
@@ -49,7 +51,8 @@ def _check_summaries(redis, keys: Keys, field: str, aid: str) -> dict:
     meta, segments = progress.meta, progress.segments
     if progress.status == records.OPEN or not meta["segments"]:
         raise NotReady(
-            f"{field}: assessment {aid} is an open stream; close it (POST /assess/{aid}/close) and retry once its segments are summarised"
+            f"{field}: assessment {aid} is an open stream; close it (POST /assess/{aid}/close) "
+            "and retry once its segments are summarised"
         )
     failed = [(k, err) for k, (status, err) in enumerate(segments) if status == "failed"]
     if failed:

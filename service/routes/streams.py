@@ -8,6 +8,7 @@ import binascii
 import json
 import logging
 from contextlib import asynccontextmanager, suppress
+from typing import Any
 
 from fastapi import APIRouter, Header, Request, Response
 from redis.exceptions import RedisError
@@ -65,7 +66,7 @@ async def sweeper(app):
 
 
 router = APIRouter(tags=["streaming"], lifespan=sweeper)
-STREAM_ERRORS = {
+STREAM_ERRORS: dict[int | str, dict[str, Any]] = {
     **ERRORS,
     404: {"model": ErrorOut, "description": "Unknown id."},
     409: {
@@ -105,13 +106,13 @@ async def _fields(request: Request, settings) -> dict:
                 ) from None
             raise InvalidTrajectory(f"body: malformed form ({message})") from None
         try:
-            data: dict = {}
+            fields: dict = {}
             for key, value in form.multi_items():
                 if isinstance(value, UploadFile):
-                    data.setdefault(key, []).append(await value.read())
+                    fields.setdefault(key, []).append(await value.read())
                 else:
-                    data[key] = value
-            return data
+                    fields[key] = value
+            return fields
         finally:
             await form.close()
     raise UnsupportedMediaType(
