@@ -33,7 +33,7 @@ def _settings_with(provider: str | None):
         return get_settings()
     except Exception as exc:  # pydantic's message names the variable
         typer.echo(f"alva: bad configuration: {exc}", err=True)
-        raise typer.Exit(2)
+        raise typer.Exit(2) from None
 
 
 def _require_provider(settings) -> None:
@@ -78,7 +78,8 @@ def up(
         supervisor.start("api", me + ["serve", "--host", host, "--port", str(port)], env)
         supervisor.start("workers", me + ["worker", "-n", str(workers)], env)
         typer.echo(
-            f"alva: API at http://{host}:{port} (docs at /docs), {workers} worker(s), VLM provider {settings.vlm_provider}. Ctrl-C stops."
+            f"alva: API at http://{host}:{port} (docs at /docs), {workers} worker(s), "
+            f"VLM provider {settings.vlm_provider}. Ctrl-C stops."
         )
         code = supervisor.wait()
     finally:
@@ -148,7 +149,7 @@ def worker(
             run_worker(settings, burst=burst, threads=threads or settings.worker_threads)
         except VLMError as exc:
             typer.echo(f"alva: {exc}", err=True)
-            raise typer.Exit(2)
+            raise typer.Exit(2) from None
         return
     from alva.processes import Supervisor
 
@@ -296,7 +297,7 @@ def ready(
         response = httpx.get(url.rstrip("/") + "/readyz", headers=headers, timeout=timeout)
     except httpx.HTTPError as exc:
         typer.echo(f"not ready: {url} cannot be reached ({exc})", err=True)
-        raise typer.Exit(1)
+        raise typer.Exit(1) from None
     body = response.json() if response.headers.get("content-type", "").startswith("application/json") else {}
     if response.status_code != 200:
         typer.echo(f"not ready: HTTP {response.status_code}: {body.get('detail', response.text)}", err=True)

@@ -60,8 +60,8 @@ class Idempotency:
             return None
         if not 0 < len(header) <= MAX_IDEMPOTENCY_KEY_CHARS or not (header.isascii() and header.isprintable()):
             raise InvalidTrajectory(
-                f"{IDEMPOTENCY_HEADER}: send 1 to {MAX_IDEMPOTENCY_KEY_CHARS} printable ASCII characters (e.g. a UUID), "
-                "the same for every retry of one request"
+                f"{IDEMPOTENCY_HEADER}: send 1 to {MAX_IDEMPOTENCY_KEY_CHARS} printable ASCII characters "
+                "(e.g. a UUID), the same for every retry of one request"
             )
         digest = hashlib.sha256()
         for part in parts:
@@ -78,8 +78,9 @@ class Idempotency:
         first = json.loads(raw)
         if first["fingerprint"] != self.fingerprint:
             raise IdempotencyMismatch(
-                f"{IDEMPOTENCY_HEADER}: this key was already used for a different request (id {first['response']['id']}); "
-                "send a new key for a new request, or the same body to get the first one's answer"
+                f"{IDEMPOTENCY_HEADER}: this key was already used for a different request "
+                f"(id {first['response']['id']}); send a new key for a new request, "
+                "or the same body to get the first one's answer"
             )
         return first["response"]
 
@@ -118,7 +119,9 @@ def create_assessment(
 ) -> tuple[dict, bool]:
     """Store a checked trajectory and enqueue its jobs; returns (the 202 body, replayed)."""
     aid = uuid.uuid4().hex
-    segments = split_segments(len(trajectory.frames), trajectory.options.segment_length)
+    segment_length = trajectory.options.segment_length
+    assert segment_length is not None  # a Trajectory's options are checked: the default is filled in
+    segments = split_segments(len(trajectory.frames), segment_length)
     first = trajectory.frames[0]
     meta = new_meta(aid, trajectory.instruction, trajectory.options, [first.width, first.height]) | {
         "actions": trajectory.actions,

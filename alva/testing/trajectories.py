@@ -33,10 +33,10 @@ def png_bytes(frame: np.ndarray) -> bytes:
 def npz_bytes(frames: np.ndarray, actions: list[str], instruction: str | None = "pick up the ball") -> bytes:
     """An upload in the `.npz` form: `frames`, `actions` and (unless None) `instruction`."""
     buf = io.BytesIO()
-    arrays = {"frames": frames, "actions": np.array(actions, dtype=str)}
-    if instruction is not None:
-        arrays["instruction"] = np.array(instruction)
-    np.savez_compressed(buf, **arrays)
+    if instruction is None:
+        np.savez_compressed(buf, frames=frames, actions=np.array(actions, dtype=str))
+    else:
+        np.savez_compressed(buf, frames=frames, actions=np.array(actions, dtype=str), instruction=np.array(instruction))
     return buf.getvalue()
 
 
