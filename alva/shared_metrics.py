@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import cast
 
 from prometheus_client.core import CounterMetricFamily, HistogramMetricFamily
 from redis import Redis
@@ -88,22 +90,24 @@ class SharedMetrics:
         except RedisError as exc:
             log.warning("metric %s not recorded: %s", metric.name, exc)
 
-    def collect(self):
+    def collect(self) -> Iterator[CounterMetricFamily | HistogramMetricFamily]:
         """Prometheus metric families of everything recorded (for the API's collector)."""
         for metric in ALL:
-            raw = {k.decode(): v.decode() for k, v in self.redis.hgetall(self.key(metric)).items()}
+            # bytes: the connection does not decode replies (redis's stubs cannot know that).
+            stored = cast("dict[bytes, bytes]", self.redis.hgetall(self.key(metric)))
+            raw = {k.decode(): v.decode() for k, v in stored.items()}
             if metric.kind == "counter":
                 family = CounterMetricFamily(metric.name, metric.help, labels=metric.labels)
                 for field, value in raw.items():
                     family.add_metric(json.loads(field), float(value))
                 yield family
                 continue
-            family = HistogramMetricFamily(metric.name, metric.help, labels=metric.labels)
+            histogram = HistogramMetricFamily(metric.name, metric.help, labels=metric.labels)
             series: dict[str, dict[str, str]] = {}
             for field, value in raw.items():
                 labels, _, part = field.rpartition("|")
                 series.setdefault(labels, {})[part] = value
             for labels, parts in series.items():
                 buckets = [(str(le) if le != float("inf") else "+Inf", float(parts.get(str(le), 0))) for le in BUCKETS]
-                family.add_metric(json.loads(labels), buckets, float(parts.get("sum", 0)))
-            yield family
+                histogram.add_metric(json.loads(labels), buckets, float(parts.get("sum", 0)))
+            yield histogram

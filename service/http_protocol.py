@@ -39,7 +39,7 @@ class HeadTimeoutMixin:
     loop: asyncio.AbstractEventLoop
     cycle: Any  # the base protocol's RequestResponseCycle (h11 and httptools each have their own class), or None
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.header_timeout_s = get_settings().header_timeout_s
         self._head_timer: asyncio.TimerHandle | None = None

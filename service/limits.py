@@ -20,6 +20,7 @@ import logging
 import time
 
 from starlette.requests import ClientDisconnect
+from starlette.types import Receive, Scope, Send
 
 log = logging.getLogger("alva.api")
 
@@ -67,7 +68,7 @@ class BodyLimits:
         )
         await send({"type": "http.response.body", "body": body})
 
-    async def __call__(self, scope, receive, send):
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         length = dict(scope["headers"]).get(b"content-length")
