@@ -66,7 +66,7 @@ def _load(dataset: Path):
         return load_dataset(dataset)
     except (DatasetError, OSError, ValueError) as exc:
         _err(str(exc))
-        raise typer.Exit(EXIT_BAD)
+        raise typer.Exit(EXIT_BAD) from None
 
 
 def _need(what: str):
@@ -77,7 +77,7 @@ def _need(what: str):
         return importlib.import_module(what)
     except ImportError:
         _err(f"this command needs {what}: pip install 'alva[trainer]' (gymnasium, minigrid, matplotlib)")
-        raise typer.Exit(EXIT_BAD)
+        raise typer.Exit(EXIT_BAD) from None
 
 
 def _split_ints(text: str, what: str) -> list[int]:
@@ -123,8 +123,9 @@ def collect(
     from_checkpoints: Optional[list[Path]] = typer.Option(
         None,
         "--from-checkpoints",
-        help="The paper's data: roll out the policies a trainer run kept at several training stages (RUN_DIR/snapshots/, "
-        "or its checkpoint.pt), natural mix of outcomes. A run folder or a folder of run folders; repeatable. "
+        help="The paper's data: roll out the policies a trainer run kept at several training stages "
+        "(RUN_DIR/snapshots/, or its checkpoint.pt), natural mix of outcomes. "
+        "A run folder or a folder of run folders; repeatable. "
         "Without it: the balanced set of graded controllers.",
     ),
     per_workspace: int = typer.Option(
@@ -138,7 +139,8 @@ def collect(
     ),
     progress: Optional[bool] = Progress,
 ) -> None:
-    """Roll out controllers on the BabyAI workspaces (graded, balanced; or trained policies at several stages); write .npz files and labels."""
+    """Roll out controllers on the BabyAI workspaces (graded, balanced; or trained policies at several
+    stages); write .npz files and labels."""
     _need("minigrid")
     from evaluation.collect import collect as do_collect
     from evaluation.collect import collect_from_checkpoints, describe
@@ -174,7 +176,7 @@ def collect(
             )
     except ValueError as exc:
         _err(str(exc))
-        raise typer.Exit(EXIT_BAD)
+        raise typer.Exit(EXIT_BAD) from None
     typer.echo(f"{len(entries)} trajectories in {out}")
     typer.echo(describe(entries))
     for w in warnings:
@@ -193,7 +195,7 @@ def check(dataset: Path = typer.Argument(..., help="A data set folder.")) -> Non
             t = read_trajectory(ds.path(e))
         except Exception as exc:  # noqa: BLE001 - report whatever numpy says
             _err(f"{e['file']}: not a readable .npz ({exc})")
-            raise typer.Exit(EXIT_BAD)
+            raise typer.Exit(EXIT_BAD) from None
         frames, actions = t["frames"], t["actions"]
         if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype.name != "uint8":
             _err(f"{e['file']}: frames must be uint8 [T+1,H,W,3], got {frames.dtype} {frames.shape}")
@@ -452,7 +454,7 @@ def report_cmd(
         )
     except (FileNotFoundError, ValueError) as exc:
         _err(str(exc))
-        raise typer.Exit(EXIT_BAD)
+        raise typer.Exit(EXIT_BAD) from None
     typer.echo(f"report: {path}")
 
 
@@ -589,7 +591,7 @@ def reproduce(
         repro.run(stack_env)
     except ReproduceError as exc:
         _err(str(exc))
-        raise typer.Exit(EXIT_BAD)
+        raise typer.Exit(EXIT_BAD) from None
     except KeyboardInterrupt:
         _err("interrupted: rerun the same command to resume")
-        raise typer.Exit(EXIT_INTERRUPTED)
+        raise typer.Exit(EXIT_INTERRUPTED) from None

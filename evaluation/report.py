@@ -203,7 +203,7 @@ def fig_confusion(run: Run, metrics: dict, path: Path) -> None:
     plt = _plt()
     groups = list(metrics["per_workspace"].items()) + [("overall", metrics["overall"])]
     fig, axes = plt.subplots(1, len(groups), figsize=(2.6 * len(groups), 2.9), squeeze=False)
-    for ax, (name, m) in zip(axes[0], groups):
+    for ax, (name, m) in zip(axes[0], groups, strict=True):
         c = m["confusion"]
         grid = [[c["tp"], c["fn"]], [c["fp"], c["tn"]]]
         ax.imshow(grid, cmap="Blues", vmin=0, vmax=max(1, max(map(max, grid))))
@@ -340,7 +340,8 @@ def compute(runs: list[Run]) -> dict:
 
 
 def _provenance(runs: list[Run]) -> list[str]:
-    models, versions = Counter(), Counter()
+    models: Counter[str] = Counter()
+    versions: Counter[str] = Counter()
     for r in runs:
         for x in r.records:
             body = x.get("result") or {}
@@ -363,7 +364,7 @@ def _dataset_table(base: Run) -> str:
         counts.setdefault(label["workspace"], Counter())[o] += 1
         controllers[label.get("controller", "—")] += 1
     rows = [[ws, c["success"], c["partial"], c["failure"], sum(c.values())] for ws, c in sorted(counts.items())]
-    total = Counter()
+    total: Counter[str] = Counter()
     for c in counts.values():
         total.update(c)
     rows.append(["**all**", total["success"], total["partial"], total["failure"], sum(total.values())])
@@ -438,7 +439,7 @@ def _section_reliability(runs: list[Run], metrics: dict, base: Run, figures: dic
     ablation_runs = [r for r in runs if r.config.segment_length == base.config.segment_length]
     if len(ablation_runs) > 1:
         lines += [f"### Ablations (F = {base.config.segment_length})", ""]
-        rows = []
+        rows: list[list] = []
         for r in ablation_runs:
             m = metrics[r.name]["evaluative"]["overall"]
             rows.append(

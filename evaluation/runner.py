@@ -156,7 +156,8 @@ class RunStore:
                 )
             if info.get("dataset_fingerprint") != dataset.fingerprint():
                 notices.append(
-                    "the data set's index changed since this run started; trajectories already assessed keep their results"
+                    "the data set's index changed since this run started; "
+                    "trajectories already assessed keep their results"
                 )
                 info["dataset_fingerprint"] = dataset.fingerprint()
             if info.get("url") != url:
@@ -378,7 +379,7 @@ def _run_resumable(
                 with lock:
                     summary.timed_out += 1
                 return
-            if body == "stopped":
+            if isinstance(body, str):  # the only other str: "stopped"
                 return
             finish(item, rid, body, submitted_at, began)
 
