@@ -26,12 +26,14 @@ from __future__ import annotations
 import contextlib
 import io
 import string
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from minigrid.core.world_object import WorldObj
 from minigrid.envs.babyai.core.roomgrid_level import RoomGridLevel
 from minigrid.envs.babyai.core.verifier import (
     BeforeInstr,
@@ -95,18 +97,20 @@ class TwoStepLevel(RoomGridLevel):
     """A BabyAI level whose mission is `BeforeInstr(a, b)`: two ordered sub-tasks."""
 
     def __init__(self, spec: WorkspaceSpec, **kwargs):
-        self.spec = spec
+        # not `self.spec`: gymnasium.Env.spec is the registry EnvSpec
+        self.workspace = spec
         super().__init__(
             room_size=spec.room_size, num_rows=1, num_cols=spec.num_cols, max_steps=spec.max_steps, **kwargs
         )
 
     # BabyAI's level generator loops on rejection; we build valid layouts directly.
     def gen_mission(self):
-        getattr(self, "_gen_" + self.spec.kind)()
+        getattr(self, "_gen_" + self.workspace.kind)()
 
-    def _objects(self, i: int, n: int, exclude: set[tuple[str, str]] = frozenset(), kinds=("key", "ball", "box")):
+    def _objects(self, i: int, n: int, exclude: Iterable[tuple[str, str]] = frozenset(), kinds=("key", "ball", "box")):
         """n objects of distinct (type, color) in room (i, 0), none matching `exclude`."""
-        objs, seen = [], set(exclude)
+        objs: list[WorldObj] = []
+        seen = set(exclude)
         while len(objs) < n:
             kind = self._rand_elem(list(kinds))
             color = self._rand_color()
@@ -118,7 +122,7 @@ class TwoStepLevel(RoomGridLevel):
         return objs
 
     def _gen_pickup_putnext(self):
-        objs = self._objects(0, self.spec.num_objs)
+        objs = self._objects(0, self.workspace.num_objs)
         self.place_agent(0, 0)
         while True:
             a, b = self._rand_subset(objs, 2)
@@ -127,7 +131,7 @@ class TwoStepLevel(RoomGridLevel):
         self.instrs = BeforeInstr(PickupInstr(_desc(a)), PutNextInstr(_desc(a), _desc(b)))
 
     def _gen_goto_pickup(self):
-        objs = self._objects(0, self.spec.num_objs)
+        objs = self._objects(0, self.workspace.num_objs)
         self.place_agent(0, 0)
         a, b = self._rand_subset(objs, 2)
         self.instrs = BeforeInstr(GoToInstr(_desc(a)), PickupInstr(_desc(b)))
@@ -135,16 +139,16 @@ class TwoStepLevel(RoomGridLevel):
     def _gen_open_pickup(self):
         door, _ = self.add_door(0, 0, door_idx=0, locked=False)
         target = self._objects(1, 1, kinds=("key", "ball"))[0]
-        self._objects(1, self.spec.num_objs - 1, exclude={(target.type, target.color)})
-        self._objects(0, self.spec.num_objs, exclude={(target.type, target.color)})
+        self._objects(1, self.workspace.num_objs - 1, exclude={(target.type, target.color)})
+        self._objects(0, self.workspace.num_objs, exclude={(target.type, target.color)})
         self.place_agent(0, 0)
         self.instrs = BeforeInstr(OpenInstr(_desc(door)), PickupInstr(_desc(target)))
 
     def _gen_key_unlock(self):
         door, _ = self.add_door(0, 0, door_idx=0, locked=True)
         key, _ = self.add_object(0, 0, "key", door.color)
-        self._objects(0, self.spec.num_objs - 1, exclude={("key", door.color)}, kinds=("ball", "box"))
-        self._objects(1, self.spec.num_objs, exclude={("key", door.color)})
+        self._objects(0, self.workspace.num_objs - 1, exclude={("key", door.color)}, kinds=("ball", "box"))
+        self._objects(1, self.workspace.num_objs, exclude={("key", door.color)})
         self.place_agent(0, 0)
         self.instrs = BeforeInstr(PickupInstr(_desc(key)), OpenInstr(_desc(door)))
 
@@ -309,7 +313,8 @@ def bot_solve(
 def _search(start: int, workspace: str, count: int = 10) -> list[int]:
     """Seeds (from `start`) of layouts the bot solves in at most half the step limit."""
     env = BabyAIWorkspaceEnv(workspace, render_rgb=False)
-    found, seed = [], start
+    found: list[int] = []
+    seed = start
     while len(found) < count and seed < start + 1000:
         env.task_seeds = (seed,)
         env.num_tasks = 1

@@ -26,10 +26,12 @@ import os
 import time
 from collections import Counter
 from pathlib import Path
+from typing import SupportsFloat, cast
 
 import gymnasium as gym
 import numpy as np
 import torch
+from gymnasium import spaces
 
 from .buffer import Episode, ReplayBuffer
 from .config import TrainConfig, config_from_dict
@@ -104,8 +106,9 @@ def action_names_of(env: gym.Env) -> list[str]:
         names = None
     if names is None:
         raise ValueError("the env must expose `action_names` (one readable name per discrete action)")
-    if len(names) != env.action_space.n:
-        raise ValueError(f"{len(names)} action names for {env.action_space.n} actions")
+    n = cast(spaces.Discrete, env.action_space).n  # the trainer's envs have discrete actions
+    if len(names) != n:
+        raise ValueError(f"{len(names)} action names for {n} actions")
     return list(names)
 
 
@@ -116,10 +119,10 @@ def num_tasks_of(env: gym.Env) -> int | None:
         return None
 
 
-def success_of(info: dict, reward: float, terminated: bool) -> bool:
+def success_of(info: dict, reward: SupportsFloat, terminated: bool) -> bool:
     if "success" in info:
         return bool(info["success"])
-    return bool(terminated and reward > 0)
+    return bool(terminated and float(reward) > 0)
 
 
 class EpisodeRecorder:
@@ -127,7 +130,9 @@ class EpisodeRecorder:
 
     def __init__(self, spec: FeatureSpec, keep_frames: bool, streamer=None):
         self.spec, self.keep_frames = spec, keep_frames
-        self.streamer, self.names, self.token = streamer, None, None  # streaming to the evaluator, if any
+        # streaming to the evaluator, if any (the trainer sets `names` before the first step)
+        self.streamer, self.token = streamer, None
+        self.names: list[str] = []
         self.feats: list[np.ndarray] = []
         self.dirs: list[int] = []
         self.actions: list[int] = []
@@ -180,7 +185,7 @@ def contexts(
     """The acting batch: each recorder's last L steps (left-padded), as the buffer samples them."""
     B = len(recs)
     shape = recs[0].spec.shape
-    feats = np.zeros((B, L, *shape), recs[0].spec.dtype)
+    feats: np.ndarray = np.zeros((B, L, *shape), recs[0].spec.dtype)
     direction = np.zeros((B, L), np.int64)
     prev = np.full((B, L), num_actions, np.int64)
     mask = np.zeros((B, L), bool)
@@ -241,6 +246,8 @@ class Trainer:
         if self.spec.encoder == "resnet18":
             from .resnet import FrozenResNet18
 
+            if not cfg.encoder_weights:  # validate() refuses obs=rgb without weights
+                raise ValueError("--obs rgb needs --encoder-weights PATH")
             self.frame_encoder = FrozenResNet18.from_file(cfg.encoder_weights)
         self.featurize = Featurizer(self.spec, self.frame_encoder)
         self.action_names = action_names_of(self.envs[0])
@@ -288,12 +295,13 @@ class Trainer:
         if cfg.demos_per_task <= 0 or self.demos_done:
             self.demos_done = True
             return
+        from .envs import BabyAIWorkspaceEnv, bot_solve
+
         env = self.envs[0].unwrapped
-        if not hasattr(env, "bot"):
+        if not isinstance(env, BabyAIWorkspaceEnv):  # the only envs with the BabyAI bot
             log.warning("the env has no bot: no demonstrations")
             self.demos_done = True
             return
-        from .envs import bot_solve
 
         tasks = range(self.num_tasks or 1)
         rec = EpisodeRecorder(self.spec, self.keep_frames)
@@ -309,7 +317,7 @@ class Trainer:
                     continue
                 feats, dirs = self.featurize(run["obs"])
                 rec.start(run["obs"][0], {"task": task}, (feats[0], dirs[0]))
-                for i, (a, o) in enumerate(zip(run["actions"], run["obs"][1:]), start=1):
+                for i, (a, o) in enumerate(zip(run["actions"], run["obs"][1:], strict=True), start=1):
                     rec.step(a, o, (feats[i], dirs[i]))
                 info = run["info"]
                 ep = self._finish(rec, info, bool(info.get("success")), demo=True)
@@ -393,7 +401,7 @@ class Trainer:
         success = [False] * len(jobs)
         subtasks = [0.0] * len(jobs)
         starts = []
-        for i, ((t, k), env) in enumerate(zip(jobs, self._eval_envs)):
+        for i, ((t, k), env) in enumerate(zip(jobs, self._eval_envs, strict=True)):
             if self.num_tasks:
                 starts.append(env.reset(seed=cfg.seed * EVAL_SEED_STRIDE + k, options={"task": t}))
             else:
@@ -409,9 +417,9 @@ class Trainer:
                 greedy=cfg.eval_greedy,
                 generator=gen,
             ).numpy()
-            steps = [self._eval_envs[i].step(int(a)) for i, a in zip(live, acts)]
+            steps = [self._eval_envs[i].step(int(a)) for i, a in zip(live, acts, strict=True)]
             feats, dirs = self.featurize([st[0] for st in steps])
-            for j, (i, a, (obs, r, term, trunc, info)) in enumerate(zip(live, acts, steps)):
+            for j, (i, a, (obs, r, term, trunc, info)) in enumerate(zip(live, acts, steps, strict=True)):
                 recs[i].step(int(a), obs, (feats[j], dirs[j]))
                 if term or trunc:
                     done[i] = True
@@ -528,7 +536,7 @@ class Trainer:
         seed0 = self.cfg.seed * TRAIN_SEED_STRIDE + self.next_uid
         starts = [env.reset(seed=seed0 + i) for i, env in enumerate(self.envs)]
         feats, dirs = self.featurize([obs for obs, _ in starts])
-        for i, (rec, (obs, info)) in enumerate(zip(recs, starts)):
+        for i, (rec, (obs, info)) in enumerate(zip(recs, starts, strict=True)):
             rec.start(obs, info, (feats[i], dirs[i]))
         return recs
 
@@ -581,10 +589,10 @@ class Trainer:
         cfg = self.cfg
         ctx = contexts(recs, cfg.context_len, self.num_actions, self.tokenizer)
         acts = self.agent.act(ctx, temperature=cfg.sample_temperature, generator=self.torch_gen).numpy()
-        steps = [env.step(int(a)) for env, a in zip(self.envs, acts)]
+        steps = [env.step(int(a)) for env, a in zip(self.envs, acts, strict=True)]
         feats, dirs = self.featurize([st[0] for st in steps])
         restarted = []
-        for i, (rec, a, (obs, r, term, trunc, info)) in enumerate(zip(recs, acts, steps)):
+        for i, (rec, a, (obs, r, term, trunc, info)) in enumerate(zip(recs, acts, steps, strict=True)):
             rec.step(int(a), obs, (feats[i], dirs[i]))
             self.env_steps += 1
             self.since_update += 1
