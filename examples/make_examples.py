@@ -4,7 +4,8 @@
 
 Each episode is reset with a fixed seed and played either by minigrid's BabyAI bot (it solves the
 task) or by seeded random actions (it does not). Frames are the full-grid RGB render (on levels of
-several rooms, cropped to the agent's starting room), resized to 224x224; actions get ALFRED-like names. See examples/README.md for the file formats.
+several rooms, cropped to the agent's starting room), resized to 224x224; actions get ALFRED-like
+names. See examples/README.md for the file formats.
 """
 
 from __future__ import annotations

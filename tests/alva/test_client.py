@@ -247,7 +247,7 @@ def test_backoff_honours_retry_after_on_503_and_429_and_is_bounded(scripted):
         assert alva.submit(npz)["id"] == "a" * 32
     times = [t for t, _ in handler.seen]
     assert len(times) == 3 and len({k for _, k in handler.seen}) == 1  # one Idempotency-Key for every retry
-    assert all(b - a >= 0.45 for a, b in zip(times, times[1:]))  # Retry-After, not the 0.01 s back-off
+    assert all(b - a >= 0.45 for a, b in zip(times, times[1:], strict=False))  # Retry-After, not the 0.01 s back-off
 
     handler.seen, handler.script = [], [(503, None)] * 10
     with Client(url, attempts=3, backoff_s=0.01) as alva, pytest.raises(Unreachable) as gone:

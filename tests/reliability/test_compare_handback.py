@@ -21,7 +21,7 @@ def test_cold_stop_during_a_comparison_hands_it_back(alva_stack, fake_vlm):
         worker = start_worker()
         with stack.client() as client:
             ids = []
-            for n in range(2):
+            for _ in range(2):
                 files = {"trajectory": ("t.npz", npz_bytes(make_frames(4), action_names(3), "compare these two"))}
                 r = client.post("/assess", files=files)
                 assert r.status_code == 202, r.text

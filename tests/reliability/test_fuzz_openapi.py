@@ -38,40 +38,45 @@ def test_no_input_makes_a_5xx_or_a_hang(fuzz_stack):
         f"{fuzz_stack.url}/openapi.json", wait_for_schema=10, headers={"Authorization": f"Bearer {KEY}"}
     )  # behind the key too
     failures, calls, operations = [], [], set()
+
+    def fuzzer(operation, mode):
+        """A hypothesis test of `operation` in `mode` (a factory: each gets its own pair)."""
+
+        @given(case=operation.as_strategy(generation_mode=mode))
+        @settings(
+            max_examples=FUZZ_EXAMPLES,
+            deadline=None,
+            derandomize=True,
+            database=None,
+            suppress_health_check=list(HealthCheck),
+            phases=[Phase.explicit, Phase.generate],
+        )
+        def fuzz(case):
+            began = time.monotonic()
+            try:
+                response = case.call(
+                    base_url=fuzz_stack.url,
+                    headers={"Authorization": f"Bearer {KEY}"},
+                    timeout=RESPONSE_BOUND_S + 5,
+                )
+            except Exception as exc:  # a reset or a timeout: the API hung up or hung
+                failures.append(f"{operation.label} ({mode.value}): {type(exc).__name__}: {exc}")
+                return
+            took = time.monotonic() - began
+            calls.append(response.status_code)
+            if response.status_code >= 500 or took > RESPONSE_BOUND_S:
+                failures.append(
+                    f"{operation.label} ({mode.value}): {response.status_code} in {took:.1f} s "
+                    f"for {case.as_curl_command()[:500]}"
+                )
+
+        return fuzz
+
     for result in schema.get_all_operations():
         operation = result.ok()
         for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
-
-            @given(case=operation.as_strategy(generation_mode=mode))
-            @settings(
-                max_examples=FUZZ_EXAMPLES,
-                deadline=None,
-                derandomize=True,
-                database=None,
-                suppress_health_check=list(HealthCheck),
-                phases=[Phase.explicit, Phase.generate],
-            )
-            def fuzz(case):
-                began = time.monotonic()
-                try:
-                    response = case.call(
-                        base_url=fuzz_stack.url,
-                        headers={"Authorization": f"Bearer {KEY}"},
-                        timeout=RESPONSE_BOUND_S + 5,
-                    )
-                except Exception as exc:  # a reset or a timeout: the API hung up or hung
-                    failures.append(f"{operation.label} ({mode.value}): {type(exc).__name__}: {exc}")
-                    return
-                took = time.monotonic() - began
-                calls.append(response.status_code)
-                if response.status_code >= 500 or took > RESPONSE_BOUND_S:
-                    failures.append(
-                        f"{operation.label} ({mode.value}): {response.status_code} in {took:.1f} s "
-                        f"for {case.as_curl_command()[:500]}"
-                    )
-
             try:
-                fuzz()
+                fuzzer(operation, mode)()
             except Unsatisfiable:  # no invalid input exists (e.g. GET /healthz has no parameters)
                 assert mode is GenerationMode.NEGATIVE
             operations.add(operation.label)

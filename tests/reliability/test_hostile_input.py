@@ -304,7 +304,10 @@ def json_body(
     import base64
 
     frames = json.dumps([base64.b64encode(png_bytes(f)).decode() for f in make_frames(2)])
-    return f'{{"instruction": {instruction}, "actions": {actions}, "frames": {frames}, "options": {{"metadata": {metadata_json}}}}}'.encode()
+    return (
+        f'{{"instruction": {instruction}, "actions": {actions}, "frames": {frames}, '
+        f'"options": {{"metadata": {metadata_json}}}}}'
+    ).encode()
 
 
 @pytest.mark.parametrize(

@@ -224,7 +224,6 @@ def test_npz_never_unpickles_and_checks_dtypes(client):
 def test_npz_zip_bomb_is_refused_before_loading(client):
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as z:
-        header = np.lib.format.header_data_from_array_1_0(np.zeros((1,), np.uint8))
         big = 40 * 4096 * 4096 * 3 + 65 * 1024 * 1024
         with z.open("frames.npy", "w", force_zip64=True) as f:
             chunk = bytes(16 * 1024 * 1024)

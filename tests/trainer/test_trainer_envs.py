@@ -77,7 +77,7 @@ def test_a_task_is_a_fixed_layout_and_mission(workspace):
 def test_step_limit_truncates_without_success():
     env = BabyAIWorkspaceEnv("KeyUnlock", render_rgb=False, max_steps=12)
     env.reset(options={"task": 0})
-    for t in range(12):
+    for _ in range(12):
         _, _, term, trunc, info = env.step(0)  # turning in place never finishes anything
     assert trunc and not term and not info["success"] and info["subtasks_done"] == 0
 

@@ -82,7 +82,7 @@ def test_fifty_actions_done_with_what_the_vlm_was_sent(stack, fake_vlm):
 
     stage1 = sorted(fake_vlm.stage_calls(1), key=lambda c: int(re.search(r"timesteps (\d+)", c.prompt).group(1)))
     assert len(stage1) == 6
-    for call, (start, end) in zip(stage1, [(0, 9), (9, 18), (18, 27), (27, 36), (36, 45), (45, 50)]):
+    for call, (start, end) in zip(stage1, [(0, 9), (9, 18), (18, 27), (27, 36), (36, 45), (45, 50)], strict=True):
         assert len(call.images) == 1 and call.images[0].startswith("data:image/jpeg;base64,")
         assert f"timesteps {start} to {end}" in call.prompt and "pick up the ball, then open the door" in call.prompt
         lines = re.findall(r"^- t=(\d+) -> t=(\d+): (\w+)$", call.prompt, flags=re.M)

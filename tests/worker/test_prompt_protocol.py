@@ -103,7 +103,7 @@ def composite_of(call) -> np.ndarray:
 def find(image: np.ndarray, frame: np.ndarray) -> list[tuple[int, int]]:
     """Every (y, x) where `frame` sits in `image`, pixel for pixel."""
     windows = np.lib.stride_tricks.sliding_window_view(image, frame.shape)[:, :, 0]
-    return [(int(y), int(x)) for y, x in zip(*np.nonzero((windows == frame).all(axis=(2, 3, 4))))]
+    return [(int(y), int(x)) for y, x in zip(*np.nonzero((windows == frame).all(axis=(2, 3, 4))), strict=True)]
 
 
 # --- no time leaks into the ablations ---------------------------------------------------------

@@ -27,7 +27,7 @@ def test_every_transition_in_exactly_one_segment(num_frames, length):
     covered = [t for s in segments for t in range(s.frame_start, s.frame_end)]
     assert covered == list(range(num_frames - 1))
     assert all(s.frame_end - s.frame_start + 1 <= length for s in segments)
-    assert all(a.frame_end == b.frame_start for a, b in zip(segments, segments[1:]))
+    assert all(a.frame_end == b.frame_start for a, b in zip(segments, segments[1:], strict=False))
 
 
 def test_segment_rule_refuses_degenerate_input():
