@@ -21,7 +21,6 @@ budgets and tiny random baseline models; the report says so in every section.
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import shlex
@@ -29,13 +28,13 @@ import subprocess
 import sys
 import tempfile
 import time
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from evaluation import paper
-from evaluation.runner import now
+from evaluation.runner import folder_lock, now
 
 WORKSPACES = ("PickupPutNext", "OpenPickup", "KeyUnlock", "GoToPickup")
 BASELINES = ("clip", "r3m", "roboclip")
@@ -114,20 +113,8 @@ class RunFolder:
         self.root = Path(root)
         self.steps = self.root / "steps"
 
-    @contextmanager
-    def locked(self) -> Iterator[None]:
-        self.root.mkdir(parents=True, exist_ok=True)
-        with open(self.root / ".lock", "w") as f:
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                raise ReproduceError(
-                    f"{self.root} is in use by another `alva reproduce`; wait for it or stop it"
-                ) from None
-            try:
-                yield
-            finally:
-                fcntl.flock(f, fcntl.LOCK_UN)
+    def locked(self) -> AbstractContextManager[None]:
+        return folder_lock(self.root, "`alva reproduce`", ReproduceError)
 
     def check_plan(self, plan: Plan) -> None:
         path = self.root / "plan.json"

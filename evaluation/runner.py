@@ -29,7 +29,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Iterator
 
 from alva.client import FINAL_STATUSES as FINAL
 from alva.client import AuthError, Client, Refused, Unreachable
@@ -123,6 +123,21 @@ def read_jsonl(path: Path) -> list[dict]:
     return out
 
 
+@contextmanager
+def folder_lock(root: Path, holder: str, error: type[Exception]) -> Iterator[None]:
+    """An exclusive lock on `root/.lock` while a run writes in `root`; `error` if another holds it."""
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / ".lock", "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise error(f"{root} is in use by another {holder}; wait for it or stop it") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 class RunStore:
     """The files of one run folder; appends are serialised and flushed to disk at once."""
 
@@ -180,21 +195,9 @@ class RunStore:
         self.info_path.write_text(json.dumps(info, indent=2) + "\n")
         return info, notices
 
-    @contextmanager
     def locked(self):
         """Held while a run writes here: a second `alva eval run` on the same folder is refused."""
-        self.root.mkdir(parents=True, exist_ok=True)
-        with open(self.root / ".lock", "w") as f:
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                raise ValueError(
-                    f"{self.root} is in use by another `alva eval` process; wait for it or stop it"
-                ) from None
-            try:
-                yield
-            finally:
-                fcntl.flock(f, fcntl.LOCK_UN)
+        return folder_lock(self.root, "`alva eval` process", ValueError)
 
     def _append(self, name: str, record: dict) -> None:
         line = json.dumps(record) + "\n"

@@ -22,3 +22,19 @@ from alva.testing import (  # noqa: F401 (re-exported)
 )
 
 ROOT = Path(__file__).resolve().parent.parent
+
+# A closed loop of a few episodes (fields of trainer/config.py), for the compose tests' trainer.
+FAST_TRAINING = [
+    "num_envs=2",
+    "demos_per_task=0",
+    "learning_starts=10",
+    "iteration_env_steps=16",
+    "update_period=1",
+    "batch_size=16",
+    "eval_every_steps=1000",
+    'env_kwargs={"max_steps": 10}',
+    "max_in_flight=4",
+    "poll_wait_s=1",
+    "final_drain_s=60",
+    "segment_length=6",
+]

@@ -39,28 +39,13 @@ from pathlib import Path
 import base_image
 import httpx
 import pytest
-from support import ROOT, wait_until
+from support import FAST_TRAINING, ROOT, wait_until
 
 from alva.testing.fakevlm import FakeVLM
 
 pytestmark = [pytest.mark.docker, pytest.mark.timeout(1800)]
 
 SERVICES = ("redis", "api", "worker", "trainer", "dashboard")
-# A closed loop of a few episodes (the fields of trainer/config.py), as tests/compose/test_deployment.py runs it.
-FAST_TRAINING = [
-    "num_envs=2",
-    "demos_per_task=0",
-    "learning_starts=10",
-    "iteration_env_steps=16",
-    "update_period=1",
-    "batch_size=16",
-    "eval_every_steps=1000",
-    'env_kwargs={"max_steps": 10}',
-    "max_in_flight=4",
-    "poll_wait_s=1",
-    "final_drain_s=60",
-    "segment_length=6",
-]
 
 
 def log(msg: str) -> None:

@@ -20,27 +20,13 @@ from pathlib import Path
 import httpx
 import pytest
 from redis import Redis
-from support import ROOT, wait_until
+from support import FAST_TRAINING, ROOT, wait_until
 
 from alva.processes import Supervisor
 from alva.redis_server import free_port, redis_binary
 
 COMPOSE = shutil.which("docker-compose") or str(Path(sys.executable).parent / "docker-compose")
 SERVICES_RUN_HERE = {"redis", "api", "worker", "trainer", "dashboard"}
-FAST_TRAINING = [
-    "num_envs=2",
-    "demos_per_task=0",
-    "learning_starts=10",
-    "iteration_env_steps=16",
-    "update_period=1",
-    "batch_size=16",
-    "eval_every_steps=1000",
-    'env_kwargs={"max_steps": 10}',
-    "max_in_flight=4",
-    "poll_wait_s=1",
-    "final_drain_s=60",
-    "segment_length=6",
-]
 
 
 def compose_config(*extra: str) -> dict:
