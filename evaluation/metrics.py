@@ -29,6 +29,7 @@ Definitions (docs/evaluation.md):
 
 from __future__ import annotations
 
+from collections import Counter
 from datetime import datetime
 from typing import Iterable
 
@@ -331,3 +332,304 @@ def stage_latency_by_backbone(records: list[dict]) -> dict[str, dict]:
             "stage1_share": _ratio(s1, s1 + s2),
         }
     return out
+
+
+# --- test–retest: R independent assessments of each trajectory --------------------------------
+
+INVALID = "invalid"  # the category of an answer that broke the strict rule, beside 0-3
+RETEST_CATEGORIES: tuple = (0, 1, 2, 3, INVALID)
+
+
+def outcome_of(record: dict):
+    """One assessment's outcome for test–retest: its score 0-3, `invalid`, or None (failed or
+    rejected: no VLM answer, so the trajectory is left out of the test–retest figures)."""
+    if record["status"] == "done":
+        return int(record["score"])
+    if record["status"] == "invalid":
+        return INVALID
+    return None
+
+
+def fleiss_kappa(counts: list[list[int]]) -> float | None:
+    """Fleiss' κ of a subjects × categories table of counts, every row summing to the same n ≥ 2.
+
+    P_i = (Σ_j n_ij² − n) / (n (n − 1)), P̄ = mean P_i, p_j = Σ_i n_ij / (N n), P̄_e = Σ_j p_j²,
+    κ = (P̄ − P̄_e) / (1 − P̄_e); None when P̄_e = 1 (every rating in one category: κ is undefined)
+    or the table is empty.
+    """
+    if not counts:
+        return None
+    a = np.asarray(counts, dtype=float)
+    n = a.sum(axis=1)
+    if not np.all(n == n[0]) or n[0] < 2:
+        raise ValueError("Fleiss' κ needs the same number (at least 2) of ratings for every subject")
+    raters = n[0]
+    p_i = ((a**2).sum(axis=1) - raters) / (raters * (raters - 1))
+    p_bar = float(p_i.mean())
+    p_j = a.sum(axis=0) / a.sum()
+    p_e = float((p_j**2).sum())
+    if np.isclose(p_e, 1.0):
+        return None
+    return (p_bar - p_e) / (1 - p_e)
+
+
+def pairwise_agreement(outcomes: list) -> float:
+    """The share of the R(R−1)/2 pairs of repeats with the same outcome (`invalid` = `invalid`)."""
+    r = len(outcomes)
+    same = sum(outcomes[i] == outcomes[j] for i in range(r) for j in range(i + 1, r))
+    return same / (r * (r - 1) / 2)
+
+
+def retest_metrics(repeats: dict[str, list[dict]], success_score: int = SUCCESS_SCORE) -> dict:
+    """Test–retest stability of R ≥ 2 assessments per trajectory (`repeats`: id -> its records).
+
+    Only trajectories all of whose R repeats have an outcome (a score or `invalid`) take part;
+    one with a failed or rejected repeat is counted in `n_incomplete` and left out. The outcome
+    categories are 0, 1, 2, 3 and `invalid` (an invalid answer is an answer, and never a 0):
+
+    - `flip_rate`: share of trajectories whose outcome is not the same in every repeat;
+    - `flip_rate_valid`: the same over the valid scores only (invalid repeats dropped), among
+      the trajectories with at least two valid repeats;
+    - `flip_rate_binary`: share whose binarised prediction (score = 3) is not the same in every
+      valid repeat (same trajectories as `flip_rate_valid`);
+    - `mean_pairwise_agreement`: the mean over trajectories of the share of agreeing pairs;
+    - `fleiss_kappa`: over the five categories (None when undefined);
+    - `accuracy_per_repeat`: the binarised accuracy of repeat k alone, for each k.
+    """
+    complete = {}
+    incomplete = 0
+    for tid, records in repeats.items():
+        outcomes = [outcome_of(r) for r in records]
+        if len(outcomes) < 2 or any(o is None for o in outcomes):
+            incomplete += 1
+            continue
+        complete[tid] = outcomes
+    r_counts = {len(o) for o in complete.values()}
+    if len(r_counts) > 1:  # unequal repeats (a run resumed with another --repeats): use the common prefix
+        r_min = min(r_counts)
+        complete = {t: o[:r_min] for t, o in complete.items()}
+    flips = sum(len(set(o)) > 1 for o in complete.values())
+    valid = {t: [s for s in o if s != INVALID] for t, o in complete.items()}
+    valid = {t: v for t, v in valid.items() if len(v) >= 2}
+    flips_valid = sum(len(set(v)) > 1 for v in valid.values())
+    flips_binary = sum(len({s >= success_score for s in v}) > 1 for v in valid.values())
+    counts = [[o.count(c) for c in RETEST_CATEGORIES] for o in complete.values()]
+    agreements = [pairwise_agreement(o) for o in complete.values()]
+    num_repeats = min((len(o) for o in complete.values()), default=0)
+    per_repeat = []
+    for k in range(num_repeats):
+        per_repeat.append(binary_metrics([repeats[t][k] for t in complete], success_score)["accuracy"])
+    return {
+        "trajectories": len(complete),
+        "repeats": num_repeats,
+        "n_incomplete": incomplete,
+        "flip_rate": _ratio(flips, len(complete)),
+        "flip_rate_valid": _ratio(flips_valid, len(valid)),
+        "flip_rate_binary": _ratio(flips_binary, len(valid)),
+        "n_valid_trajectories": len(valid),
+        "mean_pairwise_agreement": float(np.mean(agreements)) if agreements else None,
+        "fleiss_kappa": fleiss_kappa(counts),
+        "category_counts": {str(c): sum(row[i] for row in counts) for i, c in enumerate(RETEST_CATEGORIES)},
+        "accuracy_per_repeat": per_repeat,
+    }
+
+
+# --- samples: majority of k votes against one ---------------------------------------------------
+
+
+def _vote_record(record: dict, vote) -> dict:
+    return {
+        "status": "done" if vote is not None else "invalid",
+        "score": vote,
+        "label": record["label"],
+    }
+
+
+def majority_metrics(records: list[dict], success_score: int = SUCCESS_SCORE) -> dict | None:
+    """Majority-of-k against single-sample accuracy, over results that carry `votes` (options.samples).
+
+    - `majority`: the service's `score` (the most frequent valid vote, ties to the lower score;
+      `invalid` only when no vote is valid), binarised as usual;
+    - `first_vote`: votes[0] alone, as if one sample had been asked (a null vote is invalid);
+    - `each_vote`: every vote as its own assessment (k per trajectory), pooled.
+    Failed or rejected results are left out; None when no result has votes.
+    """
+    voted = [r for r in records if r["status"] in ("done", "invalid") and (r.get("result") or {}).get("votes")]
+    if not voted:
+        return None
+    first = [_vote_record(r, r["result"]["votes"][0]) for r in voted]
+    each = [_vote_record(r, v) for r in voted for v in r["result"]["votes"]]
+    agreement = [r["result"].get("agreement") for r in voted if r["result"].get("agreement") is not None]
+    out = {"trajectories": len(voted), "k": max(len(r["result"]["votes"]) for r in voted)}
+    for name, group in (("majority", voted), ("first_vote", first), ("each_vote", each)):
+        m = binary_metrics(group, success_score)
+        out[name] = {k: m[k] for k in ("n", "n_scored", "accuracy", "f1", "invalid_share")}
+    out["mean_agreement"] = float(np.mean(agreement)) if agreement else None
+    return out
+
+
+# --- localisation: which segment went wrong first --------------------------------------------
+
+
+def segment_of_action(step: int, num_actions: int, segment_length: int) -> int:
+    """The 0-based segment holding action `step` (segment k holds actions frame_start .. frame_end − 1)."""
+    from alva.segments import split_segments
+
+    for seg in split_segments(num_actions + 1, segment_length):
+        if seg.frame_start <= step < seg.frame_end:
+            return seg.index
+    raise ValueError(f"action {step} is not in a trajectory of {num_actions} actions")
+
+
+def localisation_metrics(records: list[dict], segment_length: int) -> dict | None:
+    """`explain`'s answers against the label `deviation_step` (the first action off the expert's plan).
+
+    Over the results that carry `localisation` (status done or invalid: Stage 2's validity does
+    not matter here):
+
+    - failed trajectories (not `success`) with a label: the label segment is the segment of
+      `deviation_step` under the run's F. `exact` = answers naming that segment / labelled;
+      `within_one` = answers at most one segment off / labelled. An answer `none` or an invalid
+      answer is wrong in both (it is counted in `n_none` / `n_invalid`);
+      `exact_answered` leaves them out of the denominator;
+    - failed trajectories with no label (`deviation_step` null: the expert was never left, or it
+      could not plan) are counted in `n_unlabelled` and left out;
+    - successful trajectories: `none_on_success` = valid `none` answers / successful ones (an
+      invalid answer counts against it);
+    - `chance_exact`, `chance_within_one`: what a uniform guess over the K segments would score
+      on the same labelled trajectories (mean of 1/K and of |{j: |j − label| ≤ 1}|/K).
+    None when no result has `localisation`.
+    """
+    explained = [
+        r for r in records if r["status"] in ("done", "invalid") and (r.get("result") or {}).get("localisation")
+    ]
+    if not explained:
+        return None
+    exact = within = none = invalid = unlabelled = 0
+    labelled = answered = 0
+    chance_exact, chance_within = [], []
+    successes = none_ok = 0
+    offsets: Counter = Counter()
+    for r in explained:
+        loc, label = r["result"]["localisation"], r["label"]
+        predicted = loc.get("segment") if loc.get("valid") else None
+        if label["success"]:
+            successes += 1
+            none_ok += bool(loc.get("valid") and loc.get("segment") is None)
+            continue
+        step = label.get("deviation_step")
+        if step is None:
+            unlabelled += 1
+            continue
+        num_actions = int(label.get("num_actions") or len(r["result"].get("segments") or []) * (segment_length - 1))
+        truth = segment_of_action(int(step), num_actions, segment_length)
+        k = len(r["result"].get("segments") or []) or truth + 1
+        labelled += 1
+        chance_exact.append(1 / k)
+        chance_within.append(sum(abs(j - truth) <= 1 for j in range(k)) / k)
+        if not loc.get("valid"):
+            invalid += 1
+            continue
+        if predicted is None:
+            none += 1
+            continue
+        answered += 1
+        exact += predicted == truth
+        within += abs(predicted - truth) <= 1
+        offsets[predicted - truth] += 1
+    return {
+        "labelled": labelled,
+        "n_unlabelled": unlabelled,
+        "n_none": none,
+        "n_invalid": invalid,
+        "exact": _ratio(exact, labelled),
+        "within_one": _ratio(within, labelled),
+        "exact_answered": _ratio(exact, answered),
+        "chance_exact": float(np.mean(chance_exact)) if chance_exact else None,
+        "chance_within_one": float(np.mean(chance_within)) if chance_within else None,
+        "successes": successes,
+        "none_on_success": _ratio(none_ok, successes),
+        "offsets": {str(k): v for k, v in sorted(offsets.items())},
+    }
+
+
+# --- calibration of expected_score -----------------------------------------------------------
+
+
+def reliability_bins(pairs: list[tuple[float, float]], bins: int = 5) -> list[dict]:
+    """Equal-width bins of the prediction p in [0, 1] (p = 1 goes in the last bin): per bin its
+    range, n, mean prediction and mean target."""
+    out = []
+    for b in range(bins):
+        lo, hi = b / bins, (b + 1) / bins
+        inside = [(p, y) for p, y in pairs if min(int(p * bins), bins - 1) == b]
+        out.append(
+            {
+                "lo": lo,
+                "hi": hi,
+                "n": len(inside),
+                "mean_predicted": float(np.mean([p for p, _ in inside])) if inside else None,
+                "mean_target": float(np.mean([y for _, y in inside])) if inside else None,
+            }
+        )
+    return out
+
+
+def expected_calibration_error(pairs: list[tuple[float, float]], bins: int = 5) -> float | None:
+    """ECE = Σ_b (n_b / N) · |mean prediction_b − mean target_b| over the non-empty bins."""
+    if not pairs:
+        return None
+    total = len(pairs)
+    return float(
+        sum(
+            b["n"] / total * abs(b["mean_predicted"] - b["mean_target"])
+            for b in reliability_bins(pairs, bins)
+            if b["n"]
+        )
+    )
+
+
+def calibration_metrics(records: list[dict], bins: int = 5) -> dict | None:
+    """Calibration of `expected_score` (options.distribution) against ground-truth progress.
+
+    Prediction p = expected_score / 3; target y = subtasks_done / num_subtasks (0, ½, 1 here),
+    the ground-truth progress on the score's 0-3 scale normalised to [0, 1]. Also the binary
+    form: p = distribution["3"] against success (1 or 0). Results without a distribution
+    (`distribution: null`, with `distribution_error`) are counted in `n_missing` and left out;
+    so are failed and rejected ones. None when no result has a distribution.
+    """
+    pairs, binary = [], []
+    missing = 0
+    for r in records:
+        if r["status"] not in ("done", "invalid"):
+            continue
+        body = r.get("result") or {}
+        if "distribution" not in body and "expected_score" not in body:
+            continue
+        dist, expected = body.get("distribution"), body.get("expected_score")
+        if dist is None or expected is None:
+            missing += 1
+            continue
+        label = r["label"]
+        pairs.append((float(expected) / 3, label["subtasks_done"] / label["num_subtasks"]))
+        binary.append((float(dist["3"]), 1.0 if label["success"] else 0.0))
+    if not pairs and not missing:
+        return None
+    return {
+        "n": len(pairs),
+        "n_missing": missing,
+        "bins": reliability_bins(pairs, bins),
+        "ece": expected_calibration_error(pairs, bins),
+        "bins_success": reliability_bins(binary, bins),
+        "ece_success": expected_calibration_error(binary, bins),
+    }
+
+
+def spread(values: Iterable[float | None]) -> dict:
+    """Max − min and the population std (ddof = 0) of the defined values; n counts them."""
+    v = [x for x in values if x is not None]
+    return {
+        "n": len(v),
+        "range": float(max(v) - min(v)) if v else None,
+        "std": float(np.std(v)) if v else None,
+    }
