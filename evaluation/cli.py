@@ -137,6 +137,21 @@ def collect(
         min=1,
         help="--from-checkpoints: use at most this many snapshots per run, spread evenly [all].",
     ),
+    action_failure: float = typer.Option(
+        0.0,
+        "--action-failure",
+        min=0.0,
+        max=1.0,
+        help="Imperfect execution: each action silently does nothing with this probability (the frame "
+        "repeats; the log still names the action). Seeded.",
+    ),
+    occlusion: float = typer.Option(
+        0.0,
+        "--occlusion",
+        min=0.0,
+        max=1.0,
+        help="Each frame gets a grey rectangle over one random quarter with this probability. Seeded.",
+    ),
     progress: Optional[bool] = Progress,
 ) -> None:
     """Roll out controllers on the BabyAI workspaces (graded, balanced; or trained policies at several
@@ -149,6 +164,9 @@ def collect(
         _err(f"{out} already holds a data set (index.jsonl); pass --force to overwrite it")
         raise typer.Exit(EXIT_BAD)
     names = [w.strip() for w in workspaces.split(",") if w.strip()]
+    if from_checkpoints and (action_failure or occlusion):
+        _err("--action-failure and --occlusion apply to the graded controllers, not --from-checkpoints")
+        raise typer.Exit(EXIT_BAD)
     try:
         if from_checkpoints:
             entries, warnings = collect_from_checkpoints(
@@ -173,6 +191,8 @@ def collect(
                 tile_size,
                 _progress(progress),
                 name=name,
+                action_failure=action_failure,
+                occlusion=occlusion,
             )
     except ValueError as exc:
         _err(str(exc))

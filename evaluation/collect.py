@@ -15,6 +15,12 @@ most likely to give the missing class first (in turn, starting from a different 
 task, so every class mixes controllers of several skills), for at most `max_attempts` roll-outs per task.
 Every roll-out is seeded from (seed, workspace, task, attempt), so a collection is reproducible.
 The ground truth comes from BabyAI's own verifiers (`info["subtasks_done"]`, `info["success"]`).
+
+Every trajectory that fails (not `success`) is also labelled with `deviation_step`, the first
+action that leaves the expert's plan (`first_deviation`: the BabyAI bot replanned at every step),
+the ground truth of the `explain` option. `--action-failure p` and `--occlusion p` degrade the
+data (`rollout`, `occlude`), seeded, the index recording which steps failed and which frames
+were covered.
 """
 
 from __future__ import annotations
@@ -68,12 +74,26 @@ def _new_bot(env):
         return None
 
 
-def rollout(env, task: int, controller: Controller, rng: np.random.Generator) -> dict:
-    """One episode of `controller` on `task`: frames (T+1 RGB), action names (T), final info."""
+def rollout(
+    env,
+    task: int,
+    controller: Controller,
+    rng: np.random.Generator,
+    action_failure: float = 0.0,
+    failure_rng: np.random.Generator | None = None,
+) -> dict:
+    """One episode of `controller` on `task`: frames (T+1 RGB), action names (T), final info, and
+    `failed_steps`, the steps whose action silently did nothing.
+
+    With `action_failure` p, each chosen action fails with probability p (drawn from
+    `failure_rng`, apart from `rng` so the controller's own draws are those of a clean roll-out):
+    the env is not stepped, the frame repeats, and the log still names the intended action. The
+    episode then ends at the env's step limit counted in logged actions.
+    """
     from trainer.envs import ACTION_NAMES
 
     obs, info = env.reset(options={"task": task})
-    frames, actions = [obs["rgb"]], []
+    frames, actions, failed = [obs["rgb"]], [], []
     bot = _new_bot(env) if controller.uses_bot else None
     taken = None
     terminated = truncated = False
@@ -92,11 +112,69 @@ def rollout(env, task: int, controller: Controller, rng: np.random.Generator) ->
             action = int(rng.integers(len(ACTION_NAMES)))
         else:
             action = suggested
+        actions.append(ACTION_NAMES[action])
+        if action_failure > 0 and failure_rng is not None and failure_rng.random() < action_failure:
+            failed.append(len(actions) - 1)
+            frames.append(frames[-1].copy())
+            taken = int(env.level.actions.done)  # for the bot: nothing happened
+            truncated = len(actions) >= env.max_steps
+            continue
         obs, _, terminated, truncated, info = env.step(action)
         frames.append(obs["rgb"])
-        actions.append(ACTION_NAMES[action])
         taken = action
-    return {"frames": np.stack(frames), "actions": actions, "info": info}
+        truncated = truncated or len(actions) >= env.max_steps
+    return {"frames": np.stack(frames), "actions": actions, "info": info, "failed_steps": failed}
+
+
+def first_deviation(
+    workspace: str, task: int, actions: list[str], failed_steps: list[int] = (), max_steps: int | None = None
+) -> tuple[int | None, str]:
+    """The first action of a logged trajectory that leaves the expert's plan: replay it on a fresh
+    copy of the task, ask the BabyAI bot (replanned at every step from the current state, told
+    what was executed) what it would do, and return the first step whose logged action differs,
+    with a note. None with the reason when the expert was never left, or could not plan (a bot
+    exception, or `done` before the end). Steps in `failed_steps` executed nothing; their logged
+    action is still compared with the plan.
+    """
+    from trainer.envs import ACTION_NAMES, BabyAIWorkspaceEnv
+
+    env = BabyAIWorkspaceEnv(workspace, render_rgb=False, max_steps=max_steps)
+    env.reset(options={"task": task})
+    expert = env.bot()
+    failed = set(failed_steps)
+    executed = None
+    for t, name in enumerate(actions):
+        try:
+            plan = int(expert.replan(executed))
+        except Exception as exc:  # noqa: BLE001 - the bot cannot plan from some states
+            return None, f"the expert could not plan at step {t} ({type(exc).__name__})"
+        if plan >= len(ACTION_NAMES):
+            return None, f"the expert said done at step {t}"
+        action = ACTION_NAMES.index(name)
+        if action != plan:
+            return t, f"step {t}: {name}, the expert's plan {ACTION_NAMES[plan]}"
+        if t in failed:
+            executed = int(env.level.actions.done)
+            continue
+        env.step(action)
+        executed = action
+    return None, "never left the expert's plan"
+
+
+def occlude(frames: np.ndarray, p: float, rng: np.random.Generator) -> tuple[np.ndarray, list[list[int]]]:
+    """Each frame, with probability p, gets a grey rectangle over one of its four quarters (drawn
+    uniformly); returns the frames and [[frame index, quarter 0-3], ...] (quarters row-major:
+    0 top-left, 1 top-right, 2 bottom-left, 3 bottom-right)."""
+    out = frames.copy()
+    covered = []
+    h, w = frames.shape[1] // 2, frames.shape[2] // 2
+    for i in range(len(frames)):
+        if rng.random() < p:
+            q = int(rng.integers(4))
+            r0, c0 = (q // 2) * h, (q % 2) * w
+            out[i, r0 : r0 + h, c0 : c0 + w] = 128
+            covered.append([i, q])
+    return out, covered
 
 
 def _seed(seed: int, workspace_index: int, task: int, attempt: int) -> int:
@@ -114,8 +192,18 @@ def collect(
     tile_size: int = 32,
     progress: bool = True,
     name: str | None = None,
+    action_failure: float = 0.0,
+    occlusion: float = 0.0,
 ) -> tuple[list[dict], list[str]]:
-    """Write a data set to `out`; returns (index entries, warnings about unfilled classes)."""
+    """Write a data set to `out`; returns (index entries, warnings about unfilled classes).
+
+    `action_failure` p: each action silently does nothing with probability p (`rollout`);
+    `occlusion` p: each frame gets a grey quarter with probability p (`occlude`). Both are drawn
+    from generators seeded by the episode's seed, apart from the controller's.
+    """
+    for what, value in (("action_failure", action_failure), ("occlusion", occlusion)):
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"{what} must be a probability in [0, 1], got {value}")
     from tqdm import tqdm
 
     from trainer.envs import WORKSPACES, BabyAIWorkspaceEnv
@@ -134,7 +222,9 @@ def collect(
                 raise ValueError(f"{ws} has {env.num_tasks} tasks; asked for {tasks_per_workspace}")
             wi = list(WORKSPACES).index(ws)
             for task in range(tasks_per_workspace):
-                got, missing = _collect_task(out, env, ws, wi, task, per_outcome, seed, max_attempts, bar)
+                got, missing = _collect_task(
+                    out, env, ws, wi, task, per_outcome, seed, max_attempts, bar, action_failure, occlusion
+                )
                 entries += got
                 warnings += missing
     params = {
@@ -145,13 +235,25 @@ def collect(
         "max_attempts": max_attempts,
         "max_steps": max_steps,
         "tile_size": tile_size,
+        "action_failure": action_failure,
+        "occlusion": occlusion,
     }
     _write_dataset(out, entries, warnings, name or out.name, params)
     return entries, warnings
 
 
 def _collect_task(
-    out: Path, env, ws: str, wi: int, task: int, per_outcome: int, seed: int, max_attempts: int, bar
+    out: Path,
+    env,
+    ws: str,
+    wi: int,
+    task: int,
+    per_outcome: int,
+    seed: int,
+    max_attempts: int,
+    bar,
+    action_failure: float = 0.0,
+    occlusion: float = 0.0,
 ) -> tuple[list[dict], list[str]]:
     """Roll out controllers on one task until it has `per_outcome` trajectories of every outcome
     (or `max_attempts` roll-outs); writes them; returns (index entries, warnings)."""
@@ -165,7 +267,14 @@ def _collect_task(
         controller = controllers[(tries[wanted] + task) % len(controllers)]
         tries[wanted] += 1
         episode_seed = _seed(seed, wi, task, attempt)
-        run = rollout(env, task, controller, np.random.default_rng(episode_seed))
+        run = rollout(
+            env,
+            task,
+            controller,
+            np.random.default_rng(episode_seed),
+            action_failure,
+            np.random.default_rng([episode_seed, 1]),
+        )
         attempt += 1
         info = run["info"]
         label = {
@@ -181,7 +290,15 @@ def _collect_task(
         need[got] -= 1
         tid = f"{ws}-t{task}-{got}-{per_outcome - need[got] - 1}"
         rel = f"trajectories/{tid}.npz"
-        write_trajectory(out / rel, run["frames"], run["actions"], env.mission)
+        frames, extra = run["frames"], {}
+        if action_failure > 0:
+            extra["failed_steps"] = run["failed_steps"]
+        if occlusion > 0:
+            frames, extra["occluded_frames"] = occlude(frames, occlusion, np.random.default_rng([episode_seed, 2]))
+        if not label["success"]:
+            step, note = first_deviation(ws, task, run["actions"], run["failed_steps"], env.max_steps)
+            extra["deviation_step"], extra["deviation_note"] = step, note
+        write_trajectory(out / rel, frames, run["actions"], env.mission)
         entries.append(
             {
                 "id": tid,
@@ -193,6 +310,7 @@ def _collect_task(
                 "controller": controller.name,
                 "noise": controller.noise if not controller.first_subtask_only else None,
                 "seed": episode_seed,
+                **extra,
             }
         )
         bar.update(1)
@@ -381,6 +499,10 @@ def collect_from_checkpoints(
                 tid = f"{ws_name}-{k:04d}"
                 rel = f"trajectories/{tid}.npz"
                 write_trajectory(out / rel, episode["frames"], episode["actions"], episode["instruction"])
+                deviation = {}
+                if not label["success"]:
+                    step, note = first_deviation(ws_name, task, episode["actions"])
+                    deviation = {"deviation_step": step, "deviation_note": note}
                 entries.append(
                     {
                         "id": tid,
@@ -393,6 +515,7 @@ def collect_from_checkpoints(
                         "stage_env_steps": policy.env_steps,
                         "checkpoint": policy.path.name,
                         "seed": episode_seed,
+                        **deviation,
                     }
                 )
                 bar.update(1)
