@@ -46,6 +46,23 @@ Opponents = typer.Option(
     help="Pairwise mode: compare each trajectory with about K others of its instruction, drawn without the labels "
     "[default: every pair of an instruction, n(n-1)/2 calls].",
 )
+Repeats = typer.Option(
+    1,
+    "--repeats",
+    min=1,
+    help="Test–retest: R independent assessments of every trajectory, the cache bypassed (options.cache=false).",
+)
+Mode = typer.Option("two-stage", "--mode", help="two-stage (the paper's) or one-stage (one VLM call per trajectory).")
+PromptVariant = typer.Option(
+    None, "--prompt-variant", help="options.prompt_variant: a paraphrase set of the prompts [the service's default]."
+)
+Samples = typer.Option(
+    None, "--samples", min=1, max=16, help="options.samples k: Stage 2 asked k times, majority vote."
+)
+Distribution = typer.Option(
+    False, "--distribution", help="options.distribution: the digits' probabilities and expected_score."
+)
+Explain = typer.Option(False, "--explain", help="options.explain: which segment first went wrong (localisation).")
 PollWait = typer.Option(
     5.0, "--poll-wait", min=0.1, help="Seconds each GET ?wait= holds (Ctrl-C waits for at most this)."
 )
@@ -267,6 +284,7 @@ def _run_one(
     poll_wait,
     cache: Optional[bool] = None,
     opponents: Optional[int] = None,
+    repeats: int = 1,
 ) -> int:
     from evaluation.runner import run_assessments, run_pairs
 
@@ -286,6 +304,7 @@ def _run_one(
             poll_wait,
             log=_err,
             extra_options=extra,
+            repeats=repeats,
         )
     except ValueError as exc:
         _err(str(exc))
@@ -323,12 +342,31 @@ def run(
     poll_wait: float = PollWait,
     cache: Optional[bool] = Cache,
     opponents: Optional[int] = Opponents,
+    repeats: int = Repeats,
+    mode: str = Mode,
+    prompt_variant: Optional[str] = PromptVariant,
+    samples: Optional[int] = Samples,
+    distribution: bool = Distribution,
+    explain: bool = Explain,
 ) -> None:
     """Assess every trajectory of DATASET (resumable: rerun the same command after an interruption)."""
-    from evaluation.runner import RunConfig
+    from evaluation.runner import MODES, RunConfig
 
+    if mode not in MODES:
+        raise typer.BadParameter(f"--mode: one of {', '.join(MODES)}")
+    if repeats > 1 and cache:
+        raise typer.BadParameter("--repeats bypasses the cache (fresh answers); leave --cache out")
     ds = _load(dataset)
-    config = RunConfig(segment_length, not no_actions, not no_timesteps)
+    config = RunConfig(
+        segment_length,
+        not no_actions,
+        not no_timesteps,
+        mode=mode,
+        prompt_variant=prompt_variant,
+        samples=samples,
+        distribution=distribution,
+        explain=explain,
+    )
     out = out or Path("runs") / "eval" / ds.name / config.name
     client = _client(url, api_key, concurrency)
     try:
@@ -346,19 +384,30 @@ def run(
             poll_wait,
             cache,
             opponents,
+            repeats,
         )
     finally:
         client.close()
     raise typer.Exit(code)
 
 
-def sweep_configs(segment_lengths: list[int], base_length: int, ablations: bool):
-    """The base configuration first, then the other segment lengths, then the ablations."""
+def sweep_configs(
+    segment_lengths: list[int],
+    base_length: int,
+    ablations: bool,
+    prompt_variants: list[str] | None = None,
+    one_stage: bool = False,
+):
+    """The base configuration first, then the other segment lengths, then the ablations, then one
+    run per prompt variant and the one-stage baseline (both at the base configuration)."""
     from evaluation.runner import ABLATIONS, RunConfig
 
     configs = [RunConfig(base_length)] + [RunConfig(f) for f in segment_lengths]
     if ablations:
         configs += [RunConfig(base_length, a, t) for a, t in ABLATIONS.values()]
+    configs += [RunConfig(base_length, prompt_variant=v) for v in prompt_variants or []]
+    if one_stage:
+        configs.append(RunConfig(base_length, mode="one-stage"))
     seen, unique = set(), []
     for c in configs:
         if c not in seen:
@@ -392,6 +441,18 @@ def sweep(
     poll_wait: float = PollWait,
     cache: Optional[bool] = Cache,
     opponents: Optional[int] = Opponents,
+    prompt_variants: Optional[str] = typer.Option(
+        None,
+        "--prompt-variants",
+        help="Prompt paraphrases: one run per variant (options.prompt_variant) at the base configuration, "
+        "comma-separated; the report gives the metrics per variant and their spread.",
+    ),
+    one_stage: bool = typer.Option(
+        False, "--one-stage", help="Also the one-stage baseline (options.mode=one-stage) at the base configuration."
+    ),
+    repeats: int = typer.Option(
+        1, "--repeats", min=1, help="Test–retest on the base run: R assessments per trajectory, cache bypassed."
+    ),
 ) -> None:
     """Run the data set under every configuration of the sweep (each run resumable), then report."""
     from evaluation.runner import RunConfig, now
@@ -400,7 +461,12 @@ def sweep(
     lengths = _split_ints(segment_lengths, "--segment-lengths")
     if min(lengths) < 2:
         raise typer.BadParameter("--segment-lengths: every F must be at least 2")
-    configs = sweep_configs(lengths, base_length, ablations)
+    variants = [v.strip() for v in (prompt_variants or "").split(",") if v.strip()]
+    if prompt_variants is not None and not variants:
+        raise typer.BadParameter("--prompt-variants: give at least one variant name, e.g. paper,plain,terse")
+    if repeats > 1 and cache:
+        raise typer.BadParameter("--repeats bypasses the cache (fresh answers); leave --cache out")
+    configs = sweep_configs(lengths, base_length, ablations, variants, one_stage)
     out = out or Path("runs") / "eval" / ds.name
     out.mkdir(parents=True, exist_ok=True)
     (out / "sweep.json").write_text(
@@ -419,7 +485,8 @@ def sweep(
     code = EXIT_OK
     try:
         for config in configs:
-            with_pairs = pairwise and config == RunConfig(base_length)
+            is_base = config == RunConfig(base_length)
+            with_pairs = pairwise and is_base
             code = max(
                 code,
                 _run_one(
@@ -436,6 +503,7 @@ def sweep(
                     poll_wait,
                     cache,
                     opponents,
+                    repeats if is_base else 1,
                 ),
             )
             if code not in (EXIT_OK, EXIT_PENDING):

@@ -69,40 +69,109 @@ def _guarded(summary, stop: threading.Event, lock: threading.Lock, label: str):
             summary.errors.append(f"{label}: {exc}")
 
 
+def result_key(tid: str, repeat: int = 0) -> str:
+    """A result's key in the run folder: the trajectory id, with `#k` for test–retest repeat k ≥ 1."""
+    return tid if repeat == 0 else f"{tid}#{repeat}"
+
+
 def now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
+MODES = ("two-stage", "one-stage")
+
+
 @dataclass(frozen=True)
 class RunConfig:
-    """What the service is asked to do with every trajectory of a run."""
+    """What the service is asked to do with every trajectory of a run.
+
+    Beyond the paper's three options, the ones that change the answers (issue 11), each off by
+    default: `mode` (the one-stage baseline), `prompt_variant` (a paraphrase set of the prompts),
+    `samples` k (Stage 2 asked k times, majority vote), `distribution` (the digits' probabilities
+    and `expected_score`) and `explain` (which segment first went wrong). Only the ones set go
+    into `options()` and the run's name, so a paper-configuration run keeps its name and options.
+    """
 
     segment_length: int = 10
     use_actions: bool = True
     use_timesteps: bool = True
+    mode: str = "two-stage"
+    prompt_variant: str | None = None
+    samples: int | None = None
+    distribution: bool = False
+    explain: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, not {self.mode!r}")
+        if self.samples is not None and not 1 <= self.samples <= 16:
+            raise ValueError(f"samples must be in 1..16, not {self.samples}")
 
     @property
     def ablation(self) -> str:
         return next(k for k, v in ABLATIONS.items() if v == (self.use_actions, self.use_timesteps))
 
     @property
+    def is_plain(self) -> bool:
+        """The paper's pipeline with none of the extra options: the ablation and F tables use these."""
+        return self == RunConfig(self.segment_length, self.use_actions, self.use_timesteps)
+
+    def plain(self) -> "RunConfig":
+        return RunConfig(self.segment_length, self.use_actions, self.use_timesteps)
+
+    def _extras(self) -> list[tuple[str, str]]:
+        """(name suffix, label part) of each extra option set."""
+        out = []
+        if self.mode != "two-stage":
+            out.append((self.mode, self.mode))
+        if self.prompt_variant is not None:
+            out.append((f"pv-{self.prompt_variant}", f"prompts {self.prompt_variant}"))
+        if self.samples is not None:
+            out.append((f"k{self.samples}", f"{self.samples} samples"))
+        if self.distribution:
+            out.append(("dist", "distribution"))
+        if self.explain:
+            out.append(("explain", "explain"))
+        return out
+
+    @property
     def name(self) -> str:
-        return f"F{self.segment_length}-{self.ablation}"
+        return "-".join([f"F{self.segment_length}-{self.ablation}"] + [n for n, _ in self._extras()])
 
     @property
     def label(self) -> str:
-        return f"F={self.segment_length}, {ABLATION_LABELS[self.ablation]}"
+        return ", ".join([f"F={self.segment_length}", ABLATION_LABELS[self.ablation]] + [x for _, x in self._extras()])
 
     def options(self) -> dict:
-        return {
+        out: dict[str, Any] = {
             "segment_length": self.segment_length,
             "use_actions": self.use_actions,
             "use_timesteps": self.use_timesteps,
         }
+        if self.mode != "two-stage":
+            out["mode"] = self.mode
+        if self.prompt_variant is not None:
+            out["prompt_variant"] = self.prompt_variant
+        if self.samples is not None:
+            out["samples"] = self.samples
+        if self.distribution:
+            out["distribution"] = True
+        if self.explain:
+            out["explain"] = True
+        return out
 
     @classmethod
     def from_options(cls, options: dict) -> "RunConfig":
-        return cls(int(options["segment_length"]), bool(options["use_actions"]), bool(options["use_timesteps"]))
+        return cls(
+            int(options["segment_length"]),
+            bool(options["use_actions"]),
+            bool(options["use_timesteps"]),
+            mode=options.get("mode", "two-stage"),
+            prompt_variant=options.get("prompt_variant"),
+            samples=options.get("samples"),
+            distribution=bool(options.get("distribution", False)),
+            explain=bool(options.get("explain", False)),
+        )
 
 
 # --- the run folder ---------------------------------------------------------------------------
@@ -158,8 +227,11 @@ class RunStore:
     def config(self) -> RunConfig:
         return RunConfig.from_options(self.info()["options"])
 
-    def init(self, dataset: Dataset, config: RunConfig, url: str) -> tuple[dict, list[str]]:
-        """Create run.json, or check that an existing one matches; returns (info, notices)."""
+    def init(self, dataset: Dataset, config: RunConfig, url: str, repeats: int = 1) -> tuple[dict, list[str]]:
+        """Create run.json, or check that an existing one matches; returns (info, notices).
+
+        `repeats` (test–retest) is recorded as the most any invocation asked for: a resume with
+        more repeats adds them, one with fewer keeps those already made."""
         notices: list[str] = []
         self.root.mkdir(parents=True, exist_ok=True)
         if self.exists():
@@ -179,6 +251,7 @@ class RunStore:
                 notices.append(f"resuming against {url} (the run started against {info.get('url')})")
                 info["url"] = url
             info["resumed_at"] = now()
+            info["repeats"] = max(int(info.get("repeats", 1)), repeats)
         else:
             info = {
                 "format": RUN_FORMAT,
@@ -188,7 +261,9 @@ class RunStore:
                 "dataset": str(dataset.root),
                 "dataset_name": dataset.name,
                 "dataset_fingerprint": dataset.fingerprint(),
+                "dataset_params": dataset.info.get("params"),
                 "num_trajectories": len(dataset),
+                "repeats": repeats,
                 "url": url,
                 "created_at": now(),
             }
@@ -219,10 +294,22 @@ class RunStore:
         self._append("pairs.jsonl", record)
 
     def results(self) -> dict[str, dict]:
-        """Trajectory id -> its latest result line."""
-        return {r["id"]: r for r in read_jsonl(self.root / "results.jsonl")}
+        """Trajectory id -> the latest result line of its first assessment (repeat 0)."""
+        return {r["id"]: r for r in read_jsonl(self.root / "results.jsonl") if r.get("repeat", 0) == 0}
+
+    def all_results(self) -> dict[str, dict]:
+        """result_key(id, repeat) -> the latest result line, every repeat."""
+        return {result_key(r["id"], r.get("repeat", 0)): r for r in read_jsonl(self.root / "results.jsonl")}
+
+    def repeat_results(self) -> dict[str, list[dict]]:
+        """Trajectory id -> its result lines in repeat order (test–retest), the latest of each repeat."""
+        by_id: dict[str, dict[int, dict]] = {}
+        for r in read_jsonl(self.root / "results.jsonl"):
+            by_id.setdefault(r["id"], {})[int(r.get("repeat", 0))] = r
+        return {tid: [reps[k] for k in sorted(reps)] for tid, reps in by_id.items()}
 
     def pending(self) -> dict[str, str]:
+        """result_key -> the id of its accepted assessment."""
         return {r["id"]: r["assessment_id"] for r in read_jsonl(self.root / "pending.jsonl")}
 
     def pairs(self) -> dict[str, dict]:
@@ -405,40 +492,73 @@ def run_assessments(
     poll_s: float = 5.0,
     log: Callable[[str], None] = lambda s: None,
     extra_options: dict | None = None,
+    repeats: int = 1,
 ) -> RunSummary:
     """Assess every trajectory of `dataset` under `config`, into the run folder `out`.
 
     `extra_options` go into every request's options beside the configuration's (e.g.
-    `{"cache": False}`); they are not part of the run's identity.
+    `{"cache": False}`); they are not part of the run's identity. `repeats` R > 1 (test–retest)
+    assesses every trajectory R times, independently: the cache is bypassed (`cache: false`),
+    and each result line carries its `repeat` 0 … R−1.
     """
+    if repeats < 1:
+        raise ValueError("repeats must be at least 1")
+    if repeats > 1:
+        if (extra_options or {}).get("cache") is True:
+            raise ValueError("--repeats needs fresh answers: it bypasses the cache, so leave --cache out")
+        extra_options = {**(extra_options or {}), "cache": False}
     store = RunStore(out)
     with store.locked():
         return _run_assessments(
-            store, dataset, client, config, concurrency, timeout_s, retry_failed, progress, poll_s, log, extra_options
+            store,
+            dataset,
+            client,
+            config,
+            concurrency,
+            timeout_s,
+            retry_failed,
+            progress,
+            poll_s,
+            log,
+            extra_options,
+            repeats,
         )
 
 
 def _run_assessments(
-    store, dataset, client, config, concurrency, timeout_s, retry_failed, progress, poll_s, log, extra_options
+    store, dataset, client, config, concurrency, timeout_s, retry_failed, progress, poll_s, log, extra_options, repeats
 ) -> RunSummary:
-    _, notices = store.init(dataset, config, client.url)
+    info, notices = store.init(dataset, config, client.url, repeats)
     for n in notices:
         log(n)
-    results = store.results()
+    results = store.all_results()
     retry = ("failed", "rejected") if retry_failed else ()
-    todo = [e for e in dataset if e["id"] not in results or results[e["id"]]["status"] in retry]
-    summary = RunSummary(total=len(dataset), already_done=len(dataset) - len(todo))
+    items = [(e, k) for k in range(int(info.get("repeats", repeats))) for e in dataset]
+    keys = {id(item): result_key(item[0]["id"], item[1]) for item in items}
+    todo = [it for it in items if keys[id(it)] not in results or results[keys[id(it)]]["status"] in retry]
+    summary = RunSummary(total=len(items), already_done=len(items) - len(todo))
     options = {**(extra_options or {}), **config.options()}
 
-    def post(entry: dict, stop: threading.Event) -> dict:
-        metadata = {"eval": {"dataset": dataset.name, "trajectory": entry["id"], "run": config.name}}
-        return client.submit(dataset.path(entry), options={**options, "metadata": metadata}, stop=stop)
+    def post(item: tuple[dict, int], stop: threading.Event) -> dict:
+        entry, repeat = item
+        about: dict[str, Any] = {"dataset": dataset.name, "trajectory": entry["id"], "run": config.name}
+        if repeat:
+            about["repeat"] = repeat
+        return client.submit(dataset.path(entry), options={**options, "metadata": {"eval": about}}, stop=stop)
 
     def record(
-        entry: dict, aid: str | None, body: dict | None, status: str, submitted_at: str, wall_s: float, extra: dict
+        item: tuple[dict, int],
+        aid: str | None,
+        body: dict | None,
+        status: str,
+        submitted_at: str,
+        wall_s: float,
+        extra: dict,
     ) -> dict:
+        entry, repeat = item
         return {
             "id": entry["id"],
+            **({"repeat": repeat} if repeat else {}),
             "assessment_id": aid,
             "status": status,
             "score": body.get("score") if body else None,
@@ -451,7 +571,7 @@ def _run_assessments(
 
     task = _Task(
         what="assessment",
-        key=lambda entry: entry["id"],
+        key=lambda item: result_key(item[0]["id"], item[1]),
         post=post,
         get=client.get,
         add_pending=store.add_pending,
@@ -461,7 +581,7 @@ def _run_assessments(
             f"{tid}: assessment {aid} is unknown to the service (expired?); submitting again"
         ),
     )
-    redo = {e["id"] for e in todo if e["id"] in results}
+    redo = {keys[id(it)] for it in todo if keys[id(it)] in results}
     _run_resumable(
         task,
         todo,
