@@ -493,7 +493,8 @@ def localisation_metrics(records: list[dict], segment_length: int) -> dict | Non
       answer is wrong in both (it is counted in `n_none` / `n_invalid`);
       `exact_answered` leaves them out of the denominator;
     - failed trajectories with no label (`deviation_step` null: the expert was never left, or it
-      could not plan) are counted in `n_unlabelled` and left out;
+      could not plan) are counted in `n_unlabelled` and left out; a label past the trajectory's
+      last action is counted in `n_bad_label` and left out;
     - successful trajectories: `none_on_success` = valid `none` answers / successful ones (an
       invalid answer counts against it);
     - `chance_exact`, `chance_within_one`: what a uniform guess over the K segments would score
@@ -505,7 +506,7 @@ def localisation_metrics(records: list[dict], segment_length: int) -> dict | Non
     ]
     if not explained:
         return None
-    exact = within = none = invalid = unlabelled = 0
+    exact = within = none = invalid = unlabelled = bad_label = 0
     labelled = answered = 0
     chance_exact, chance_within = [], []
     successes = none_ok = 0
@@ -522,7 +523,11 @@ def localisation_metrics(records: list[dict], segment_length: int) -> dict | Non
             unlabelled += 1
             continue
         num_actions = int(label.get("num_actions") or len(r["result"].get("segments") or []) * (segment_length - 1))
-        truth = segment_of_action(int(step), num_actions, segment_length)
+        try:
+            truth = segment_of_action(int(step), num_actions, segment_length)
+        except ValueError:  # a label past the trajectory's end: a data set error, not an answer's
+            bad_label += 1
+            continue
         k = len(r["result"].get("segments") or []) or truth + 1
         labelled += 1
         chance_exact.append(1 / k)
@@ -540,6 +545,7 @@ def localisation_metrics(records: list[dict], segment_length: int) -> dict | Non
     return {
         "labelled": labelled,
         "n_unlabelled": unlabelled,
+        "n_bad_label": bad_label,
         "n_none": none,
         "n_invalid": invalid,
         "exact": _ratio(exact, labelled),

@@ -8,21 +8,32 @@ Output folder: `report.md`, `metrics.json`, `figures/*.png`:
 - `ablations.png`: the same metrics for video only, + timesteps, + actions, both
 - `latency_accuracy.png`: queue-to-result latency (p50) against accuracy, one point per run
 - `score_by_progress.png`: mean score by ground-truth number of sub-tasks done
+- `reliability_<run>.png`: the reliability diagram of `expected_score` (runs with `distribution`)
+
+Beyond the paper (issue 11), sections appear when the runs hold what they need: test–retest
+(runs made with `--repeats`), majority-of-k (`--samples`), prompt paraphrases (runs with a
+`prompt_variant`), one-stage against two-stage, localisation (`--explain`), degradation (runs of
+data sets collected with `--action-failure` / `--occlusion`), calibration (`--distribution`).
 """
 
 from __future__ import annotations
 
 import json
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from evaluation.metrics import (
+    calibration_metrics,
     evaluative_metrics,
     implied_preference_metrics,
     latency_metrics,
+    localisation_metrics,
+    majority_metrics,
     preference_classification,
     preference_metrics,
+    retest_metrics,
+    spread,
     stage_latency_by_backbone,
 )
 from evaluation.runner import ABLATION_LABELS, ABLATIONS, RunConfig, RunStore
@@ -44,10 +55,20 @@ class Run:
     config: RunConfig
     records: list[dict]
     pairs: list[dict] = field(default_factory=list)
+    repeats: dict[str, list[dict]] = field(default_factory=dict)  # test–retest: id -> records by repeat
+    alias: str | None = None  # the name in the report when another data set's run has the same name
 
     @property
     def name(self) -> str:
-        return self.info.get("name") or self.config.name
+        return self.alias or self.info.get("name") or self.config.name
+
+    @property
+    def dataset(self) -> str:
+        return self.info.get("dataset_name") or Path(self.info.get("dataset", "?")).name
+
+    @property
+    def num_repeats(self) -> int:
+        return int(self.info.get("repeats", 1))
 
 
 def find_runs(paths: list[Path]) -> list[Path]:
@@ -65,15 +86,37 @@ def find_runs(paths: list[Path]) -> list[Path]:
     return found
 
 
+def _order(config: RunConfig) -> tuple:
+    return (
+        not config.is_plain,
+        config.segment_length,
+        list(ABLATIONS).index(config.ablation),
+        config.mode,
+        config.prompt_variant or "",
+        config.samples or 0,
+        config.distribution,
+        config.explain,
+    )
+
+
 def load_runs(paths: list[Path]) -> list[Run]:
+    """The runs under `paths`; the first run's data set is the main one, and a run of another
+    data set is named `<run>@<data set>` (the degradation section compares them)."""
     runs = []
     for p in find_runs(paths):
         store = RunStore(p)
         info = store.info()
         records = list(store.results().values())
-        runs.append(Run(p, info, RunConfig.from_options(info["options"]), records, list(store.pairs().values())))
-    order = list(ABLATIONS)
-    runs.sort(key=lambda r: (r.config.segment_length, order.index(r.config.ablation)))
+        run = Run(p, info, RunConfig.from_options(info["options"]), records, list(store.pairs().values()))
+        if run.num_repeats > 1:
+            run.repeats = store.repeat_results()
+        runs.append(run)
+    if runs:
+        main = runs[0].dataset
+        for r in runs:
+            if r.dataset != main:
+                r.alias = f"{r.config.name}@{r.dataset}"
+        runs.sort(key=lambda r: (r.dataset != main, r.dataset, _order(r.config)))
     return runs
 
 
@@ -86,7 +129,7 @@ def pick_base(runs: list[Run], base: str | None) -> Run:
     for r in runs:
         if r.config == RunConfig():
             return r
-    both = [r for r in runs if r.config.ablation == "both"]
+    both = [r for r in runs if r.config.ablation == "both" and r.config.is_plain]
     return both[0] if both else runs[0]
 
 
@@ -140,15 +183,10 @@ def pooled_row(m: dict) -> list[str]:
 
 def table3(runs: list[Run], metrics: dict, base: Run) -> str:
     """The ablations at the base F, as Table 3: mean ± std over workspaces, then the pooled figures."""
-    rows = [
-        [ABLATION_LABELS[r.config.ablation]] + across_row(metrics[r.name]["evaluative"])
-        for r in runs
-        if r.config.segment_length == base.config.segment_length
-    ]
+    same_f = [r for r in runs if r.config.segment_length == base.config.segment_length and r.config.is_plain]
+    rows = [[ABLATION_LABELS[r.config.ablation]] + across_row(metrics[r.name]["evaluative"]) for r in same_f]
     pooled = [
-        [ABLATION_LABELS[r.config.ablation] + " (pooled)"] + pooled_row(metrics[r.name]["evaluative"])
-        for r in runs
-        if r.config.segment_length == base.config.segment_length
+        [ABLATION_LABELS[r.config.ablation] + " (pooled)"] + pooled_row(metrics[r.name]["evaluative"]) for r in same_f
     ]
     return table(["configuration"] + PAPER_HEADER, rows + pooled)
 
@@ -335,6 +373,16 @@ def compute(runs: list[Run]) -> dict:
             entry["preference"] = preference_metrics(r.pairs)
             entry["preference_classification"] = preference_classification(r.pairs)
             entry["implied_preference"] = implied_preference_metrics(r.pairs, by_id)
+        entry["dataset"] = r.dataset
+        entry["dataset_params"] = r.info.get("dataset_params")
+        if r.repeats:
+            entry["retest"] = retest_metrics(r.repeats)
+        extras = {
+            "majority": majority_metrics(r.records),
+            "localisation": localisation_metrics(r.records, r.config.segment_length),
+            "calibration": calibration_metrics(r.records),
+        }
+        entry.update({k: v for k, v in extras.items() if v is not None})
         out[r.name] = entry
     return out
 
@@ -436,7 +484,7 @@ def _section_header(runs: list[Run], base: Run, title: str, notes: list[str]) ->
 
 def _section_reliability(runs: list[Run], metrics: dict, base: Run, figures: dict[str, str]) -> list[str]:
     lines = ["## Reliability by configuration", "", table(RELIABILITY_HEADER, _reliability_rows(runs, metrics)), ""]
-    ablation_runs = [r for r in runs if r.config.segment_length == base.config.segment_length]
+    ablation_runs = [r for r in runs if r.config.segment_length == base.config.segment_length and r.config.is_plain]
     if len(ablation_runs) > 1:
         lines += [f"### Ablations (F = {base.config.segment_length})", ""]
         rows: list[list] = []
@@ -466,7 +514,7 @@ def _section_reliability(runs: list[Run], metrics: dict, base: Run, figures: dic
         ]
         if "ablations" in figures:
             lines += [f"![ablations]({figures['ablations']})", ""]
-    length_runs = [r for r in runs if r.config.ablation == base.config.ablation]
+    length_runs = [r for r in runs if r.config.ablation == base.config.ablation and r.config.is_plain]
     if len(length_runs) > 1:
         lines += [f"### Segment length ({ABLATION_LABELS[base.config.ablation]})", ""]
         rows = []
@@ -734,6 +782,373 @@ def _section_reproduce(runs: list[Run], base: Run, sources: list[str] | None) ->
     ]
 
 
+# --- beyond the paper (issue 11) ----------------------------------------------------------------
+
+
+def _section_retest(runs: list[Run], metrics: dict) -> list[str]:
+    rows = []
+    for r in runs:
+        m = metrics[r.name].get("retest")
+        if not m:
+            continue
+        acc = [a for a in m["accuracy_per_repeat"] if a is not None]
+        rows.append(
+            [
+                f"`{r.name}`",
+                m["trajectories"],
+                m["repeats"],
+                f3(m["flip_rate"]),
+                f3(m["flip_rate_valid"]),
+                f3(m["flip_rate_binary"]),
+                f3(m["mean_pairwise_agreement"]),
+                f3(m["fleiss_kappa"]),
+                m["n_incomplete"],
+                f"{min(acc):.3f}–{max(acc):.3f}" if acc else "—",
+            ]
+        )
+    if not rows:
+        return []
+    return [
+        "## Test–retest",
+        "",
+        "Every trajectory assessed R times, independently (`alva eval run --repeats R`: the cache bypassed). "
+        "Outcome of a repeat: its score 0–3 or *invalid* (its own category, never a 0). *Flip rate*: share of "
+        "trajectories whose outcome is not the same in every repeat; *(valid)*: over the valid scores only; "
+        "*binary*: the binarised prediction (score = 3) changes. *Agreement*: mean share of agreeing pairs of "
+        "repeats. Fleiss' κ over the five categories. A trajectory with a failed repeat is left out "
+        "(*incomplete*). Definitions: `docs/evaluation.md`.",
+        "",
+        table(
+            [
+                "run",
+                "trajectories",
+                "R",
+                "flip rate",
+                "flip rate (valid)",
+                "flip rate (binary)",
+                "mean pairwise agreement",
+                "Fleiss' κ",
+                "incomplete",
+                "accuracy per repeat (min–max)",
+            ],
+            rows,
+        ),
+        "",
+    ]
+
+
+def _section_majority(runs: list[Run], metrics: dict) -> list[str]:
+    rows = []
+    for r in runs:
+        m = metrics[r.name].get("majority")
+        if not m:
+            continue
+        for name, label in (
+            ("majority", "majority of k"),
+            ("first_vote", "one sample (votes[0])"),
+            ("each_vote", "each vote"),
+        ):
+            g = m[name]
+            rows.append(
+                [
+                    f"`{r.name}`",
+                    m["k"],
+                    label,
+                    g["n"],
+                    g["n_scored"],
+                    f3(g["accuracy"]),
+                    f3(g["f1"]),
+                    f3(g["invalid_share"]),
+                ]
+            )
+        rows.append(
+            [f"`{r.name}`", m["k"], "mean agreement (votes = score, ÷ k)", "—", "—", f3(m["mean_agreement"]), "—", "—"]
+        )
+    if not rows:
+        return []
+    return [
+        "## Majority of k samples against one",
+        "",
+        "Runs with `samples: k`: the service's score is the most frequent valid vote (ties to the lower score; "
+        "invalid only when no vote is valid). *One sample*: votes[0] alone, as a run without `samples` would "
+        "have scored; *each vote*: every vote as its own assessment. A null vote is invalid.",
+        "",
+        table(["run", "k", "scored as", "n", "scored", "accuracy", "F1", "invalid share"], rows),
+        "",
+    ]
+
+
+METRIC_KEYS = ("accuracy", "precision", "recall", "f1", "invalid_share", "mean_score")
+
+
+def _metric_row(m: dict) -> list[str]:
+    return [f3(m[k]) for k in METRIC_KEYS]
+
+
+def _section_paraphrase(runs: list[Run], metrics: dict) -> list[str]:
+    groups: dict[RunConfig, list[Run]] = {}
+    for r in runs:
+        if r.config.prompt_variant is not None:
+            groups.setdefault(replace(r.config, prompt_variant=None), []).append(r)
+    if not groups:
+        return []
+    lines = [
+        "## Prompt paraphrases",
+        "",
+        "The same data set and configuration under each paraphrase set of the prompts (`options.prompt_variant`); "
+        "the spread is over the variants: max − min and the population std. The run without a variant "
+        "(the service's default prompts) is shown for reference, outside the spread.",
+        "",
+    ]
+    header = ["variant", "run", "scored"] + ["accuracy", "precision", "recall", "F1", "invalid share", "mean score"]
+    by_name = {r.config: r for r in runs}
+    for plain, variants in groups.items():
+        rows = []
+        if plain in by_name:
+            ref = metrics[by_name[plain].name]["evaluative"]["overall"]
+            rows.append(["(default)", f"`{by_name[plain].name}`", ref["n_scored"]] + _metric_row(ref))
+        ms = [metrics[v.name]["evaluative"]["overall"] for v in variants]
+        for v, m in zip(variants, ms, strict=True):
+            rows.append([f"`{v.config.prompt_variant}`", f"`{v.name}`", m["n_scored"]] + _metric_row(m))
+        spreads = {k: spread(m[k] for m in ms) for k in METRIC_KEYS}
+        rows.append(["**range (max − min)**", "—", "—"] + [f3(spreads[k]["range"]) for k in METRIC_KEYS])
+        rows.append(["**std**", "—", "—"] + [f3(spreads[k]["std"]) for k in METRIC_KEYS])
+        lines += [f"{plain.label}:", "", table(header, rows), ""]
+    return lines
+
+
+def _calls(r: Run, lat: dict) -> str:
+    if r.config.mode == "one-stage":
+        return "1"
+    return f"{lat['vlm_calls_per_trajectory']:.2f}" if lat["vlm_calls_per_trajectory"] else "—"
+
+
+def _section_one_stage(runs: list[Run], metrics: dict) -> list[str]:
+    by_config = {r.config: r for r in runs}
+    rows = []
+    for r in runs:
+        if r.config.mode != "one-stage":
+            continue
+        pair = [by_config.get(replace(r.config, mode="two-stage")), r]
+        for x in pair:
+            if x is None:
+                continue
+            m, lat = metrics[x.name]["evaluative"]["overall"], metrics[x.name]["latency"]
+            rows.append(
+                [x.config.mode, f"`{x.name}`", m["n_scored"]]
+                + [f3(m[k]) for k in ("accuracy", "precision", "recall", "f1", "fpr", "invalid_share")]
+                + [_calls(x, lat), fs(lat["end_to_end"]["p50"])]
+            )
+    if not rows:
+        return []
+    return [
+        "## One-stage against two-stage",
+        "",
+        "The paper's missing baseline on the same data: one VLM call sees the whole trajectory (its segments' "
+        "composites, the action log, the instruction) and answers under the same strict rule "
+        "(`options.mode: one-stage`), against the two-stage pipeline at the same configuration.",
+        "",
+        table(
+            [
+                "mode",
+                "run",
+                "scored",
+                "accuracy",
+                "precision",
+                "recall",
+                "F1",
+                "FPR",
+                "invalid share",
+                "VLM calls / trajectory",
+                "queue-to-result p50",
+            ],
+            rows,
+        ),  # fmt: skip
+        "",
+    ]
+
+
+def _section_localisation(runs: list[Run], metrics: dict) -> list[str]:
+    rows = []
+    for r in runs:
+        m = metrics[r.name].get("localisation")
+        if not m:
+            continue
+        rows.append(
+            [
+                f"`{r.name}`",
+                m["labelled"],
+                m["n_unlabelled"],
+                f3(m["exact"]),
+                f3(m["within_one"]),
+                f3(m["chance_exact"]),
+                f3(m["chance_within_one"]),
+                m["n_none"],
+                m["n_invalid"],
+                f3(m["exact_answered"]),
+                f"{f3(m['none_on_success'])} (of {m['successes']})",
+            ]
+        )
+    if not rows:
+        return []
+    return [
+        "## Localisation: which segment first went wrong",
+        "",
+        "`options.explain`'s answer against the label of collection: for a trajectory that fails, the segment of "
+        "the first action that leaves the expert's plan (the BabyAI bot replanned at every step), under the run's "
+        "F. *Exact* and *within one* are over the labelled failures; an answer `none` or an invalid one counts "
+        "as wrong; *answered* leaves them out. *Unlabelled*: failures that never left the expert's plan, or where "
+        "it could not plan (left out). *Chance*: a uniform guess over the segments, on the same trajectories. "
+        "On successes the right answer is `none`.",
+        "",
+        table(
+            [
+                "run",
+                "labelled failures",
+                "unlabelled",
+                "exact",
+                "within one",
+                "chance exact",
+                "chance within one",
+                "`none` answers",
+                "invalid",
+                "exact (answered)",
+                "`none` on successes",
+            ],
+            rows,
+        ),  # fmt: skip
+        "",
+    ]
+
+
+def _degradation_of(params: dict | None) -> tuple[float, float]:
+    params = params or {}
+    return float(params.get("action_failure") or 0.0), float(params.get("occlusion") or 0.0)
+
+
+def _section_degradation(runs: list[Run], metrics: dict, base: Run) -> list[str]:
+    f = base.config.segment_length
+    cells: dict[str, dict[bool, Run]] = {}
+    for r in runs:
+        if r.config.is_plain and r.config.segment_length == f and r.config.use_timesteps:
+            cells.setdefault(r.dataset, {})[r.config.use_actions] = r
+    if len(cells) < 2:
+        return []
+    clean = cells.get(base.dataset, {})
+
+    def acc(run: Run | None):
+        return metrics[run.name]["evaluative"]["overall"]["accuracy"] if run else None
+
+    rows = []
+    for ds, by_actions in cells.items():
+        p_fail, p_occ = _degradation_of(next(iter(by_actions.values())).info.get("dataset_params"))
+        row: list = [f"`{ds}`", f"{p_fail:g}", f"{p_occ:g}"]
+        for with_actions in (True, False):
+            run = by_actions.get(with_actions)
+            m = metrics[run.name]["evaluative"]["overall"] if run else None
+            a, ref = acc(run), acc(clean.get(with_actions))
+            delta = f"{a - ref:+.3f}" if a is not None and ref is not None and ds != base.dataset else "—"
+            row += [
+                f3(m["accuracy"]) if m else "—",
+                delta,
+                f3(m["f1"]) if m else "—",
+                f3(m["invalid_share"]) if m else "—",
+            ]
+        rows.append(row)
+    return [
+        "## Degradation: imperfect execution and occlusion",
+        "",
+        f"The same configuration (F = {f}, timesteps) with and without action conditioning, on data sets "
+        "collected with `--action-failure p` (an action silently does nothing with probability p, while the "
+        "log still names it) and `--occlusion p` (a grey rectangle over a random quarter of a frame with "
+        f"probability p). Δ: accuracy minus that on the clean data set `{base.dataset}`.",
+        "",
+        table(
+            [
+                "data set",
+                "action failure p",
+                "occlusion p",
+                "acc. (actions)",
+                "Δ",
+                "F1 (actions)",
+                "invalid (actions)",
+                "acc. (no actions)",
+                "Δ",
+                "F1 (no actions)",
+                "invalid (no actions)",
+            ],
+            rows,
+        ),  # fmt: skip
+        "",
+    ]
+
+
+def fig_reliability(run: Run, cal: dict, path: Path) -> None:
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3.6))
+    panels = (
+        ("bins", "expected_score / 3", "ground-truth progress (sub-tasks done / all)", cal["ece"]),
+        ("bins_success", 'P(score = 3) (distribution["3"])', "share successful", cal["ece_success"]),
+    )
+    for ax, (key, xlabel, ylabel, ece) in zip(axes, panels, strict=True):
+        bins = cal[key]
+        ax.plot([0, 1], [0, 1], color="grey", lw=1, ls="--", label="perfect calibration")
+        centres = [(b["lo"] + b["hi"]) / 2 for b in bins]
+        heights = [b["mean_target"] if b["n"] else 0 for b in bins]
+        ax.bar(centres, heights, width=0.9 / len(bins), alpha=0.6, label="mean target per bin")
+        xs = [b["mean_predicted"] for b in bins if b["n"]]
+        ys = [b["mean_target"] for b in bins if b["n"]]
+        ax.plot(xs, ys, marker="o", color="C3", label="(mean prediction, mean target)")
+        for c, b in zip(centres, bins, strict=True):
+            if b["n"]:
+                ax.text(c, 0.02, f"n={b['n']}", ha="center", fontsize=7)
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1.05)
+        ax.set_xlabel(xlabel, fontsize=8)
+        ax.set_ylabel(ylabel, fontsize=8)
+        ax.set_title(f"ECE {f3(ece)}", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, loc="upper left")
+    fig.suptitle(f"Reliability diagram ({run.name})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _section_calibration(runs: list[Run], metrics: dict, figures: dict[str, str]) -> list[str]:
+    lines: list[str] = []
+    for r in runs:
+        cal = metrics[r.name].get("calibration")
+        if not cal:
+            continue
+        if not lines:
+            lines = [
+                "## Calibration of expected_score",
+                "",
+                "Runs with `options.distribution`: the backbone's probabilities of the four digits give "
+                "`expected_score` = Σ s·p_s. Prediction expected_score / 3 against the ground-truth progress "
+                "sub-tasks done / sub-tasks (0, ½, 1 here), in five equal-width bins; ECE = Σ_b (n_b / N) · "
+                "|mean prediction_b − mean target_b|. Also P(score = 3) against success. Results whose provider "
+                "returned no log-probabilities are counted as *missing* and left out.",
+                "",
+            ]
+        rows = [
+            [f"{b['lo']:.1f}–{b['hi']:.1f}", b["n"], f3(b["mean_predicted"]), f3(b["mean_target"]),
+             bs["n"], f3(bs["mean_predicted"]), f3(bs["mean_target"])]
+            for b, bs in zip(cal["bins"], cal["bins_success"], strict=True)
+        ]  # fmt: skip
+        lines += [
+            f"`{r.name}`: n = {cal['n']} (missing {cal['n_missing']}), ECE {f3(cal['ece'])}, "
+            f"ECE of P(score = 3) against success {f3(cal['ece_success'])}.",
+            "",
+            table(["bin", "n", "mean expected_score / 3", "mean progress", "n", "mean P(3)", "share successful"], rows),
+            "",
+        ]
+        if f"reliability_{r.name}" in figures:
+            lines += [f"![reliability diagram]({figures[f'reliability_{r.name}']})", ""]
+    return lines
+
+
 def render(
     runs: list[Run],
     metrics: dict,
@@ -742,15 +1157,24 @@ def render(
     title: str,
     notes: list[str],
     sources: list[str] | None = None,
+    others: list[Run] | None = None,
 ) -> str:
-    """The report's Markdown, section by section (each `_section_*` returns its lines)."""
+    """The report's Markdown, section by section (each `_section_*` returns its lines). `runs` are
+    the main data set's; `others` the runs of other data sets (the degradation section)."""
     lines = _section_header(runs, base, title, notes)
     lines += _section_reliability(runs, metrics, base, figures)
     lines += _section_per_workspace(metrics, base, figures)
     lines += _section_score_by_progress(runs, metrics, figures)
     lines += _section_preference(runs, metrics, base)
+    lines += _section_retest(runs, metrics)
+    lines += _section_majority(runs, metrics)
+    lines += _section_paraphrase(runs, metrics)
+    lines += _section_one_stage(runs, metrics)
+    lines += _section_localisation(runs, metrics)
+    lines += _section_degradation(runs + (others or []), metrics, base)
+    lines += _section_calibration(runs, metrics, figures)
     lines += _section_latency(runs, metrics, figures)
-    lines += _section_reproduce(runs, base, sources)
+    lines += _section_reproduce(runs + (others or []), base, sources)
     return "\n".join(lines)
 
 
@@ -767,8 +1191,11 @@ def build_report(
     if not runs:
         raise ValueError("no runs to report")
     runs = [r for r in runs if r.records] or runs
+    main = runs[0].dataset
+    others = [r for r in runs if r.dataset != main]
+    runs = [r for r in runs if r.dataset == main]
     base_run = pick_base(runs, base)
-    metrics = compute(runs)
+    metrics = compute(runs + others)
     out = Path(out)
     figdir = out / "figures"
     figdir.mkdir(parents=True, exist_ok=True)
@@ -780,17 +1207,27 @@ def build_report(
 
     for r in runs if all_confusions else [base_run]:
         add(f"confusion_{r.name}", fig_confusion, r, metrics[r.name]["evaluative"])
-    length_runs = [r for r in runs if r.config.ablation == base_run.config.ablation]
+    length_runs = [r for r in runs if r.config.ablation == base_run.config.ablation and r.config.is_plain]
     if len({r.config.segment_length for r in length_runs}) > 1:
         add("segment_length", fig_segment_length, length_runs, metrics)
-    ablation_runs = [r for r in runs if r.config.segment_length == base_run.config.segment_length]
+    ablation_runs = [r for r in runs if r.config.segment_length == base_run.config.segment_length and r.config.is_plain]
     if len(ablation_runs) > 1:
         add("ablations", fig_ablations, ablation_runs, metrics)
     add("latency_accuracy", fig_latency_accuracy, runs, metrics)
     add("score_by_progress", fig_score_by_progress, runs, metrics)
+    for r in runs:
+        if metrics[r.name].get("calibration", {}).get("n"):
+            add(f"reliability_{r.name}", fig_reliability, r, metrics[r.name]["calibration"])
 
     text = render(
-        runs, metrics, base_run, figures, title or "ALVA reliability report", notes or [], [str(p) for p in paths]
+        runs,
+        metrics,
+        base_run,
+        figures,
+        title or "ALVA reliability report",
+        notes or [],
+        [str(p) for p in paths],
+        others,
     )
     (out / "report.md").write_text(text)
     (out / "metrics.json").write_text(
