@@ -123,3 +123,46 @@ def test_degradation_section(report):
     assert "| `failing` | 0.3 | 0 | 0.750 | -0.250 |" in text
     # the main tables hold the main data set's runs only
     assert "F10-both@failing" not in text.split("## Degradation")[0]
+
+
+def test_run_config_names_and_options_of_the_extra_options():
+    assert RunConfig(10).name == "F10-both" and RunConfig(10).options() == {
+        "segment_length": 10,
+        "use_actions": True,
+        "use_timesteps": True,
+    }  # a paper-configuration run keeps its name and options
+    rich = RunConfig(
+        5, False, True, mode="one-stage", prompt_variant="terse", samples=4, distribution=True, explain=True
+    )
+    assert rich.name == "F5-timesteps-one-stage-pv-terse-k4-dist-explain"
+    assert RunConfig.from_options(rich.options()) == rich and not rich.is_plain and rich.plain() == RunConfig(5, False)
+    with pytest.raises(ValueError, match="mode"):
+        RunConfig(mode="three-stage")
+    with pytest.raises(ValueError, match="samples"):
+        RunConfig(samples=17)
+
+
+def test_sweep_adds_variant_and_one_stage_runs():
+    from evaluation.cli import sweep_configs
+
+    names = [c.name for c in sweep_configs([5, 10], 10, False, ["paper", "terse"], one_stage=True)]
+    assert names == ["F10-both", "F5-both", "F10-both-pv-paper", "F10-both-pv-terse", "F10-both-one-stage"]
+
+
+def test_sweep_and_run_flags_refuse_bad_values(tmp_path):
+    from typer.testing import CliRunner
+
+    from evaluation.cli import app
+
+    ds = tmp_path / "ds"
+    make_dataset(ds, [{"id": "x", "workspace": "A", "subtasks_done": 0}])
+    runner = CliRunner()
+    url = ["--url", "http://127.0.0.1:9"]  # nothing listens: each refusal must come before any request
+    result = runner.invoke(app, ["sweep", str(ds), *url, "--prompt-variants", " , "])
+    assert result.exit_code == 2 and "--prompt-variants" in result.output
+    result = runner.invoke(app, ["run", str(ds), *url, "--mode", "three-stage"])
+    assert result.exit_code == 2 and "--mode" in result.output
+    result = runner.invoke(app, ["run", str(ds), *url, "--samples", "17"])
+    assert result.exit_code == 2 and "--samples" in result.output
+    result = runner.invoke(app, ["sweep", str(ds), *url, "--repeats", "2", "--cache"])
+    assert result.exit_code == 2 and "--repeats" in result.output
