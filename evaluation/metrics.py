@@ -151,15 +151,19 @@ def latency_metrics(records: list[dict]) -> dict:
 
     Answers the service took from its answer cache (`cached: true`, latency 0) are no VLM calls:
     they are counted in `cached_answers` and left out of the latencies; so is the queue-to-result
-    time of a trajectory with any cached answer.
+    time of a trajectory with any cached answer. VLM calls per trajectory: one per segment plus
+    Stage 2, plus one for `explain`; a one-stage assessment (`options.mode`) makes one call (its
+    segments are composites, with no Stage-1 call). `samples` k counts as one call (one request
+    with `n = k` where the provider takes it).
     """
-    stage1, stage1_total, stage2, end_to_end, calls = [], [], [], [], []
+    stage1, stage1_total, stage2, end_to_end, calls, segment_counts = [], [], [], [], [], []
     cached = 0
     for r in records:
         body = r.get("result")
         if not body or r["status"] not in ("done", "invalid"):
             continue
-        segments = body["segments"]
+        one_stage = (body.get("options") or {}).get("mode") == "one-stage"
+        segments = [] if one_stage else body["segments"]  # one-stage: composites only, no Stage-1 call
         hits = sum(bool(s.get("cached")) for s in segments) + bool((body.get("stage2") or {}).get("cached"))
         cached += hits
         seg = [s["latency_s"] for s in segments if s.get("latency_s") is not None and not s.get("cached")]
@@ -172,14 +176,15 @@ def latency_metrics(records: list[dict]) -> dict:
         seconds = service_seconds(body)
         if seconds is not None and not hits:
             end_to_end.append(seconds)
-        calls.append(len(segments) + 1)
+        segment_counts.append(len(body["segments"]))
+        calls.append(len(segments) + 1 + bool(body.get("localisation")))  # + the explain call
     return {
         "stage1_call": stats(stage1),
         "stage1_per_trajectory": stats(stage1_total),
         "stage2_call": stats(stage2),
         "end_to_end": stats(end_to_end),
         "vlm_calls_per_trajectory": float(np.mean(calls)) if calls else None,
-        "segments_per_trajectory": float(np.mean(calls)) - 1 if calls else None,
+        "segments_per_trajectory": float(np.mean(segment_counts)) if segment_counts else None,
         "cached_answers": cached,
     }
 

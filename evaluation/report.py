@@ -917,9 +917,7 @@ def _section_paraphrase(runs: list[Run], metrics: dict) -> list[str]:
     return lines
 
 
-def _calls(r: Run, lat: dict) -> str:
-    if r.config.mode == "one-stage":
-        return "1"
+def _calls(lat: dict) -> str:
     return f"{lat['vlm_calls_per_trajectory']:.2f}" if lat["vlm_calls_per_trajectory"] else "—"
 
 
@@ -937,7 +935,7 @@ def _section_one_stage(runs: list[Run], metrics: dict) -> list[str]:
             rows.append(
                 [x.config.mode, f"`{x.name}`", m["n_scored"]]
                 + [f3(m[k]) for k in ("accuracy", "precision", "recall", "f1", "fpr", "invalid_share")]
-                + [_calls(x, lat), fs(lat["end_to_end"]["p50"])]
+                + [_calls(lat), fs(lat["end_to_end"]["p50"])]
             )
     if not rows:
         return []

@@ -185,3 +185,16 @@ def test_spread():
         "std": pytest.approx((0.02 / 3) ** 0.5),
     }
     assert spread([None]) == {"n": 0, "range": None, "std": None}
+
+
+def test_vlm_calls_of_one_stage_and_explain():
+    from evaluation.metrics import latency_metrics
+
+    segments = [{"index": i, "status": "done", "latency_s": 0.5} for i in range(3)]
+    base = {"status": "done", "score": 3, "stage2": {"latency_s": 0.1}}
+    one = {**base, "options": {"mode": "one-stage"}, "segments": [{"index": i, "status": "done"} for i in range(3)]}
+    explained = {**base, "segments": segments, "localisation": {"segment": None, "valid": True, "response": "none"}}
+    m = latency_metrics([{"status": "done", "result": one}, {"status": "done", "result": explained}])
+    assert m["vlm_calls_per_trajectory"] == (1 + 5) / 2  # one-stage: 1; two-stage 3 + 1 + explain 1
+    assert m["segments_per_trajectory"] == 3
+    assert m["stage1_call"]["n"] == 3  # the one-stage composites are no Stage-1 calls
