@@ -28,7 +28,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -127,7 +127,11 @@ def rollout(
 
 
 def first_deviation(
-    workspace: str, task: int, actions: list[str], failed_steps: list[int] = (), max_steps: int | None = None
+    workspace: str,
+    task: int,
+    actions: list[str],
+    failed_steps: Iterable[int] = (),
+    max_steps: int | None = None,
 ) -> tuple[int | None, str]:
     """The first action of a logged trajectory that leaves the expert's plan: replay it on a fresh
     copy of the task, ask the BabyAI bot (replanned at every step from the current state, told

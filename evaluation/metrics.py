@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from collections import Counter
 from datetime import datetime
-from typing import Iterable
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -465,7 +465,7 @@ def majority_metrics(records: list[dict], success_score: int = SUCCESS_SCORE) ->
     first = [_vote_record(r, r["result"]["votes"][0]) for r in voted]
     each = [_vote_record(r, v) for r in voted for v in r["result"]["votes"]]
     agreement = [r["result"].get("agreement") for r in voted if r["result"].get("agreement") is not None]
-    out = {"trajectories": len(voted), "k": max(len(r["result"]["votes"]) for r in voted)}
+    out: dict[str, Any] = {"trajectories": len(voted), "k": max(len(r["result"]["votes"]) for r in voted)}
     for name, group in (("majority", voted), ("first_vote", first), ("each_vote", each)):
         m = binary_metrics(group, success_score)
         out[name] = {k: m[k] for k in ("n", "n_scored", "accuracy", "f1", "invalid_share")}

@@ -22,6 +22,7 @@ import json
 from collections import Counter
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 from evaluation.metrics import (
     calibration_metrics,
@@ -361,7 +362,7 @@ def compute(runs: list[Run]) -> dict:
     out = {}
     for r in runs:
         by_id = {x["id"]: x for x in r.records}
-        entry = {
+        entry: dict[str, Any] = {
             "name": r.name,
             "label": r.config.label,
             "options": r.config.options(),
