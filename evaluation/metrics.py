@@ -568,12 +568,13 @@ def localisation_metrics(records: list[dict], segment_length: int) -> dict | Non
 
 
 def reliability_bins(pairs: list[tuple[float, float]], bins: int = 5) -> list[dict]:
-    """Equal-width bins of the prediction p in [0, 1] (p = 1 goes in the last bin): per bin its
-    range, n, mean prediction and mean target."""
+    """Equal-width bins [lo, hi) of the prediction p in [0, 1] (p = 1 goes in the last bin): per
+    bin its range, n, mean prediction and mean target. A p within 1e-9 below an edge counts as on
+    it (2.4 / 3 is 0.8, bin [0.8, 1.0), not 0.7999… in [0.6, 0.8))."""
     out = []
     for b in range(bins):
         lo, hi = b / bins, (b + 1) / bins
-        inside = [(p, y) for p, y in pairs if min(int(p * bins), bins - 1) == b]
+        inside = [(p, y) for p, y in pairs if min(int(p * bins + 1e-9), bins - 1) == b]
         out.append(
             {
                 "lo": lo,

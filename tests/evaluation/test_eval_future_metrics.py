@@ -198,3 +198,7 @@ def test_vlm_calls_of_one_stage_and_explain():
     assert m["vlm_calls_per_trajectory"] == (1 + 5) / 2  # one-stage: 1; two-stage 3 + 1 + explain 1
     assert m["segments_per_trajectory"] == 3
     assert m["stage1_call"]["n"] == 3  # the one-stage composites are no Stage-1 calls
+
+
+def test_reliability_bins_put_a_prediction_on_an_edge_in_the_upper_bin():
+    assert [b["n"] for b in reliability_bins([(2.4 / 3, 0.5), (0.2, 0.0)], bins=5)] == [0, 1, 0, 0, 1]

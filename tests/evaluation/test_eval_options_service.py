@@ -59,7 +59,7 @@ def script(fake):
     fake.one_stage_reply = lambda body: ONE_STAGE.get(who(body), "0")
 
 
-def test_sweep_variants_one_stage_and_a_rich_run_reach_the_report(eval_stack, fake_vlm, dataset, tmp_path):
+def test_sweep_with_prompt_variants_and_one_stage_reaches_the_report(eval_stack, fake_vlm, dataset, tmp_path):
     url = ["--url", eval_stack.url, "--no-progress", "--poll-wait", "1", "-j", "4"]
     sweep = tmp_path / "sweep"
     # the variant "plain" answers by its own script, so the spread is known
@@ -84,9 +84,28 @@ def test_sweep_variants_one_stage_and_a_rich_run_reach_the_report(eval_stack, fa
     assert all(r["result"]["prompt_variant"] == "plain" for r in plain.values())
     one = RunStore(sweep / "F10-both-one-stage").results()
     assert {t: r["score"] for t, r in one.items()} == {"t0": 3, "t1": 3, "t2": 0, "t3": 2}
+    assert len(fake_vlm.stage_calls(3)) == 4  # one one-stage call per trajectory (the fake's stage 3)
 
+    report = tmp_path / "report"
+    result = runner.invoke(app, ["report", str(sweep), "--out", str(report)])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((report / "metrics.json").read_text())["runs"]
+    text = (report / "report.md").read_text()
+    assert "## Prompt paraphrases" in text and "## One-stage against two-stage" in text
+    # plain: t2 scored 1 is fine binarised, so accuracy 1.0 as paper's (votes[0]: t1 3 is a false positive)
+    assert metrics["F10-both-pv-plain"]["evaluative"]["overall"]["accuracy"] == 1.0
+    assert metrics["F10-both-pv-paper"]["evaluative"]["overall"]["accuracy"] == 0.75
+    assert "| **range (max − min)** | — | — | 0.250 |" in text
+    # one-stage: t1 scored 3 is a false positive -> 0.75, with one VLM call per trajectory
+    assert metrics["F10-both-one-stage"]["evaluative"]["overall"]["accuracy"] == 0.75
+    assert metrics["F10-both-one-stage"]["latency"]["vlm_calls_per_trajectory"] == 1
+    assert "| one-stage | `F10-both-one-stage` | 4 | 0.750 |" in text
+
+
+def test_a_run_with_samples_distribution_and_explain_reaches_the_report(eval_stack, fake_vlm, dataset, tmp_path):
+    url = ["--url", eval_stack.url, "--no-progress", "--poll-wait", "1", "-j", "4"]
     script(fake_vlm)
-    rich = sweep / "F10-both-k3-dist-explain"
+    rich = tmp_path / "F10-both-k3-dist-explain"
     result = runner.invoke(
         app, ["run", str(dataset), *url, "--out", str(rich), "--samples", "3", "--distribution", "--explain"]
     )
@@ -95,7 +114,7 @@ def test_sweep_variants_one_stage_and_a_rich_run_reach_the_report(eval_stack, fa
     assert records["t2"]["result"]["votes"] == [0, None, 0]
 
     report = tmp_path / "report"
-    result = runner.invoke(app, ["report", str(sweep), "--out", str(report)])
+    result = runner.invoke(app, ["report", str(rich), "--out", str(report)])
     assert result.exit_code == 0, result.output
     metrics = json.loads((report / "metrics.json").read_text())["runs"]
     m = metrics["F10-both-k3-dist-explain"]
@@ -114,10 +133,6 @@ def test_sweep_variants_one_stage_and_a_rich_run_reach_the_report(eval_stack, fa
     ece = 0.5 * abs(0.5 / 3 / 2 - 0) + 0.5 * abs((2.4 / 3 + 2.9 / 3) / 2 - 0.75)
     assert cal["ece"] == pytest.approx(ece, abs=1e-3)
     text = (report / "report.md").read_text()
-    for section in ("## Prompt paraphrases", "## One-stage against two-stage", "## Localisation",
-                    "## Calibration of expected_score", "## Majority of k samples against one"):  # fmt: skip
+    for section in ("## Localisation", "## Calibration of expected_score", "## Majority of k samples against one"):
         assert section in text
-    # one-stage: t1 scored 3 is a false positive -> 0.75, with one VLM call per trajectory
-    assert metrics["F10-both-one-stage"]["evaluative"]["overall"]["accuracy"] == 0.75
-    assert "| one-stage | `F10-both-one-stage` | 4 | 0.750 |" in text
     assert (report / "figures" / "reliability_F10-both-k3-dist-explain.png").is_file()
