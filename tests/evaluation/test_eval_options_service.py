@@ -53,7 +53,8 @@ def dataset(tmp_path_factory):
 
 def script(fake):
     fake.stage1_reply = lambda body: f"[Tag_{who(body)}] the agent moved"
-    fake.sample_reply = lambda body, i: VOTES.get(who(body), ["0"] * 3)[i % 3]
+    fake.sample_reply = lambda body, i: VOTES.get(who(body), ["0"] * 3)[i % 3]  # each vote of a Ψ_C call
+    fake.stage2_reply = lambda body: fake.sample_reply(body, 0)
     fake.digit_probs = lambda body: PROBS.get(who(body), {d: 0.25 for d in "0123"})
     fake.explain_reply = lambda body: EXPLAIN.get(who(body), "none")
     fake.one_stage_reply = lambda body: ONE_STAGE.get(who(body), "0")
@@ -67,6 +68,7 @@ def test_sweep_with_prompt_variants_and_one_stage_reaches_the_report(eval_stack,
     fake_vlm.sample_reply = lambda body, i: (
         PLAIN.get(who(body), "0") if "Rate it on this scale" in prompt_text(body) else VOTES.get(who(body), ["0"])[0]
     )
+    fake_vlm.stage2_reply = lambda body: fake_vlm.sample_reply(body, 0)
     result = runner.invoke(
         app,
         ["sweep", str(dataset), *url, "--out", str(sweep), "--segment-lengths", "10", "--no-ablations",
