@@ -347,6 +347,10 @@ def describe(entries: list[dict]) -> str:
     lines = [f"{'workspace':<16} {'success':>8} {'partial':>8} {'failure':>8}"]
     for ws, row in counts.items():
         lines.append(f"{ws:<16} {row['success']:>8} {row['partial']:>8} {row['failure']:>8}")
+    failing = [e for e in entries if not e["success"] and "deviation_step" in e]
+    if failing:
+        labelled = sum(e["deviation_step"] is not None for e in failing)
+        lines.append(f"localisation labels: {labelled} of {len(failing)} failing trajectories left the expert's plan")
     return "\n".join(lines)
 
 

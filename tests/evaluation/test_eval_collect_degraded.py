@@ -87,6 +87,7 @@ def test_collect_labels_failures_and_records_the_degradation(tmp_path):
         ],
     )  # fmt: skip
     assert result.exit_code == 0, result.output
+    assert "localisation labels:" in result.output
     ds = load_dataset(out)
     params = json.loads((out / "dataset.json").read_text())["params"]
     assert params["action_failure"] == 0.2 and params["occlusion"] == 0.25
