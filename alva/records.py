@@ -23,6 +23,11 @@ all of them (allow_failure, so a failed segment ends the assessment `failed`); a
 one job on the Stage-2 queue. Every job carries the same `Retry` (a job whose worker died or
 handed it back runs again; the failure callbacks cancel the retry for any other error) and the
 data TTL, RQ's own per-job keys included (see `defer_on_new_parents`).
+
+With `options.mode: "one-stage"` (the one-stage baseline) the graph has the same shape and job
+ids, other functions: each segment's job only builds and stores its composite (no VLM call), and
+the job that depends on all of them makes the one VLM call that sees every composite
+(worker/one_stage.py). A segment then ends `done` with no summary.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from rq.serializers import JSONSerializer
 from alva.segments import Segment
 from alva.settings import Settings
 from alva.store import Keys, utcnow
+from prompts import DEFAULT_VARIANT
 
 OPEN = "open"
 
@@ -48,6 +54,10 @@ STAGE1_FUNC = "worker.jobs.summarise_segment"
 STAGE2_FUNC = "worker.jobs.score_assessment"
 STAGE1_FAILURE = "worker.jobs.on_segment_failure"
 STAGE2_FAILURE = "worker.jobs.on_stage2_failure"
+ONE_STAGE = "one-stage"  # options.mode of the one-stage baseline; "two-stage" is the paper's
+COMPOSE_FUNC = "worker.one_stage.compose_segment"
+ONE_STAGE_FUNC = "worker.one_stage.judge_trajectory"
+ONE_STAGE_FAILURE = "worker.one_stage.on_one_stage_failure"
 COMPARE_FUNC = "worker.compare.compare_pair"
 COMPARE_FAILURE = "worker.compare.on_compare_failure"
 
@@ -87,28 +97,35 @@ def _job_args(redis: Redis, settings: Settings) -> dict:
     }
 
 
-def stage1_job(redis: Redis, settings: Settings, aid: str, segment: Segment) -> Job:
+def _one_stage(meta: dict) -> bool:
+    return meta["options"].get("mode") == ONE_STAGE
+
+
+def stage1_job(redis: Redis, settings: Settings, aid: str, segment: Segment, one_stage: bool = False) -> Job:
     keys = Keys(settings.key_prefix)
     return Job.create(
-        STAGE1_FUNC,
+        COMPOSE_FUNC if one_stage else STAGE1_FUNC,
         args=[aid, segment.index],
         id=keys.stage1_job_id(aid, segment.index),
-        description=f"stage 1 of {aid}: segment {segment.index} (frames {segment.frame_start}-{segment.frame_end})",
+        description=f"{'composite' if one_stage else 'stage 1'} of {aid}: segment {segment.index} "
+        f"(frames {segment.frame_start}-{segment.frame_end})",
         on_failure=Callback(STAGE1_FAILURE),
         **_job_args(redis, settings),
     )
 
 
-def stage2_job(redis: Redis, settings: Settings, aid: str, num_segments: int) -> Job:
+def stage2_job(redis: Redis, settings: Settings, aid: str, num_segments: int, one_stage: bool = False) -> Job:
     keys = Keys(settings.key_prefix)
     stage1_ids = [keys.stage1_job_id(aid, k) for k in range(num_segments)]
     return Job.create(
-        STAGE2_FUNC,
+        ONE_STAGE_FUNC if one_stage else STAGE2_FUNC,
         args=[aid, stage1_ids],
         id=keys.stage2_job_id(aid),
-        description=f"stage 2 of {aid}: score {num_segments} summaries",
+        description=f"one-stage call of {aid}: {num_segments} composites"
+        if one_stage
+        else f"stage 2 of {aid}: score {num_segments} summaries",
         depends_on=Dependency(jobs=stage1_ids, allow_failure=True),
-        on_failure=Callback(STAGE2_FAILURE),
+        on_failure=Callback(ONE_STAGE_FAILURE if one_stage else STAGE2_FAILURE),
         origin=keys.stage2_queue,
         **_job_args(redis, settings),
     )
@@ -182,9 +199,10 @@ def write_assessment(
     pipe.rpush(keys.frames(aid), *encoded)
     pipe.expire(keys.assessment(aid), ttl)
     pipe.expire(keys.frames(aid), ttl)
-    defer_on_new_parents(pipe, stage2_job(redis, settings, aid, len(segments)), stage2)
+    one_stage = _one_stage(meta)
+    defer_on_new_parents(pipe, stage2_job(redis, settings, aid, len(segments), one_stage), stage2)
     for segment in segments:
-        stage1.enqueue_job(stage1_job(redis, settings, aid, segment), pipeline=pipe)
+        stage1.enqueue_job(stage1_job(redis, settings, aid, segment, one_stage), pipeline=pipe)
 
 
 def read_meta(redis: Redis, keys: Keys, aid: str) -> dict | None:
@@ -272,6 +290,7 @@ def assemble(assessment_hash: dict, segment_hashes: list[dict]) -> dict[str, Any
         "provider": result.get("provider") or a.get("provider"),
         "model": result.get("model") or a.get("model"),
         "prompt_version": result.get("prompt_version") or a.get("prompt_version"),
+        "prompt_variant": meta["options"].get("prompt_variant", DEFAULT_VARIANT),
         "instruction": meta["instruction"],
         "num_frames": meta["num_frames"],
         "num_actions": len(meta["actions"]),
@@ -444,7 +463,7 @@ def write_append(
         pipe.expire(key, settings.data_ttl_s)
     pipe.zadd(keys.open_streams, {aid: now}, xx=True)  # its last activity
     for segment in ready:
-        stage1.enqueue_job(stage1_job(redis, settings, aid, segment), pipeline=pipe)
+        stage1.enqueue_job(stage1_job(redis, settings, aid, segment, _one_stage(meta)), pipeline=pipe)
 
 
 def write_close(pipe, redis: Redis, settings: Settings, meta: dict, rest: list[Segment]) -> None:
@@ -454,9 +473,10 @@ def write_close(pipe, redis: Redis, settings: Settings, meta: dict, rest: list[S
     stage1, stage2 = queues(redis, settings)
     pipe.hset(keys.assessment(aid), mapping={"meta": json.dumps(meta), "status": "running"})
     pipe.zrem(keys.open_streams, aid)
-    defer_on_new_parents(pipe, stage2_job(redis, settings, aid, len(meta["segments"])), stage2)
+    one_stage = _one_stage(meta)
+    defer_on_new_parents(pipe, stage2_job(redis, settings, aid, len(meta["segments"]), one_stage), stage2)
     for segment in rest:
-        stage1.enqueue_job(stage1_job(redis, settings, aid, segment), pipeline=pipe)
+        stage1.enqueue_job(stage1_job(redis, settings, aid, segment, one_stage), pipeline=pipe)
 
 
 # --- assessments: written by the workers --------------------------------------------------------
@@ -518,6 +538,16 @@ def segment_done(redis: Redis, keys: Keys, aid: str, index: int, summary: str, l
             "finished_at": utcnow(),
         },
     )
+
+
+def segment_composed(redis: Redis, keys: Keys, aid: str, index: int) -> None:
+    """A one-stage segment is done once its composite is stored: no VLM call, no summary."""
+    redis.hset(keys.segment(aid, index), mapping={"status": "done", "cached": 0, "finished_at": utcnow()})
+
+
+def read_composites(redis: Redis, keys: Keys, aid: str, num_segments: int) -> list[bytes | None]:
+    """Every segment's stored composite, in order (None where one is missing)."""
+    return cast("list[bytes | None]", redis.mget([keys.image(aid, k) for k in range(num_segments)]))
 
 
 def segment_error(redis: Redis, keys: Keys, aid: str, index: int) -> str | None:

@@ -92,6 +92,21 @@ class Settings(BaseSettings):
     # --- The composite image (Ω) -----------------------------------------------------------
     composite_max_side: int = Field(1536, ge=64, description="Longest side of a segment's composite image, in pixels.")
     composite_format: Literal["jpeg", "png"] = Field("jpeg", description="Encoding of the composite.")
+    composite_jpeg_quality: int = Field(
+        90,
+        ge=1,
+        le=100,
+        description="JPEG quality of the composite (with ALVA_COMPOSITE_FORMAT=jpeg); bytes sent against it: "
+        "bench/results/image_tokens.md.",
+    )
+    frame_change_tolerance: float = Field(
+        0.0,
+        ge=0,
+        le=255,
+        description='With `frame_selection: "changed"`, a frame is left out of its composite when its mean absolute '
+        "difference from the last kept frame (0-255 levels, over all pixels and channels) is at most this; "
+        "0: only a pixel-identical frame is left out.",
+    )
     verify_frames: Literal["header", "decode"] = Field(
         "header",
         description="`header`: PNG/JPEG frames are checked from their header, size and end marker and stored as "

@@ -12,3 +12,9 @@ DEFAULT_SCENE = SCENES[0]
 # terminal: C0 (tab and newline included; ESC starts ANSI sequences), DEL, C1 (NEL, CSI) and the
 # Unicode line and paragraph separators.
 CONTROL_CHARS = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029]")
+
+# The prompt variants a request may name (`options.prompt_variant`): paraphrase sets of Ψ_S, Ψ_C
+# and the one-stage prompt. The first is the default, the paper's wording: the templates in this
+# folder. Every other is the folder `variants/<name>/`, whose files replace those of the same name.
+PROMPT_VARIANTS = ("paper", "plain", "checklist")
+DEFAULT_VARIANT = PROMPT_VARIANTS[0]

@@ -64,6 +64,7 @@ class AssessmentOut(BaseModel):
     provider: str | None = None
     model: str | None = None
     prompt_version: str | None = None
+    prompt_variant: str = Field("paper", description="The prompt templates used (options.prompt_variant).")
     instruction: str
     num_frames: int
     num_actions: int

@@ -22,7 +22,7 @@ from PIL import Image, UnidentifiedImageError
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from alva.settings import Settings
-from prompts import CONTROL_CHARS, DEFAULT_SCENE, SCENES
+from prompts import CONTROL_CHARS, DEFAULT_SCENE, DEFAULT_VARIANT, PROMPT_VARIANTS, SCENES
 from service.errors import InvalidTrajectory, PayloadTooLarge, UnsupportedMediaType
 from service.media import ALLOWED_VIDEOS, DECODE_BUDGET, clean_jpeg, clean_png, open_video, video_container
 
@@ -56,6 +56,23 @@ class Options(BaseModel):
         "household (the paper's) or gridworld (BabyAI).",
     )
     cache: bool = Field(True, description="Reuse cached VLM answers for identical inputs (false: ask the VLM afresh).")
+    mode: Literal["two-stage", "one-stage"] = Field(
+        "two-stage",
+        description="`two-stage` (the paper's): a summary per segment, then a text-only score. `one-stage` (the "
+        "baseline the paper lacks): one VLM call sees every segment's composite, the action log and the "
+        "instruction and answers 0-3 under the same strict rule; segments then show composites, no summaries.",
+    )
+    prompt_variant: Literal[PROMPT_VARIANTS] = Field(  # type: ignore[valid-type]
+        DEFAULT_VARIANT,
+        description="Which set of prompt templates (prompts/README.md): `paper` (the paper's wording) or a "
+        "paraphrase set, for prompt-sensitivity studies. The result's prompt_version hashes the set used.",
+    )
+    frame_selection: Literal["all", "changed"] = Field(
+        "all",
+        description="`all` (the paper's): every frame is in its segment's composite. `changed`: a frame that "
+        "shows no change from the frame before it (ALVA_FRAME_CHANGE_TOLERANCE) is left out, fewer image "
+        "tokens; the action list still lists every action and notes each merge.",
+    )
     metadata: Any = Field(None, description="Any JSON; echoed back in the result.")
 
 

@@ -87,8 +87,29 @@ def build_composite(frames: Sequence[np.ndarray], timesteps: Sequence[int] | Non
     return canvas
 
 
-def encode_image(image: np.ndarray, fmt: str) -> bytes:
-    ext, params = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, 90]) if fmt == "jpeg" else (".png", [])
+def changed_frames(frames: Sequence[np.ndarray], tolerance: float = 0.0) -> list[int]:
+    """The indices of the frames frame_selection="changed" keeps: the first, then each frame that
+    differs from the last kept one (tolerance 0: any pixel differs; above 0: the mean absolute
+    difference over all pixels and channels, in 0-255 levels, is above `tolerance`).
+
+    Compared with the last kept frame, not the one just before, so slow drift under the tolerance
+    cannot add up to a change that is never shown.
+    """
+    kept = [0]
+    for i in range(1, len(frames)):
+        last, frame = frames[kept[-1]], frames[i]
+        if tolerance == 0:
+            changed = not np.array_equal(last, frame)
+        else:
+            changed = float(cv2.absdiff(last, frame).mean()) > tolerance
+        if changed:
+            kept.append(i)
+    return kept
+
+
+def encode_image(image: np.ndarray, fmt: str, jpeg_quality: int = 90) -> bytes:
+    """The composite as sent: JPEG at `jpeg_quality` (ALVA_COMPOSITE_JPEG_QUALITY), or PNG."""
+    ext, params = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]) if fmt == "jpeg" else (".png", [])
     ok, buf = cv2.imencode(ext, image, params)
     if not ok:
         raise ValueError("the composite image could not be encoded")

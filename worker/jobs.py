@@ -7,7 +7,6 @@ A job that raises is failed by RQ; its failure callback records why, so the asse
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from contextlib import contextmanager
@@ -23,13 +22,14 @@ from alva.logs import current_assessment
 from alva.settings import get_settings
 from alva.shared_metrics import STAGE_DURATION, VLM_CALL_DURATION, SharedMetrics
 from alva.store import Keys
-from prompts import DEFAULT_SCENE
+from prompts import DEFAULT_SCENE, DEFAULT_VARIANT
 from worker.cache import AnswerCache
 from worker.classes import JobHandedBack
-from worker.composite import COMPOSITE_VERSION, build_composite, decode_frames, encode_image
-from worker.prompts import prompt_version, stage1_prompt, stage2_prompt
+from worker.prompts import prompt_version, stage1_parts, stage2_prompt
 from worker.scoring import parse_score
+from worker.segment_view import view_segment
 from worker.vlm import get_vlm
+from worker.vlm.base import Prompt, prompt_text
 
 log = logging.getLogger("alva.worker")
 
@@ -51,7 +51,7 @@ def _answer(
     prefix: str,
     vlm,
     stage: str,
-    prompt: str,
+    prompt: Prompt,
     content: list[bytes],
     make_images,
     max_tokens: int,
@@ -66,9 +66,9 @@ def _answer(
     settings = get_settings()
     metrics = SharedMetrics(redis, prefix)
     cache = AnswerCache(redis, prefix, settings.cache_ttl_s, metrics)
-    key = cache.key(stage, vlm, prompt, content, max_tokens, settings.vlm_temperature)
+    key = cache.key(stage, vlm, prompt_text(prompt), content, max_tokens, settings.vlm_temperature)
     cached, image = cache.get(stage, key, use_cache)
-    if cached is not None and (image is not None or stage != "stage1"):
+    if cached is not None and (image is not None or stage != "stage1"):  # a Stage-1 hit brings its composite
         return cached, 0.0, True, image
     images = make_images()
     began = time.perf_counter()
@@ -114,23 +114,17 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
     start, end = meta["segments"][index]
     options = meta["options"]
     vlm = get_vlm()
-    records.mark_assessment_running(redis, keys, assessment_id, vlm.provider, vlm.model, prompt_version())
+    variant = options.get("prompt_variant", DEFAULT_VARIANT)
+    records.mark_assessment_running(redis, keys, assessment_id, vlm.provider, vlm.model, prompt_version(variant))
     records.segment_started(redis, keys, assessment_id, index, settings.composite_format, ttl)
-
-    encoded = records.read_frames(redis, keys, assessment_id, start, end)
-    if not encoded:
-        raise LookupError(f"assessment {assessment_id}: its frames are gone (an expired stream, or expired data)")
-    timesteps = list(range(start, end + 1)) if options["use_timesteps"] else None
-    layout = json.dumps([COMPOSITE_VERSION, settings.composite_max_side, settings.composite_format, timesteps]).encode()
+    view = view_segment(read_segment_frames(redis, keys, assessment_id, start, end), start, end, options, settings)
 
     def composite() -> list[bytes]:  # on a cache miss only; stored at once, for debugging a slow call
-        image = encode_image(
-            build_composite(decode_frames(encoded), timesteps, settings.composite_max_side), settings.composite_format
-        )
+        image = view.image(settings)
         records.store_composite(redis, keys, assessment_id, index, image, ttl)
         return [image]
 
-    prompt = stage1_prompt(
+    prompt = stage1_parts(
         meta["instruction"],
         meta["actions"][start:end],
         start,
@@ -139,6 +133,8 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
         use_actions=options["use_actions"],
         use_timesteps=options["use_timesteps"],
         scene_name=options.get("scene", DEFAULT_SCENE),  # records from before the option: the default
+        variant=variant,
+        merged=view.merged,
     )
     summary, latency, cached, image = _answer(
         redis,
@@ -146,7 +142,7 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
         vlm,
         "stage1",
         prompt,
-        [layout, *encoded],
+        view.content,
         composite,
         settings.vlm_max_tokens_stage1,
         options.get("cache", True),
@@ -158,6 +154,14 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
         "segment %d (frames %d-%d) summarised in %.2f s%s", index, start, end, latency, " (cached)" if cached else ""
     )
     return {"summary": summary, "latency_s": latency, "cached": cached}
+
+
+def read_segment_frames(redis: Redis, keys: Keys, aid: str, start: int, end: int) -> list[bytes]:
+    """The stored frames start..end of an assessment; LookupError when they are gone."""
+    encoded = records.read_frames(redis, keys, aid, start, end)
+    if not encoded:
+        raise LookupError(f"assessment {aid}: its frames are gone (an expired stream, or expired data)")
+    return encoded
 
 
 def score_assessment(assessment_id: str, stage1_job_ids: list[str]) -> dict:
@@ -187,12 +191,14 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
         else:
             reason = records.segment_error(redis, keys, assessment_id, k)
             failures.append(f"segment {k}: {reason or f'Stage-1 job ended {status}'}")
-    if failures:
-        return finalize(redis, keys, assessment_id, "failed", vlm=vlm, error="Stage 1 failed: " + "; ".join(failures))
-
     options = meta["options"]
+    variant = options.get("prompt_variant", DEFAULT_VARIANT)
+    if failures:
+        error = "Stage 1 failed: " + "; ".join(failures)
+        return finalize(redis, keys, assessment_id, "failed", vlm=vlm, variant=variant, error=error)
+
     prompt = stage2_prompt(
-        meta["instruction"], summaries, options["use_timesteps"], options.get("scene", DEFAULT_SCENE)
+        meta["instruction"], summaries, options["use_timesteps"], options.get("scene", DEFAULT_SCENE), variant
     )
     response, latency, cached, _ = _answer(
         redis,
@@ -215,14 +221,20 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
             assessment_id,
             "invalid",
             vlm=vlm,
+            variant=variant,
             stage2=stage2,
             error="invalid evaluator output: Stage 2 answered something other than exactly one of 0, 1, 2, 3",
         )
-    return finalize(redis, keys, assessment_id, "done", vlm=vlm, stage2=stage2, score=score)
+    return finalize(redis, keys, assessment_id, "done", vlm=vlm, variant=variant, stage2=stage2, score=score)
 
 
-def finalize(redis: Redis, keys: Keys, aid: str, status: str, vlm=None, **result) -> dict:
-    """Write the final status and result, count it, and wake whoever waits on it."""
+def finalize(redis: Redis, keys: Keys, aid: str, status: str, vlm=None, variant: str | None = None, **result) -> dict:
+    """Write the final status and result, count it, and wake whoever waits on it.
+
+    `variant`: the prompt variant whose version the result records (None: read from the record)."""
+    if variant is None:
+        meta = records.read_meta(redis, keys, aid)
+        variant = meta["options"].get("prompt_variant", DEFAULT_VARIANT) if meta else DEFAULT_VARIANT
     result, wrote = records.finalize_assessment(
         redis,
         keys,
@@ -230,7 +242,7 @@ def finalize(redis: Redis, keys: Keys, aid: str, status: str, vlm=None, **result
         status,
         provider=vlm.provider if vlm else None,
         model=vlm.model if vlm else None,
-        prompt_version=safe_prompt_version(),
+        prompt_version=safe_prompt_version(variant),
         **result,
     )
     if not wrote:
@@ -240,10 +252,10 @@ def finalize(redis: Redis, keys: Keys, aid: str, status: str, vlm=None, **result
     return {"status": status, **result}
 
 
-def safe_prompt_version() -> str | None:
+def safe_prompt_version(variant: str = DEFAULT_VARIANT) -> str | None:
     try:
-        return prompt_version()
-    except OSError:  # unreadable templates must not keep an assessment from ending
+        return prompt_version(variant)
+    except (OSError, ValueError):  # unreadable templates must not keep an assessment from ending
         return None
 
 

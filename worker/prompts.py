@@ -10,6 +10,12 @@ User text and model text never shape a prompt's structure:
   to "\\n" and its other control characters escaped.
 With `use_timesteps=false` no frame index reaches a prompt: no "timesteps a to b", no `t=`, and
 segment headers without frame ranges.
+
+`prompt_variant` picks a set of templates (prompts/__init__.py `PROMPT_VARIANTS`): "paper" is the
+files in prompts/, any other is prompts/variants/<name>/ over them. Ψ_S and the one-stage prompt
+come in two parts (`*_parts`): their first paragraph (up to the first blank line) holds only what
+every segment of an episode shares (the scene, the instruction), and the openai provider sends it
+as its own text part before the rest and the images, so a provider's prefix cache can serve it.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ import re
 from functools import lru_cache
 from importlib import resources
 
-from prompts import CONTROL_CHARS, DEFAULT_SCENE, SCENES
+from prompts import CONTROL_CHARS, DEFAULT_SCENE, DEFAULT_VARIANT, PROMPT_VARIANTS, SCENES
 
 LINE_BREAK = re.compile(r"\r\n|[\r\n\x0b\x0c\x1c-\x1e\x85\u2028\u2029]")
 BACKTICKS = re.compile("`+")
@@ -37,12 +43,34 @@ def templates() -> dict[str, str]:
 
 
 @lru_cache
-def prompt_version() -> str:
-    """A hash of the templates (scenes included): recorded in every result, so a score traces to its prompts."""
+def _variant_files(variant: str) -> dict[str, str]:
+    if variant not in PROMPT_VARIANTS:
+        raise ValueError(f"unknown prompt variant {variant!r}; the variants are {', '.join(PROMPT_VARIANTS)}")
+    if variant == DEFAULT_VARIANT:
+        return {}
+    folder = resources.files("prompts") / "variants" / variant
+    return {p.name: p.read_text(encoding="utf-8") for p in folder.iterdir() if p.name.endswith(".txt")}
+
+
+def variant_templates(variant: str = DEFAULT_VARIANT) -> dict[str, str]:
+    """The templates of a prompt variant: prompts/*.txt with the variant's own files in their place."""
+    return {**templates(), **_variant_files(variant)}
+
+
+@lru_cache
+def prompt_version(variant: str = DEFAULT_VARIANT) -> str:
+    """A hash of the templates a variant uses (scenes included): recorded in every result, so a
+    score traces to its prompts."""
     digest = hashlib.sha256()
-    for name, text in templates().items():
+    for name, text in sorted(variant_templates(variant).items()):
         digest.update(name.encode() + b"\0" + text.encode() + b"\0")
     return digest.hexdigest()[:12]
+
+
+def split_shared(template: str) -> tuple[str, str]:
+    """A template as (its first paragraph with the blank line after it, the rest): the shared prefix."""
+    head, sep, rest = template.partition("\n\n")
+    return head + sep, rest
 
 
 def scene(name: str = DEFAULT_SCENE) -> dict[str, str]:
@@ -89,7 +117,35 @@ def format_summaries(segments: list[tuple[int, int, str]], use_timesteps: bool =
     return "\n\n".join(blocks)
 
 
-def stage1_prompt(
+def merge_note(use_timesteps: bool, t: int) -> str:
+    """What an action line says when the frame after it was left out (frame_selection="changed")."""
+    return (
+        f" (no visible change: frame t={t} is left out)"
+        if use_timesteps
+        else " (no visible change: its frame is left out)"
+    )
+
+
+def selection_note(merged: bool, use_actions: bool) -> str:
+    if not merged:
+        return ""
+    where = " The action list marks where." if use_actions else ""
+    return f" Frames that show no change from the frame before them are left out.{where}"
+
+
+def action_lines(
+    actions: list[str], frame_start: int, use_timesteps: bool, merged: frozenset[int] = frozenset()
+) -> str:
+    """One line per action u_start …; `merged` holds the frames (absolute indices) left out."""
+    lines = []
+    for i, name in enumerate(escape_controls(a) for a in actions):
+        t = frame_start + i
+        line = f"- t={t} -> t={t + 1}: {name}" if use_timesteps else f"{i + 1}. {name}"
+        lines.append(line + (merge_note(use_timesteps, t + 1) if t + 1 in merged else ""))
+    return "\n".join(lines)
+
+
+def stage1_parts(
     instruction: str,
     actions: list[str],
     frame_start: int,
@@ -98,33 +154,83 @@ def stage1_prompt(
     use_actions: bool = True,
     use_timesteps: bool = True,
     scene_name: str = DEFAULT_SCENE,
-) -> str:
-    """Ψ_S for one segment; `actions` are the segment's own actions u_start … u_end-1."""
-    t = templates()
+    variant: str = DEFAULT_VARIANT,
+    merged: frozenset[int] = frozenset(),
+) -> tuple[str, str]:
+    """Ψ_S for one segment as (the episode's shared prefix, the segment's own part).
+
+    `actions` are the segment's own actions u_start … u_end-1; `merged` the frames left out of its
+    composite (frame_selection="changed"), which the action list notes and the frame count omits.
+    """
+    t = variant_templates(variant)
     actions_block = ""
     if use_actions:
-        names = [escape_controls(a) for a in actions]
-        if use_timesteps:
-            lines = [f"- t={frame_start + i} -> t={frame_start + i + 1}: {a}" for i, a in enumerate(names)]
-        else:
-            lines = [f"{i + 1}. {a}" for i, a in enumerate(names)]
-        actions_block = t["stage1_actions.txt"].format(action_lines="\n".join(lines))
-    return t["stage1_summary.txt"].format(
+        lines = action_lines(actions, frame_start, use_timesteps, merged)
+        actions_block = t["stage1_actions.txt"].format(action_lines=lines)
+    values = dict(
         instruction=quoted(instruction),
-        num_frames=frame_end - frame_start + 1,
+        num_frames=frame_end - frame_start + 1 - len(merged),
         frame_range=f" (timesteps {frame_start} to {frame_end})" if use_timesteps else "",
         segment_number=segment_index + 1,
         timestep_note=", each labelled with its timestep t" if use_timesteps else "",
+        selection_note=selection_note(bool(merged), use_actions),
         actions_block=actions_block,
         **scene(scene_name),
     )
+    shared, own = split_shared(t["stage1_summary.txt"])
+    return shared.format(**values), own.format(**values)
+
+
+def stage1_prompt(*args, **kwargs) -> str:
+    """Ψ_S for one segment as one text (the arguments of `stage1_parts`)."""
+    return "".join(stage1_parts(*args, **kwargs))
+
+
+def one_stage_parts(
+    instruction: str,
+    segments: list[tuple[int, int, frozenset[int]]],
+    actions: list[str],
+    use_actions: bool = True,
+    use_timesteps: bool = True,
+    scene_name: str = DEFAULT_SCENE,
+    variant: str = DEFAULT_VARIANT,
+) -> tuple[str, str]:
+    """The one-stage prompt (mode="one-stage") as (shared prefix, rest): every segment's header and
+    action list, from its (frame_start, frame_end, frames left out); one image per segment follows."""
+    t = variant_templates(variant)
+    blocks = []
+    for k, (start, end, merged) in enumerate(segments):
+        header = (
+            f"Segment {k + 1} (timesteps {start}-{end}), image {k + 1}:"
+            if use_timesteps
+            else f"Segment {k + 1}, image {k + 1}:"
+        )
+        block = header
+        if use_actions:
+            lines = action_lines(actions[start:end], start, use_timesteps, merged)
+            block += t["stage1_actions.txt"].format(action_lines=lines).rstrip("\n")
+        blocks.append(block)
+    values = dict(
+        instruction=quoted(instruction),
+        num_segments=len(segments),
+        timestep_note=", each labelled with its timestep t" if use_timesteps else "",
+        selection_note=selection_note(any(m for _, _, m in segments), use_actions),
+        segments_block="\n" + "\n\n".join(blocks) + "\n",
+        **scene(scene_name),
+    )
+    shared, own = split_shared(t["one_stage.txt"])
+    return shared.format(**values), own.format(**values)
 
 
 def stage2_prompt(
-    instruction: str, segments: list[tuple[int, int, str]], use_timesteps: bool = True, scene_name: str = DEFAULT_SCENE
+    instruction: str,
+    segments: list[tuple[int, int, str]],
+    use_timesteps: bool = True,
+    scene_name: str = DEFAULT_SCENE,
+    variant: str = DEFAULT_VARIANT,
 ) -> str:
     """Ψ_C from the ordered (frame_start, frame_end, summary) of every segment."""
-    return templates()["stage2_score.txt"].format(
+    return variant_templates(variant)["stage2_score.txt"].format(
         instruction=quoted(instruction),
         num_segments=len(segments),
         summaries=format_summaries(segments, use_timesteps),

@@ -4,8 +4,9 @@ It records every request, and can be scripted: the replies of each stage (a stri
 function of the request body), a latency per stage, and faults served before normal replies
 (an HTTP status with optional Retry-After, a hang past the client's timeout, a malformed body,
 a connection reset, an answer dripped a byte at a time), or at random for a set share of calls
-(`fail_share`, seeded). A request with an `image_url` part is a Stage-1 call; one without is
-Stage 2.
+(`fail_share`, seeded). A request with an `image_url` part is a Stage-1 call, unless its text
+asks for one of "0, 1, 2 or 3": that is a one-stage call (`mode: "one-stage"`, stage 3, answered
+by `one_stage_reply`); one without images is Stage 2.
 
 Run alone (for benchmarks and manual tries): `python -m alva.testing.fakevlm --port 8100`.
 """
@@ -26,6 +27,15 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any, Callable
 
 Reply = str | Callable[[dict], str]
+ONE_STAGE = 3  # the stage number of a one-stage call (images, and a digit asked for)
+SCORE_QUESTION = re.compile(r"\b0, 1, 2,? or 3\b")  # every template that asks for a score says this
+
+
+def call_stage(body: dict) -> int:
+    """1 (Stage 1: images), 2 (Stage 2: text only) or ONE_STAGE (images, and a score asked for)."""
+    if not image_urls(body):
+        return 2
+    return ONE_STAGE if SCORE_QUESTION.search(prompt_text(body)) else 1
 
 
 def prompt_text(body: dict) -> str:
@@ -54,7 +64,7 @@ class Fault:
     retry_after: str | None = None
     hang_s: float = 0.0  # sleep before answering (past the client's timeout: a hang)
     body: bytes | None = None  # a raw body instead of an error JSON (e.g. malformed JSON with 200)
-    stage: int | None = None  # only for calls of this stage (1 or 2); None: any call
+    stage: int | None = None  # only for calls of this stage (1, 2 or ONE_STAGE); None: any call
     reset: bool = False  # drop the connection with a TCP reset instead of answering
     drip_s: float = 0.0  # send the (normal) answer one byte every drip_s s: no single read times out
 
@@ -83,8 +93,10 @@ class FakeVLM:
     port: int = 0
     stage1_reply: Reply = default_summary
     stage2_reply: Reply = "3"
+    one_stage_reply: Reply = "3"
     stage1_latency_s: float = 0.0
     stage2_latency_s: float = 0.0
+    one_stage_latency_s: float = 0.0
     calls: list[Call] = field(default_factory=list)
     faults: deque = field(default_factory=deque)
     fail_share: float = 0.0  # after the scripted faults: this share of calls gets `share_fault`
@@ -104,8 +116,8 @@ class FakeVLM:
             self.faults.clear()
             self.fail_share, self.share_fault = 0.0, Fault(status=503)
             self._rng = random.Random(self.seed)
-        self.stage1_reply, self.stage2_reply = default_summary, "3"
-        self.stage1_latency_s = self.stage2_latency_s = 0.0
+        self.stage1_reply, self.stage2_reply, self.one_stage_reply = default_summary, "3", "3"
+        self.stage1_latency_s = self.stage2_latency_s = self.one_stage_latency_s = 0.0
 
     def stage_calls(self, stage: int) -> list[Call]:
         with self._lock:
@@ -138,7 +150,7 @@ class FakeVLM:
             return sum(1 for c in self.calls if c.fault is not None and stage in (None, c.stage))
 
     def handle(self, body: dict, headers: dict | None = None) -> tuple[int, dict[str, str], bytes, Fault | None]:
-        stage = 1 if image_urls(body) else 2
+        stage = call_stage(body)
         call = Call(body=body, stage=stage, started=time.monotonic(), headers=dict(headers or {}))
         with self._lock:
             self.calls.append(call)
@@ -153,8 +165,12 @@ class FakeVLM:
                 else json.dumps({"error": {"message": f"fake fault {fault.status}"}}).encode()
             )
             return fault.status, headers, payload, fault
-        time.sleep(self.stage1_latency_s if stage == 1 else self.stage2_latency_s)
-        reply = self.stage1_reply if stage == 1 else self.stage2_reply
+        latency, reply = {
+            1: (self.stage1_latency_s, self.stage1_reply),
+            2: (self.stage2_latency_s, self.stage2_reply),
+            ONE_STAGE: (self.one_stage_latency_s, self.one_stage_reply),
+        }[stage]
+        time.sleep(latency)
         text = reply(body) if callable(reply) else reply
         call.ended = time.monotonic()
         answer = {

@@ -49,6 +49,11 @@ def _check_summaries(redis, keys: Keys, field: str, aid: str) -> dict:
     if progress is None:
         raise NotFound(f"{field}: no assessment with id {aid!r}: it never existed or has expired (ALVA_DATA_TTL_S)")
     meta, segments = progress.meta, progress.segments
+    if meta["options"].get("mode") == records.ONE_STAGE:
+        raise InvalidTrajectory(
+            f"{field}: assessment {aid} was made with options.mode one-stage, which writes no segment summaries; "
+            "compare two assessments made with the default two-stage mode"
+        )
     if progress.status == records.OPEN or not meta["segments"]:
         raise NotReady(
             f"{field}: assessment {aid} is an open stream; close it (POST /assess/{aid}/close) "

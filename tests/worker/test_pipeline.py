@@ -77,6 +77,9 @@ def test_fifty_actions_done_with_what_the_vlm_was_sent(stack, fake_vlm):
         "use_timesteps": True,
         "scene": "household",
         "cache": True,
+        "mode": "two-stage",
+        "prompt_variant": "paper",
+        "frame_selection": "all",
     }
     assert result["finished_at"] >= result["created_at"]
 
@@ -163,6 +166,9 @@ def test_ablations_change_what_the_vlm_is_sent(stack, fake_vlm):
         "use_timesteps": False,
         "scene": "household",
         "cache": True,
+        "mode": "two-stage",
+        "prompt_variant": "paper",
+        "frame_selection": "all",
     }
     assert "MoveAhead" in full_call.prompt and "MoveAhead" not in bare_call.prompt
     assert "labelled with its timestep" in full_call.prompt and "t=" not in bare_call.prompt

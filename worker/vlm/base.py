@@ -2,7 +2,17 @@
 
 from __future__ import annotations
 
-from typing import Protocol, Sequence
+from typing import Protocol, Sequence, Union
+
+# A prompt is one text, or its parts in order: the parts joined are the prompt. The openai provider
+# sends each part as its own text content part (the first, shared by every segment of an episode,
+# first of all, so a prefix cache can serve it); the other providers read the joined text.
+Prompt = Union[str, tuple[str, ...]]
+
+
+def prompt_text(prompt: Prompt) -> str:
+    """The whole text of a prompt."""
+    return prompt if isinstance(prompt, str) else "".join(prompt)
 
 
 class VLMError(Exception):
@@ -20,11 +30,12 @@ class VLMError(Exception):
 class VLM(Protocol):
     """A vision-language model that answers one prompt, with optional images.
 
-    `images` are encoded JPEG or PNG bytes, in the order the prompt refers to them.
+    `prompt` is one text or its parts (`Prompt`). `images` are encoded JPEG or PNG bytes, in the
+    order the prompt refers to them.
     `max_tokens` bounds the answer. The answer is returned as the model wrote it (unstripped).
     """
 
     provider: str  # "openai", "hf" or "mock": recorded in every result
     model: str  # the model id: recorded in every result
 
-    def complete(self, prompt: str, images: Sequence[bytes], max_tokens: int) -> str: ...
+    def complete(self, prompt: Prompt, images: Sequence[bytes], max_tokens: int) -> str: ...

@@ -16,7 +16,7 @@ from PIL import Image
 from transformers import AutoModelForImageTextToText, AutoProcessor
 
 from alva.settings import Settings
-from worker.vlm.base import VLMError
+from worker.vlm.base import Prompt, VLMError, prompt_text
 
 
 class HFVLM:
@@ -41,7 +41,8 @@ class HFVLM:
     def from_settings(cls, settings: Settings) -> "HFVLM":
         return cls(settings.vlm_model or "", device=settings.hf_device, temperature=settings.vlm_temperature)
 
-    def complete(self, prompt: str, images: Sequence[bytes], max_tokens: int) -> str:
+    def complete(self, prompt: Prompt, images: Sequence[bytes], max_tokens: int) -> str:
+        prompt = prompt_text(prompt)
         try:
             pil_images = [Image.open(io.BytesIO(b)).convert("RGB") for b in images]
         except Exception as e:

@@ -10,14 +10,17 @@ from __future__ import annotations
 import hashlib
 from typing import Sequence
 
+from worker.vlm.base import Prompt, prompt_text
+
 
 class MockVLM:
     provider = "mock"
     model = "mock"
 
-    def complete(self, prompt: str, images: Sequence[bytes], max_tokens: int) -> str:
+    def complete(self, prompt: Prompt, images: Sequence[bytes], max_tokens: int) -> str:
+        prompt = prompt_text(prompt)
         digest = hashlib.sha256(prompt.encode()).hexdigest()
-        if images:
+        if images and "0, 1, 2 or 3" not in prompt:  # a one-stage call has images and asks for a digit
             return (
                 f"[mock] dry-run summary of {len(images)} composite image(s), prompt {digest[:8]}; no model was called."
             )

@@ -1,6 +1,9 @@
 """The `openai` provider: any OpenAI-compatible Chat Completions endpoint, over httpx.
 
-Images go as base64 data URLs in `image_url` content parts. Timeouts, connection errors, 429
+Images go as base64 data URLs in `image_url` content parts, after the text: the prompt's parts
+first, each its own text part (the first is what every segment of an episode shares: the scene
+and the instruction), then the images, so the prefix caches of vLLM, SGLang and OpenAI can serve
+the shared start of every segment's request (docs/design.md, "Request layout"). Timeouts, connection errors, 429
 (honouring Retry-After) and 5xx are retried with exponential back-off and jitter, up to
 `ALVA_VLM_MAX_ATTEMPTS` attempts; anything else fails the call at once.
 """
@@ -19,7 +22,7 @@ from tenacity import Retrying, retry_if_exception_type, stop_after_attempt, wait
 from alva.settings import Settings
 from alva.shared_metrics import VLM_ERRORS, VLM_RETRIES, SharedMetrics
 from worker.limits import LimitTimeout, SharedLimiter
-from worker.vlm.base import VLMError
+from worker.vlm.base import Prompt, VLMError
 
 
 class TransientVLMError(VLMError):
@@ -58,6 +61,17 @@ def answer_text(body: object) -> str:
         content = "".join(p.get("text", "") for p in content if isinstance(p, dict))
     if not isinstance(content, str):
         raise VLMError("malformed response: choices[0].message.content holds no text", "malformed")
+    return content
+
+
+def message_content(prompt: Prompt, images: Sequence[bytes]) -> list[dict]:
+    """The user message's content parts: the prompt's text parts in order, then the images."""
+    parts = (prompt,) if isinstance(prompt, str) else prompt
+    content: list[dict] = [{"type": "text", "text": text} for text in parts]
+    content.extend(
+        {"type": "image_url", "image_url": {"url": f"data:{sniff_mime(img)};base64,{base64.b64encode(img).decode()}"}}
+        for img in images
+    )
     return content
 
 
@@ -121,15 +135,8 @@ class OpenAIVLM:
             metrics=metrics,
         )
 
-    def complete(self, prompt: str, images: Sequence[bytes], max_tokens: int) -> str:
-        content: list[dict] = [
-            {
-                "type": "image_url",
-                "image_url": {"url": f"data:{sniff_mime(img)};base64,{base64.b64encode(img).decode()}"},
-            }
-            for img in images
-        ]
-        content.append({"type": "text", "text": prompt})
+    def complete(self, prompt: Prompt, images: Sequence[bytes], max_tokens: int) -> str:
+        content = message_content(prompt, images)
         body = {
             "model": self.model,
             "messages": [{"role": "user", "content": content}],
