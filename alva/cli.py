@@ -182,15 +182,19 @@ def render(result: dict) -> str:
     lines = [
         f"Assessment {result['id']}  ({result['provider']} / {result['model']}, prompts {result['prompt_version']})"
     ]
+    one_stage = result["options"].get("mode") == "one-stage"
     for s in result["segments"]:
         latency = f", {s['latency_s']:.2f} s" if s["latency_s"] is not None else ""
         text = s["summary"] if s["status"] == "done" else s.get("error")
+        if one_stage and s["status"] == "done":
+            text = "(one-stage: composite only, no summary)"
         lines.append(
             f"\nSegment {s['index']} (frames {s['frame_start']}-{s['frame_end']}, {s['status']}{latency}):\n{text}"
         )
     lines.append("")
     if result["status"] == "done":
-        lines.append(f"Score: {result['score']}  (Stage 2 {result['stage2']['latency_s']:.2f} s)")
+        call = "one-stage call" if one_stage else "Stage 2"
+        lines.append(f"Score: {result['score']}  ({call} {result['stage2']['latency_s']:.2f} s)")
     elif result["status"] == "invalid":
         lines.append(f"Invalid evaluator output: {result['stage2']['response']!r}")
     else:
@@ -213,6 +217,15 @@ def assess(
     ),
     scene: Optional[str] = typer.Option(
         None, help="The setting the prompts describe: household (the service's default) or gridworld."
+    ),
+    mode: Optional[str] = typer.Option(
+        None, help="two-stage (the paper's, the default) or one-stage (one VLM call sees every composite)."
+    ),
+    prompt_variant: Optional[str] = typer.Option(
+        None, help="The prompt templates: paper (the default) or a paraphrase set (prompts/README.md)."
+    ),
+    frame_selection: Optional[str] = typer.Option(
+        None, help="all (the default) or changed (frames with no change from the one before are left out)."
     ),
     timeout: float = typer.Option(600, help="Seconds to wait for the result."),
     api_key: Optional[str] = typer.Option(
@@ -241,8 +254,9 @@ def assess(
         options["use_actions"] = False
     if no_timesteps:
         options["use_timesteps"] = False
-    if scene is not None:
-        options["scene"] = scene  # checked by the service (422 naming the scenes)
+    # checked by the service (422 naming the allowed values)
+    chosen = {"scene": scene, "mode": mode, "prompt_variant": prompt_variant, "frame_selection": frame_selection}
+    options.update({name: value for name, value in chosen.items() if value is not None})
 
     def fail(exc: Exception, code: int) -> NoReturn:
         refused = isinstance(exc, (c.Refused, c.AuthError)) and code == EXIT_REFUSED

@@ -329,7 +329,9 @@ class Client:
         `frames` parts), with `actions` (T names) and `instruction`; `video`, a video file (its
         path or bytes) with `actions` and `instruction`. `as_json=True` sends frames as base64
         PNGs in an `application/json` body instead. `options`: `segment_length`, `use_actions`,
-        `use_timesteps`, `scene` (`household` or `gridworld`), `cache`, `metadata`.
+        `use_timesteps`, `scene` (`household` or `gridworld`), `cache`, `mode` (`two-stage` or
+        `one-stage`), `prompt_variant` (`paper`, `plain`, `checklist`), `frame_selection` (`all` or
+        `changed`), `metadata`.
         `idempotency_key` defaults to a fresh one per call.
         """
         given = [x is not None for x in (trajectory, frames, video)]

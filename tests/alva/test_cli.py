@@ -37,6 +37,25 @@ def test_assess_prints_summaries_and_score(stack, fake_vlm, tmp_path):
     assert "Score: 3" in run.stdout
 
 
+def test_assess_sends_mode_prompt_variant_and_frame_selection(stack, fake_vlm):
+    fake_vlm.one_stage_reply = "1"
+    flags = ["--mode", "one-stage", "--prompt-variant", "plain", "--frame-selection", "changed", "--json"]
+    run = alva("assess", str(EXAMPLE), "--url", stack.url, *flags, env=stack.env)
+    assert run.returncode == 0, run.stderr
+    result = json.loads(run.stdout)
+    assert result["score"] == 1 and result["prompt_variant"] == "plain"
+    assert {k: result["options"][k] for k in ("mode", "prompt_variant", "frame_selection")} == {
+        "mode": "one-stage",
+        "prompt_variant": "plain",
+        "frame_selection": "changed",
+    }
+    assert len(fake_vlm.calls) == 1 and "Its instruction was:" in fake_vlm.calls[0].prompt  # the plain wording
+    refused = alva("assess", str(EXAMPLE), "--url", stack.url, "--prompt-variant", "poetic", env=stack.env)
+    assert refused.returncode == 1 and "options.prompt_variant" in refused.stderr
+    text = alva("assess", str(EXAMPLE), "--url", stack.url, "--mode", "one-stage", env=stack.env)
+    assert "composite only, no summary" in text.stdout and "Score: 1  (one-stage call" in text.stdout
+
+
 def test_assess_folder_of_frames_and_video(stack, fake_vlm):
     folder = ROOT / "examples" / "pickup_ball_frames"
     assert alva("assess", str(folder), "--url", stack.url, env=stack.env).returncode == 0
