@@ -76,8 +76,8 @@ def _answer(
         answer = vlm.complete(prompt, images, max_tokens)
     finally:
         metrics.observe(VLM_CALL_DURATION, time.perf_counter() - began, provider=vlm.provider, stage=stage)
-    if cacheable(answer):
-        cache.put(key, answer, images[0] if images else None)
+    if cacheable(answer):  # a Stage-1 entry keeps its composite for the image route; no other needs one
+        cache.put(key, answer, images[0] if images and stage == "stage1" else None)
     return answer, round(time.perf_counter() - began, 4), False, images[0] if images else None
 
 

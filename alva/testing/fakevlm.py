@@ -248,12 +248,14 @@ if __name__ == "__main__":
     parser.add_argument("--stage1-latency", type=float, default=0.0)
     parser.add_argument("--stage2-latency", type=float, default=0.0)
     parser.add_argument("--stage2-reply", default="3")
+    parser.add_argument("--one-stage-reply", default="3")
     args = parser.parse_args()
     server = FakeVLM(
         port=args.port,
         stage1_latency_s=args.stage1_latency,
         stage2_latency_s=args.stage2_latency,
         stage2_reply=args.stage2_reply,
+        one_stage_reply=args.one_stage_reply,
     ).start()
     print(f"fake VLM at {server.base_url}", flush=True)
     try:

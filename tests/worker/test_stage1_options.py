@@ -65,12 +65,17 @@ def test_one_stage_makes_exactly_one_call_with_every_composite(stack, fake_vlm):
     with stack.client() as client:
         result = final(client, post(client, frames, actions, mode="one-stage"))
         images = [client.get(f"/assess/{result['id']}/segments/{k}/image") for k in range(6)]
+        metrics = client.get("/metrics").text
     assert result["status"] == "done" and result["score"] == 2 and result["error"] is None
     assert result["options"]["mode"] == "one-stage" and result["stage2"]["response"] == "2"
     assert [(s["frame_start"], s["frame_end"], s["status"], s["summary"]) for s in result["segments"]] == [
         (a, b, "done", None) for a, b in [(0, 9), (9, 18), (18, 27), (27, 36), (36, 45), (45, 50)]
     ]
     assert len(fake_vlm.calls) == 1  # no Stage-1 summary, no Stage-2 call
+    calls = dict(
+        re.findall(r'^alva_vlm_call_duration_seconds_count\{provider="openai",stage="(\w+)"\} (\S+)$', metrics, re.M)
+    )
+    assert {stage: float(n) for stage, n in calls.items()} == {"one_stage": 1.0}  # what /metrics counts it as
     (call,) = fake_vlm.stage_calls(ONE_STAGE)
     sent = [base64.b64decode(url.split(",", 1)[1]) for url in call.images]
     assert [r.status_code for r in images] == [200] * 6 and [r.content for r in images] == sent  # in order
