@@ -276,3 +276,17 @@ def test_the_parts_join_to_the_prompt_and_openai_sends_them_before_the_images():
     assert [p["type"] for p in content] == ["text", "text", "image_url"]
     assert [p["text"] for p in content[:2]] == list(parts)
     assert message_content("score it", []) == [{"type": "text", "text": "score it"}]
+
+
+def test_no_frame_index_reaches_a_one_stage_prompt_without_timesteps():
+    from worker import prompts
+
+    segments = [(0, 9, frozenset({3, 4})), (9, 18, frozenset({12}))]
+    actions = action_names(18)
+    for variant in ("paper", "plain", "checklist"):
+        text = "".join(prompts.one_stage_parts("go", segments, actions, use_timesteps=False, variant=variant))
+        assert "t=" not in text and "timestep" not in text and "18" not in text  # 1. 2. … number actions only
+        assert text.count("(no visible change: its frame is left out)") == 3
+        assert "Segment 1, image 1:" in text and "Segment 2, image 2:" in text
+        with_steps = "".join(prompts.one_stage_parts("go", segments, actions, variant=variant))
+        assert "- t=3 -> t=4: RotateRight (no visible change: frame t=4 is left out)" in with_steps
