@@ -195,7 +195,31 @@ def render(result: dict) -> str:
         lines.append(f"Invalid evaluator output: {result['stage2']['response']!r}")
     else:
         lines.append(f"Failed: {result['error']}")
+    lines.extend(_option_lines(result))
     return "\n".join(lines)
+
+
+def _option_lines(result: dict) -> list[str]:
+    """The Stage-2 options' fields, where their option was on."""
+    lines = []
+    if result.get("votes") is not None:
+        lines.append(f"Votes: {result['votes']}  (agreement {result['agreement']})")
+    if result.get("distribution") is not None:
+        lines.append(f"Distribution: {result['distribution']}  (expected score {result['expected_score']})")
+    elif result.get("distribution_error"):
+        lines.append(f"No distribution: {result['distribution_error']}")
+    if result.get("progress") is not None:
+        lines.append(f"Progress by prefix: {result['progress']}")
+    where = result.get("localisation")
+    if where is not None:
+        if not where["valid"]:
+            lines.append(f"First went wrong: unknown (invalid answer {where['response']!r})")
+        else:
+            first = "none" if where["segment"] is None else f"segment {where['segment']}"
+            lines.append(f"First went wrong: {first}")
+    if result.get("influence") is not None:
+        lines.append(f"Influence by segment: {result['influence']}")
+    return lines
 
 
 @app.command()
@@ -214,6 +238,15 @@ def assess(
     scene: Optional[str] = typer.Option(
         None, help="The setting the prompts describe: household (the service's default) or gridworld."
     ),
+    samples: Optional[int] = typer.Option(
+        None, help="Ask Stage 2 k times (1-16): votes, majority score (ties to the lower), agreement."
+    ),
+    distribution: bool = typer.Option(
+        False, "--distribution", help="The digits' probabilities from Stage 2's log-probabilities, expected score."
+    ),
+    progress: bool = typer.Option(False, "--progress", help="Also score each prefix of the segments (1..k)."),
+    explain: bool = typer.Option(False, "--explain", help="Ask which segment first went wrong."),
+    influence: bool = typer.Option(False, "--influence", help="Score with each segment left out in turn."),
     timeout: float = typer.Option(600, help="Seconds to wait for the result."),
     api_key: Optional[str] = typer.Option(
         None, envvar="ALVA_API_KEY", help="Bearer token, when the service needs one."
@@ -243,6 +276,18 @@ def assess(
         options["use_timesteps"] = False
     if scene is not None:
         options["scene"] = scene  # checked by the service (422 naming the scenes)
+    if samples is not None:
+        options["samples"] = samples  # checked by the service (422: 1 to 16)
+    options |= {
+        name: True
+        for name, on in (
+            ("distribution", distribution),
+            ("progress", progress),
+            ("explain", explain),
+            ("influence", influence),
+        )
+        if on
+    }
 
     def fail(exc: Exception, code: int) -> NoReturn:
         refused = isinstance(exc, (c.Refused, c.AuthError)) and code == EXIT_REFUSED

@@ -329,8 +329,10 @@ class Client:
         `frames` parts), with `actions` (T names) and `instruction`; `video`, a video file (its
         path or bytes) with `actions` and `instruction`. `as_json=True` sends frames as base64
         PNGs in an `application/json` body instead. `options`: `segment_length`, `use_actions`,
-        `use_timesteps`, `scene` (`household` or `gridworld`), `cache`, `metadata`.
-        `idempotency_key` defaults to a fresh one per call.
+        `use_timesteps`, `scene` (`household` or `gridworld`), `cache`, `metadata`, and the Stage-2
+        options `samples` (1-16), `distribution`, `progress`, `explain`, `influence` (the README's
+        table of options; their result fields are in the result JSON). `idempotency_key` defaults
+        to a fresh one per call.
         """
         given = [x is not None for x in (trajectory, frames, video)]
         if sum(given) != 1:

@@ -14,6 +14,10 @@ The hashes:
   that expired idle, `expired`.
 - segment `{p}:a:{id}:seg:{k}`: `status`, `started_at`, `image_format`, and once done `summary`,
   `latency_s`, `cached`, `finished_at`; once failed `error`.
+- progress `{p}:a:{id}:progress` (`options.progress`): field k (the prefix length, 1-based) →
+  JSON `{"score", "response"}` of Stage 2 on segments 1..k, written once (HSETNX); whoever scores
+  a prefix first holds `{p}:a:{id}:progress:{k}:claim` (SET NX with a lease), so a prefix is
+  asked once, and a killed worker's claim lapses for the next to take.
 - comparison `{p}:c:{id}`: `meta` (JSON), `status` (queued → running → done | invalid | failed),
   `provider`, `model`, `prompt_version`, `result` (JSON, once final).
 - `{p}:stats:final`: assessments by final status; `{p}:vlm`: worker name → "provider:model".
@@ -223,8 +227,9 @@ async def load_assessment(async_redis, keys: Keys, aid: str) -> dict | None:
     async with async_redis.pipeline(transaction=False) as pipe:
         for k in range(num_segments):
             pipe.hgetall(keys.segment(aid, k))
-        segments = await pipe.execute()
-    return assemble(record, segments)
+        pipe.hgetall(keys.progress(aid))
+        *segments, progress = await pipe.execute()
+    return assemble(record, segments, progress)
 
 
 async def load_segment_image(async_redis, keys: Keys, aid: str, index: int) -> tuple[int | None, bytes | None, str]:
@@ -240,8 +245,24 @@ async def load_segment_image(async_redis, keys: Keys, aid: str, index: int) -> t
     return num_segments, image, "image/png" if fmt == b"png" else "image/jpeg"
 
 
-def assemble(assessment_hash: dict, segment_hashes: list[dict]) -> dict[str, Any]:
-    """The public JSON of an assessment (the GET /assess/{id} body) from its raw Redis hashes."""
+# The result fields of the Stage-2 options (worker/stage2.py), null when their option is off.
+OPTION_FIELDS = (
+    "votes",
+    "agreement",
+    "distribution",
+    "distribution_error",
+    "expected_score",
+    "progress",
+    "localisation",
+    "influence",
+)
+
+
+def assemble(assessment_hash: dict, segment_hashes: list[dict], progress_hash: dict | None = None) -> dict[str, Any]:
+    """The public JSON of an assessment (the GET /assess/{id} body) from its raw Redis hashes.
+
+    Before the result is final, `progress` shows the prefix scores known so far (segments 1..k
+    for each k scored in a row from the first): a stream's grows as its segments complete."""
     a = _decode_hash(assessment_hash)
     meta = json.loads(a["meta"])
     result = json.loads(a["result"]) if a.get("result") else {}
@@ -279,7 +300,18 @@ def assemble(assessment_hash: dict, segment_hashes: list[dict]) -> dict[str, Any
         "metadata": meta.get("metadata"),
         "created_at": meta["created_at"],
         "finished_at": result.get("finished_at"),
-    }
+        **{name: result.get(name) for name in OPTION_FIELDS},
+    } | _running_progress(meta, result, progress_hash)
+
+
+def _running_progress(meta: dict, result: dict, progress_hash: dict | None) -> dict:
+    if result or not meta["options"].get("progress") or not progress_hash:
+        return {}
+    scored = {int(k): json.loads(v)["score"] for k, v in _decode_hash(progress_hash).items()}
+    known = []
+    while len(known) + 1 in scored:
+        known.append(scored[len(known) + 1])
+    return {"progress": known}
 
 
 def final_counts(redis: Redis, keys: Keys) -> dict[str, int]:
@@ -520,6 +552,39 @@ def segment_done(redis: Redis, keys: Keys, aid: str, index: int, summary: str, l
     )
 
 
+def read_prefix_scores(redis: Redis, keys: Keys, aid: str) -> dict[int, dict]:
+    """The prefix scores stored so far: prefix length k → {"score", "response"}."""
+    return {int(_str(k)): json.loads(v) for k, v in redis.hgetall(keys.progress(aid)).items()}
+
+
+def claim_prefix(redis: Redis, keys: Keys, aid: str, k: int, owner: str, lease_s: int) -> bool:
+    """Take the right to score prefix k for `lease_s` s; False when it is stored, or another owner
+    holds it. `owner` is the RQ job's id, so a re-run of the same job (its worker died) takes its
+    own claim back at once instead of waiting for the lease."""
+    if redis.hexists(keys.progress(aid), str(k)):
+        return False
+    key = keys.progress_claim(aid, k)
+    if redis.set(key, owner, nx=True, ex=lease_s):
+        return True
+    return _text(redis.get(key)) == owner
+
+
+def release_prefix_claim(redis: Redis, keys: Keys, aid: str, k: int) -> None:
+    """Give up a claim (its call failed), so Stage 2 scores the prefix itself."""
+    redis.delete(keys.progress_claim(aid, k))
+
+
+def store_prefix_score(redis: Redis, keys: Keys, aid: str, k: int, entry: dict, ttl: int) -> dict:
+    """Write prefix k's score once; returns the stored entry (the first writer's, if any came before)."""
+    with redis.pipeline(transaction=True) as pipe:
+        pipe.hsetnx(keys.progress(aid), str(k), json.dumps(entry))
+        pipe.hget(keys.progress(aid), str(k))
+        pipe.expire(keys.progress(aid), ttl)
+        pipe.delete(keys.progress_claim(aid, k))
+        _, stored, _, _ = pipe.execute()
+    return json.loads(stored)
+
+
 def segment_error(redis: Redis, keys: Keys, aid: str, index: int) -> str | None:
     """Why segment `index` failed, if its failure callback recorded it."""
     return _text(redis.hget(keys.segment(aid, index), "error"))
@@ -602,6 +667,18 @@ def read_summaries(redis: Redis, keys: Keys, aid: str) -> tuple[dict, list[tuple
             raise LookupError(f"assessment {aid}: segment {k} has no summary")
         segments.append((start, end, _str(summary)))
     return meta, segments
+
+
+def read_prefix_summaries(redis: Redis, keys: Keys, meta: dict, k: int) -> list[tuple[int, int, str]]:
+    """The ordered (frame_start, frame_end, summary) of an assessment's first k segments; LookupError
+    if one has no summary."""
+    aid, segments = meta["id"], []
+    for index, (start, end) in enumerate(meta["segments"][:k]):
+        summary = redis.hget(keys.segment(aid, index), "summary")
+        if summary is None:
+            raise LookupError(f"assessment {aid}: segment {index} has no summary")
+        segments.append((start, end, _str(summary)))
+    return segments
 
 
 def mark_comparison_running(redis: Redis, keys: Keys, cid: str, provider: str, model: str, prompt_version: str) -> None:

@@ -57,7 +57,14 @@ CACHE_LOOKUPS = Metric(
     "VLM answer cache lookups by stage and result (hit, miss, bypass).",
     ("stage", "result"),
 )
-ALL = (STAGE_DURATION, VLM_CALL_DURATION, VLM_ERRORS, VLM_RETRIES, LIMIT_WAIT, CACHE_LOOKUPS)
+STAGE2_OPTION_CALLS = Metric(
+    "alva_stage2_option_calls",
+    "counter",
+    "Stage-2 VLM calls made (cache hits excluded) by the assessment option they serve: score (the plain "
+    "answer, or its n samples), progress, explain, influence.",
+    ("option",),
+)
+ALL = (STAGE_DURATION, VLM_CALL_DURATION, VLM_ERRORS, VLM_RETRIES, LIMIT_WAIT, CACHE_LOOKUPS, STAGE2_OPTION_CALLS)
 
 
 class SharedMetrics:

@@ -45,6 +45,12 @@ class Keys:
     def segment(self, aid: str, k: int) -> str:
         return f"{self.prefix}:a:{aid}:seg:{k}"
 
+    def progress(self, aid: str) -> str:
+        return f"{self.prefix}:a:{aid}:progress"
+
+    def progress_claim(self, aid: str, k: int) -> str:
+        return f"{self.prefix}:a:{aid}:progress:{k}:claim"
+
     def image(self, aid: str, k: int) -> str:
         return f"{self.prefix}:a:{aid}:img:{k}"
 

@@ -52,6 +52,13 @@ class Stage2Out(BaseModel):
     response: str = Field(description="The raw Stage-2 answer (kept as is when it is invalid).")
     latency_s: float
     cached: bool = False
+    responses: list[str] | None = Field(None, description="With `samples` k > 1: all k raw answers, in order.")
+
+
+class LocalisationOut(BaseModel):
+    segment: int | None = Field(description="The 0-based segment that first went wrong; null for `none` or invalid.")
+    response: str = Field(description="The raw answer.")
+    valid: bool = Field(description="The answer was exactly one segment number 1..K or `none`.")
 
 
 class AssessmentOut(BaseModel):
@@ -71,6 +78,20 @@ class AssessmentOut(BaseModel):
     metadata: Any = None
     created_at: str
     finished_at: str | None = None
+    votes: list[int | None] | None = Field(None, description="`samples`: the k votes, each 0-3 or null (invalid).")
+    agreement: float | None = Field(None, description="`samples`: the share of the k votes equal to `score`.")
+    distribution: dict[str, float] | None = Field(
+        None, description='`distribution`: {"0": p0, ..., "3": p3}, the digits\' renormalised probabilities.'
+    )
+    distribution_error: str | None = Field(None, description="`distribution`: why there is none.")
+    expected_score: float | None = Field(None, description="`distribution`: the sum of d x p_d.")
+    progress: list[int | None] | None = Field(
+        None, description="`progress`: the score of segments 1..k for k = 1..K (null: invalid); grows while running."
+    )
+    localisation: LocalisationOut | None = Field(None, description="`explain`: which segment first went wrong.")
+    influence: list[int | None] | None = Field(
+        None, description="`influence`: score minus the score without segment k (null: that answer was invalid)."
+    )
 
 
 class ErrorOut(BaseModel):

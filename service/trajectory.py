@@ -56,6 +56,33 @@ class Options(BaseModel):
         "household (the paper's) or gridworld (BabyAI).",
     )
     cache: bool = Field(True, description="Reuse cached VLM answers for identical inputs (false: ask the VLM afresh).")
+    samples: int = Field(
+        1,
+        ge=1,
+        le=16,
+        description="Ask Stage 2 k times (1-16): `votes` (each 0-3 or null), `score` the most frequent valid vote "
+        "(ties to the lower), `agreement`. One request with n=k where the provider takes it, else k requests.",
+    )
+    distribution: bool = Field(
+        False,
+        description="Ask Stage 2 for the log-probabilities of its first token: `distribution` (the digits 0-3, "
+        "renormalised) and `expected_score`; `distribution: null` and `distribution_error` when the provider has none.",
+    )
+    progress: bool = Field(
+        False,
+        description="Also score each prefix of the summaries (segments 1..k, text only): `progress`, K entries "
+        "(0-3 or null), the last the full score; in a stream it grows as segments complete.",
+    )
+    explain: bool = Field(
+        False,
+        description="One more text-only call: which segment first went wrong (a number 1..K or `none`): "
+        '`localisation` {"segment": 0-based or null, "response", "valid"}. Never changes `score`.',
+    )
+    influence: bool = Field(
+        False,
+        description="Score again with each segment's summary left out in turn (K text-only calls): `influence`, "
+        "K entries of score minus the score without that segment (null where that answer was invalid).",
+    )
     metadata: Any = Field(None, description="Any JSON; echoed back in the result.")
 
 

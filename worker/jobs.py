@@ -24,6 +24,7 @@ from alva.settings import get_settings
 from alva.shared_metrics import STAGE_DURATION, VLM_CALL_DURATION, SharedMetrics
 from alva.store import Keys
 from prompts import DEFAULT_SCENE
+from worker import stage2_options
 from worker.cache import AnswerCache
 from worker.classes import JobHandedBack
 from worker.composite import COMPOSITE_VERSION, build_composite, decode_frames, encode_image
@@ -154,6 +155,7 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
     if cached and image is not None:  # a Stage-1 cache hit always has its image (see _answer)
         records.store_composite(redis, keys, assessment_id, index, image, ttl)
     records.segment_done(redis, keys, assessment_id, index, summary, latency, cached)
+    stage2_options.after_segment(redis, keys, assessment_id, meta, vlm)  # a stream's `progress`, as segments complete
     log.info(
         "segment %d (frames %d-%d) summarised in %.2f s%s", index, start, end, latency, " (cached)" if cached else ""
     )
@@ -191,6 +193,9 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
         return finalize(redis, keys, assessment_id, "failed", vlm=vlm, error="Stage 1 failed: " + "; ".join(failures))
 
     options = meta["options"]
+    if stage2_options.requested(options):  # samples, distribution, progress, explain, influence
+        status, fields = stage2_options.score(settings, redis, keys, meta, summaries, vlm)
+        return finalize(redis, keys, assessment_id, status, vlm=vlm, **fields)
     prompt = stage2_prompt(
         meta["instruction"], summaries, options["use_timesteps"], options.get("scene", DEFAULT_SCENE)
     )

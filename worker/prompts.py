@@ -132,6 +132,18 @@ def stage2_prompt(
     )
 
 
+def explain_prompt(
+    instruction: str, segments: list[tuple[int, int, str]], use_timesteps: bool = True, scene_name: str = DEFAULT_SCENE
+) -> str:
+    """Which segment first went wrong (`options.explain`), from the same ordered summaries as Ψ_C."""
+    return templates()["stage2_explain.txt"].format(
+        instruction=quoted(instruction),
+        num_segments=len(segments),
+        summaries=format_summaries(segments, use_timesteps),
+        **scene(scene_name),
+    )
+
+
 def compare_prompt(
     instruction: str,
     segments_a: list[tuple[int, int, str]],

@@ -7,6 +7,15 @@ a connection reset, an answer dripped a byte at a time), or at random for a set 
 (`fail_share`, seeded). A request with an `image_url` part is a Stage-1 call; one without is
 Stage 2.
 
+It speaks the parts of the protocol the Stage-2 options use: `n` (n choices; `sample_reply`
+scripts each choice, as a list or a function of (body, index); `accept_n=False` refuses `n` with
+a 400 naming it; `max_choices` returns fewer), `logprobs`/`top_logprobs` (the first token's
+alternatives from `digit_probs`, a dict or a function of the body; `return_logprobs=False` leaves
+them out; `refuse_logprobs=True` answers 400 naming them), and the explain prompt
+(prompts/stage2_explain.txt, answered by `explain_reply`). Prefix (`progress`) and leave-one-out
+(`influence`) calls are Ψ_C prompts with fewer summaries: `stage2_reply` as a function of the
+body tells them apart (`summaries_in(body)`).
+
 Run alone (for benchmarks and manual tries): `python -m alva.testing.fakevlm --port 8100`.
 """
 
@@ -14,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import random
 import re
 import socket
@@ -26,6 +36,9 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any, Callable
 
 Reply = str | Callable[[dict], str]
+ChoiceReply = list[str] | Callable[[dict, int], str]
+DigitProbs = dict[str, float] | Callable[[dict], dict[str, float]]
+EXPLAIN_MARK = "did the agent first go wrong"  # a phrase of prompts/stage2_explain.txt
 
 
 def prompt_text(body: dict) -> str:
@@ -40,6 +53,15 @@ def image_urls(body: dict) -> list[str]:
     if isinstance(parts, str):
         return []
     return [p["image_url"]["url"] for p in parts if p.get("type") == "image_url"]
+
+
+def summaries_in(body: dict) -> list[str]:
+    """The `SUMMARY[a-b]` labels (default_summary's) in a Stage-2 prompt, in order."""
+    return re.findall(r"SUMMARY\[[^\]]*\]", prompt_text(body))
+
+
+def is_explain(body: dict) -> bool:
+    return EXPLAIN_MARK in prompt_text(body)
 
 
 def default_summary(body: dict) -> str:
@@ -85,6 +107,13 @@ class FakeVLM:
     stage2_reply: Reply = "3"
     stage1_latency_s: float = 0.0
     stage2_latency_s: float = 0.0
+    explain_reply: Reply = "none"
+    sample_reply: ChoiceReply | None = None  # choice i of a Ψ_C call; None: stage2_reply for every choice
+    accept_n: bool = True
+    max_choices: int | None = None
+    digit_probs: DigitProbs | None = None  # None: 0.7 on the answer's first token, the rest spread
+    return_logprobs: bool = True
+    refuse_logprobs: bool = False
     calls: list[Call] = field(default_factory=list)
     faults: deque = field(default_factory=deque)
     fail_share: float = 0.0  # after the scripted faults: this share of calls gets `share_fault`
@@ -106,6 +135,9 @@ class FakeVLM:
             self._rng = random.Random(self.seed)
         self.stage1_reply, self.stage2_reply = default_summary, "3"
         self.stage1_latency_s = self.stage2_latency_s = 0.0
+        self.explain_reply, self.sample_reply = "none", None
+        self.accept_n, self.max_choices = True, None
+        self.digit_probs, self.return_logprobs, self.refuse_logprobs = None, True, False
 
     def stage_calls(self, stage: int) -> list[Call]:
         with self._lock:
@@ -154,17 +186,65 @@ class FakeVLM:
             )
             return fault.status, headers, payload, fault
         time.sleep(self.stage1_latency_s if stage == 1 else self.stage2_latency_s)
-        reply = self.stage1_reply if stage == 1 else self.stage2_reply
-        text = reply(body) if callable(reply) else reply
+        refused = self._refused(body)
+        if refused is not None:
+            call.ended = time.monotonic()
+            return 400, {}, json.dumps({"error": {"message": refused, "type": "invalid_request_error"}}).encode(), None
+        n = int(body.get("n", 1))
+        if self.max_choices is not None:
+            n = min(n, self.max_choices)
+        choices = []
+        for i in range(n):
+            text = self._text(body, stage, i)
+            choice: dict[str, Any] = {"index": i, "message": {"role": "assistant", "content": text}}
+            if body.get("logprobs") and self.return_logprobs:
+                choice["logprobs"] = {"content": [self._first_token(body, text)]}
+            choices.append(choice | {"finish_reason": "stop"})
         call.ended = time.monotonic()
         answer = {
             "id": f"fake-{len(self.calls)}",
             "object": "chat.completion",
             "model": body.get("model", "fake"),
-            "choices": [{"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": "stop"}],
+            "choices": choices,
             "usage": {"prompt_tokens": 0, "completion_tokens": 0, "total_tokens": 0},
         }
         return 200, {}, json.dumps(answer).encode(), fault
+
+    def _refused(self, body: dict) -> str | None:
+        """The 400 message of a parameter this fake is told not to take, if the body sends one."""
+        if not self.accept_n and body.get("n", 1) != 1:
+            return "Unsupported parameter: 'n' is not supported with this model."
+        if self.refuse_logprobs and ("logprobs" in body or "top_logprobs" in body):
+            return "Unsupported parameter: 'logprobs' is not supported with this model."
+        return None
+
+    def _text(self, body: dict, stage: int, index: int) -> str:
+        if stage == 1:
+            reply: Reply = self.stage1_reply
+        elif is_explain(body):
+            reply = self.explain_reply
+        elif self.sample_reply is not None:
+            if callable(self.sample_reply):
+                return self.sample_reply(body, index)
+            return self.sample_reply[min(index, len(self.sample_reply) - 1)]
+        else:
+            reply = self.stage2_reply
+        return reply(body) if callable(reply) else reply
+
+    def _first_token(self, body: dict, text: str) -> dict:
+        """The protocol's `logprobs.content[0]`: the first token and its top alternatives."""
+        token = text.strip()[:1] or text[:1]
+        if self.digit_probs is not None:
+            probs = self.digit_probs(body) if callable(self.digit_probs) else self.digit_probs
+        elif token in "0123" and token:
+            probs = {d: 0.7 if d == token else 0.1 for d in "0123"}
+        else:
+            probs = {token: 0.7, **{d: 0.075 for d in "0123"}}
+        top = int(body.get("top_logprobs") or 0)
+        ranked = sorted(probs.items(), key=lambda kv: -kv[1])[:top]
+        alternatives = [{"token": t, "logprob": math.log(p) if p > 0 else -9999.0} for t, p in ranked]
+        logprob = math.log(probs[token]) if probs.get(token, 0) > 0 else -9999.0
+        return {"token": token, "logprob": logprob, "top_logprobs": alternatives}
 
     def start(self) -> "FakeVLM":
         fake = self

@@ -77,6 +77,11 @@ def test_fifty_actions_done_with_what_the_vlm_was_sent(stack, fake_vlm):
         "use_timesteps": True,
         "scene": "household",
         "cache": True,
+        "samples": 1,
+        "distribution": False,
+        "progress": False,
+        "explain": False,
+        "influence": False,
     }
     assert result["finished_at"] >= result["created_at"]
 

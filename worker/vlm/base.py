@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Protocol, Sequence
 
 
@@ -17,6 +18,19 @@ class VLMError(Exception):
         self.kind = kind
 
 
+@dataclass(frozen=True)
+class Answer:
+    """One sampled answer, and the log-probabilities of its first token's top alternatives.
+
+    `top_logprobs` maps a token's text to its natural-log probability; None when the provider
+    gave none (not asked, or it cannot); `logprobs_error` then says why, when it was asked.
+    """
+
+    text: str
+    top_logprobs: dict[str, float] | None = None
+    logprobs_error: str | None = None
+
+
 class VLM(Protocol):
     """A vision-language model that answers one prompt, with optional images.
 
@@ -28,3 +42,8 @@ class VLM(Protocol):
     model: str  # the model id: recorded in every result
 
     def complete(self, prompt: str, images: Sequence[bytes], max_tokens: int) -> str: ...
+
+    def sample(self, prompt: str, images: Sequence[bytes], max_tokens: int, n: int, logprobs: bool) -> list[Answer]:
+        """`n` distinct samples of the answer (each an `Answer`), with the first token's top
+        log-probabilities when `logprobs` is true and the provider has them. Exactly n answers."""
+        ...

@@ -7,6 +7,7 @@ instance for the life of its process. Torch and transformers are imported only h
 from __future__ import annotations
 
 import io
+import math
 import threading
 from pathlib import Path
 from typing import Sequence
@@ -16,7 +17,9 @@ from PIL import Image
 from transformers import AutoModelForImageTextToText, AutoProcessor
 
 from alva.settings import Settings
-from worker.vlm.base import VLMError
+from worker.vlm.base import Answer, VLMError
+
+TOP_LOGPROBS = 5  # alternatives kept of the first token: at least the four digits
 
 
 class HFVLM:
@@ -42,6 +45,45 @@ class HFVLM:
         return cls(settings.vlm_model or "", device=settings.hf_device, temperature=settings.vlm_temperature)
 
     def complete(self, prompt: str, images: Sequence[bytes], max_tokens: int) -> str:
+        inputs = self._inputs(prompt, images)
+        with self._lock, torch.inference_mode():
+            out = self._model.generate(**inputs, max_new_tokens=max_tokens, **self.decoding())
+        new_tokens = out[0, inputs["input_ids"].shape[1] :]
+        return self._processor.decode(new_tokens, skip_special_tokens=True)
+
+    def sample(self, prompt: str, images: Sequence[bytes], max_tokens: int, n: int, logprobs: bool) -> list[Answer]:
+        """n sequences of one generate() (`num_return_sequences`; sampled when n > 1, at the set
+        temperature or 1.0), and the first token's top log-probabilities from `output_scores`."""
+        inputs = self._inputs(prompt, images)
+        decoding = self.decoding()
+        if n > 1 and not decoding.get("do_sample"):  # n greedy sequences would all be the same one
+            decoding = {"do_sample": True, "temperature": self.temperature or 1.0}
+        with self._lock, torch.inference_mode():
+            out = self._model.generate(
+                **inputs,
+                max_new_tokens=max_tokens,
+                num_return_sequences=n,
+                output_scores=logprobs,
+                return_dict_in_generate=True,
+                **decoding,
+            )
+        start = inputs["input_ids"].shape[1]
+        texts = [self._processor.decode(seq[start:], skip_special_tokens=True) for seq in out.sequences]
+        if not logprobs:
+            return [Answer(t) for t in texts]
+        if not out.scores:
+            return [Answer(t, None, "the model generated no token") for t in texts]
+        # The first token's distribution is the same for every sequence: the prompt alone decides it.
+        first = torch.log_softmax(out.scores[0][0].float(), dim=-1)
+        top = torch.topk(first, TOP_LOGPROBS)
+        tokenizer = getattr(self._processor, "tokenizer", self._processor)
+        table: dict[str, float] = {}
+        for logprob, token in zip(top.values.tolist(), top.indices.tolist(), strict=True):
+            text = tokenizer.decode([token])
+            table[text] = max(table.get(text, -math.inf), logprob)
+        return [Answer(t, dict(table)) for t in texts]
+
+    def _inputs(self, prompt: str, images: Sequence[bytes]):
         try:
             pil_images = [Image.open(io.BytesIO(b)).convert("RGB") for b in images]
         except Exception as e:
@@ -51,11 +93,7 @@ class HFVLM:
             [{"role": "user", "content": content}], add_generation_prompt=True, tokenize=False
         )
         inputs = self._processor(text=chat, images=pil_images or None, return_tensors="pt")
-        inputs = inputs.to(self._model.device, dtype=self._model.dtype)  # casts only the float tensors
-        with self._lock, torch.inference_mode():
-            out = self._model.generate(**inputs, max_new_tokens=max_tokens, **self.decoding())
-        new_tokens = out[0, inputs["input_ids"].shape[1] :]
-        return self._processor.decode(new_tokens, skip_special_tokens=True)
+        return inputs.to(self._model.device, dtype=self._model.dtype)  # casts only the float tensors
 
     def decoding(self) -> dict:
         """generate() overrides: none when no temperature is set (the model's own generation config)."""

@@ -3,15 +3,22 @@
 Images go as base64 data URLs in `image_url` content parts. Timeouts, connection errors, 429
 (honouring Retry-After) and 5xx are retried with exponential back-off and jitter, up to
 `ALVA_VLM_MAX_ATTEMPTS` attempts; anything else fails the call at once.
+
+`sample` asks for n answers in one request (`n`), with `logprobs` / `top_logprobs` when asked:
+a provider that refuses `n` (HTTP 400 naming it) or returns fewer choices gets the missing ones
+as separate requests; one that refuses `logprobs` (HTTP 400 naming it) is asked without them,
+and the answers say why they have none.
 """
 
 from __future__ import annotations
 
 import base64
 import email.utils
+import math
+import re
 import time
 from contextlib import nullcontext
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 import httpx
 from tenacity import Retrying, retry_if_exception_type, stop_after_attempt, wait_exponential_jitter
@@ -19,7 +26,10 @@ from tenacity import Retrying, retry_if_exception_type, stop_after_attempt, wait
 from alva.settings import Settings
 from alva.shared_metrics import VLM_ERRORS, VLM_RETRIES, SharedMetrics
 from worker.limits import LimitTimeout, SharedLimiter
-from worker.vlm.base import VLMError
+from worker.vlm.base import Answer, VLMError
+
+# Alternatives asked for the first token: at least the four digits of the Stage-2 scale.
+TOP_LOGPROBS = 5
 
 
 class TransientVLMError(VLMError):
@@ -48,17 +58,36 @@ def sniff_mime(image: bytes) -> str:
     return "image/png" if image.startswith(b"\x89PNG") else "image/jpeg"
 
 
-def answer_text(body: object) -> str:
-    """The text of `choices[0].message.content` (a string, or a list of text parts)."""
+def answer_text(body: object, index: int = 0) -> str:
+    """The text of `choices[index].message.content` (a string, or a list of text parts)."""
     try:
-        content = body["choices"][0]["message"]["content"]  # type: ignore[index]
+        content = body["choices"][index]["message"]["content"]  # type: ignore[index]
     except (KeyError, IndexError, TypeError):
-        raise VLMError("malformed response: no choices[0].message.content", "malformed") from None
+        raise VLMError(f"malformed response: no choices[{index}].message.content", "malformed") from None
     if isinstance(content, list):
         content = "".join(p.get("text", "") for p in content if isinstance(p, dict))
     if not isinstance(content, str):
-        raise VLMError("malformed response: choices[0].message.content holds no text", "malformed")
+        raise VLMError(f"malformed response: choices[{index}].message.content holds no text", "malformed")
     return content
+
+
+def first_token_logprobs(choice: object) -> dict[str, float] | None:
+    """`choice.logprobs.content[0].top_logprobs` as {token: logprob}; None when absent or unreadable."""
+    try:
+        top = choice["logprobs"]["content"][0]["top_logprobs"]  # type: ignore[index]
+        found = {str(t["token"]): float(t["logprob"]) for t in top}
+    except (KeyError, IndexError, TypeError, ValueError):
+        return None
+    return {t: lp for t, lp in found.items() if not math.isnan(lp)} or None
+
+
+def refuses(error: VLMError, parameter: str) -> bool:
+    """An HTTP 400 whose message names `parameter` (e.g. "n", "logprobs"): the provider does not take it."""
+    return (
+        error.kind == "http_4xx"
+        and "HTTP 400" in str(error)
+        and re.search(rf"\b(?:{parameter})\b", str(error).split(":", 2)[-1]) is not None
+    )
 
 
 class OpenAIVLM:
@@ -139,7 +168,7 @@ class OpenAIVLM:
             body["temperature"] = self.temperature
         return self.retrying(self._attempt, body)
 
-    def _attempt(self, body: dict) -> str:
+    def _attempt(self, body: dict, read: Callable[[httpx.Response], Any] | None = None) -> Any:
         """One request, under the shared limits; a failure is counted by kind, then raised."""
         try:
             try:
@@ -147,7 +176,7 @@ class OpenAIVLM:
                     response = self._post(body)
             except LimitTimeout as exc:
                 raise TransientVLMError(str(exc), "limit") from None
-            return self._answer(response)
+            return (read or self._answer)(response)
         except VLMError as exc:
             if self.metrics:
                 self.metrics.inc(VLM_ERRORS, provider=self.provider, kind=exc.kind)
@@ -163,6 +192,11 @@ class OpenAIVLM:
 
     @staticmethod
     def _answer(response: httpx.Response) -> str:
+        return answer_text(OpenAIVLM._payload(response))
+
+    @staticmethod
+    def _payload(response: httpx.Response) -> Any:
+        """The JSON body of a 2xx answer; a transient or final VLMError otherwise."""
         status = response.status_code
         if status == 429 or status >= 500:
             raise TransientVLMError(
@@ -176,4 +210,58 @@ class OpenAIVLM:
             payload = response.json()
         except ValueError:
             raise VLMError(f"malformed response: not JSON ({response.text[:100]!r})", "malformed") from None
-        return answer_text(payload)
+        return payload
+
+    def sample(self, prompt: str, images: Sequence[bytes], max_tokens: int, n: int, logprobs: bool) -> list[Answer]:
+        content = _content(prompt, images)
+        body: dict[str, Any] = {
+            "model": self.model,
+            "messages": [{"role": "user", "content": content}],
+            "max_tokens": max_tokens,
+        }
+        if self.temperature is not None:
+            body["temperature"] = self.temperature
+        refused_logprobs = None
+        if logprobs:
+            body |= {"logprobs": True, "top_logprobs": TOP_LOGPROBS}
+        answers: list[Answer] = []
+        with_n = n > 1
+        while len(answers) < n:  # bounded: each pass adds at least one answer or raises
+            want = n - len(answers) if with_n else 1
+            request = body | ({"n": want} if want > 1 else {})
+            try:
+                got = self.retrying(self._attempt, request, self._choices)
+            except VLMError as exc:
+                if want > 1 and refuses(exc, "n"):
+                    with_n = False  # k separate requests, each a distinct sample
+                    continue
+                if "logprobs" in body and refuses(exc, "logprobs|top_logprobs"):
+                    refused_logprobs = f"the provider refused log-probabilities: {exc}"
+                    body = {k: v for k, v in body.items() if k not in ("logprobs", "top_logprobs")}
+                    continue
+                raise
+            if len(got) < want:
+                with_n = False  # fewer choices than asked: the rest one request at a time
+            answers.extend(got[:want])
+        if logprobs:
+            missing = refused_logprobs or "the provider returned no log-probabilities for the first token"
+            answers = [a if a.top_logprobs else Answer(a.text, None, missing) for a in answers]
+        return answers[:n]
+
+    @staticmethod
+    def _choices(response: httpx.Response) -> list[Answer]:
+        payload = OpenAIVLM._payload(response)
+        choices = payload.get("choices") if isinstance(payload, dict) else None
+        if not isinstance(choices, list) or not choices:
+            raise VLMError("malformed response: no choices", "malformed")
+        return [Answer(answer_text(payload, i), first_token_logprobs(c)) for i, c in enumerate(choices)]
+
+
+def _content(prompt: str, images: Sequence[bytes]) -> list[dict]:
+    """The user message's parts: the images as base64 data URLs, then the prompt."""
+    parts: list[dict] = [
+        {"type": "image_url", "image_url": {"url": f"data:{sniff_mime(img)};base64,{base64.b64encode(img).decode()}"}}
+        for img in images
+    ]
+    parts.append({"type": "text", "text": prompt})
+    return parts
