@@ -84,6 +84,7 @@ SLOW_FILES = {
     "worker/test_worker_shutdown.py",
     "worker/test_hf_pipeline.py",
     "worker/test_hf_provider.py",
+    "worker/test_hf_sample.py",
     "worker/test_cache.py",
     "worker/test_prompt_protocol.py",
     "evaluation/test_eval_service.py",

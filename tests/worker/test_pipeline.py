@@ -168,6 +168,11 @@ def test_ablations_change_what_the_vlm_is_sent(stack, fake_vlm):
         "use_timesteps": False,
         "scene": "household",
         "cache": True,
+        "samples": 1,
+        "distribution": False,
+        "progress": False,
+        "explain": False,
+        "influence": False,
     }
     assert "MoveAhead" in full_call.prompt and "MoveAhead" not in bare_call.prompt
     assert "labelled with its timestep" in full_call.prompt and "t=" not in bare_call.prompt

@@ -234,7 +234,9 @@ def test_stream_progress_grows_as_segments_complete(stack, fake_vlm):
     fake_vlm.stage2_reply = lambda body: str(min(3, len(summaries_in(body))))
     frames, actions = make_frames(14), action_names(13)  # F = 4: segments 0-3, 3-6, 6-9, 9-12, 12-13
     with stack.client() as client:
-        r = client.post("/assess/stream", json={"instruction": "go", "options": {"segment_length": 4, "progress": True}})
+        r = client.post(
+            "/assess/stream", json={"instruction": "go", "options": {"segment_length": 4, "progress": True}}
+        )
         assert r.status_code == 201, r.text
         aid = r.json()["id"]
 
