@@ -60,8 +60,8 @@ CACHE_LOOKUPS = Metric(
 STAGE2_OPTION_CALLS = Metric(
     "alva_stage2_option_calls",
     "counter",
-    "Stage-2 VLM calls made (cache hits excluded) by the assessment option they serve: score (the plain "
-    "answer, or its n samples), progress, explain, influence.",
+    "Stage-2 VLM calls of assessments with Stage-2 options (cache hits excluded), by what they serve: the main "
+    "answer (score, samples, distribution or samples+distribution), progress, explain, influence.",
     ("option",),
 )
 ALL = (STAGE_DURATION, VLM_CALL_DURATION, VLM_ERRORS, VLM_RETRIES, LIMIT_WAIT, CACHE_LOOKUPS, STAGE2_OPTION_CALLS)

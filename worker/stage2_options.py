@@ -23,7 +23,9 @@ The calls of one assessment run in parallel threads; each request still takes a 
 shared VLM limits (worker/limits.py). Every call goes through the answer cache: the text-only
 extras as plain Stage-2 calls (their prompts differ), the k samples as one entry holding all k
 answers, under a key that adds k and the log-probability flag to the prompt's, so k samples are
-never collapsed into one and a `samples: 3` answer never serves `samples: 5`.
+never collapsed into one and a `samples: 3` answer never serves `samples: 5` (one sample without
+log-probabilities is the plain call, under its key). As for the plain call, an entry is written
+only when every answer in it is valid.
 """
 
 from __future__ import annotations
@@ -151,7 +153,12 @@ class Calls:
         return answer, round(time.perf_counter() - began, 4), False
 
     def samples(self, option: str, prompt: str, n: int, logprobs: bool) -> tuple[list[Answer], float, bool]:
-        """n answers of Ψ_C (with log-probabilities when asked), cached as one entry when every one is valid."""
+        """n answers of Ψ_C (with log-probabilities when asked), cached as one entry when every one is valid.
+
+        One answer without log-probabilities is the plain call, under the plain call's key."""
+        if n == 1 and not logprobs:
+            text, latency, cached = self.text(option, prompt, _valid_score)
+            return [Answer(text)], latency, cached
         key = self._key(prompt, [json.dumps({"n": n, "logprobs": logprobs}).encode()])
         cached, _ = self.cache.get("stage2", key, self.use_cache)
         if cached is not None:

@@ -266,3 +266,30 @@ def test_stream_progress_grows_as_segments_complete(stack, fake_vlm):
     assert result["progress"] == [1, 2, 3, 3, 3] and len(result["segments"]) == 5
     asked = sorted(len(summaries_in(c.body)) for c in fake_vlm.stage_calls(2))
     assert asked == [1, 2, 3, 4, 5]  # each prefix asked once, by Stage 1 or by Stage 2
+
+
+def test_progress_takes_over_a_lapsed_claim_and_reuses_a_stored_prefix(stack, fake_vlm):
+    """A prefix claimed by a worker that died is scored once its lease lapses; one already stored
+    (an earlier run of the job) is not asked again."""
+    from redis import Redis
+
+    from alva import records
+    from alva.store import Keys
+
+    fake_vlm.stage1_latency_s = 1.5  # time to plant the record before Stage 2 starts
+    fake_vlm.stage2_reply = lambda body: str(len(summaries_in(body)))
+    keys, redis = Keys(stack.prefix), Redis.from_url(stack.env["ALVA_REDIS_URL"])
+    images, actions = make_frames(NUM_FRAMES), action_names(NUM_FRAMES - 1)
+    with stack.client() as client:
+        npz = npz_bytes(images, actions, "pick up the ball")
+        r = client.post("/assess", files={"trajectory": ("t.npz", npz)}, data={"options": '{"progress": true}'})
+        aid = r.json()["id"]
+        redis.set(keys.progress_claim(aid, 1), "a-dead-worker", ex=3)
+        records.store_prefix_score(redis, keys, aid, 2, {"score": 0, "response": "0"}, 60)
+        began = time.monotonic()
+        result = client.get(f"/assess/{aid}", params={"wait": 60}).json()
+        waited = time.monotonic() - began
+    redis.close()
+    assert result["status"] == "done" and result["progress"] == [1, 0, 3]  # prefix 2: the stored entry
+    assert sorted(len(summaries_in(c.body)) for c in fake_vlm.stage_calls(2)) == [1, 3]
+    assert waited >= 2.5  # Stage 2 waited for the claim to lapse instead of asking twice
