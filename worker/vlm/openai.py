@@ -6,7 +6,7 @@ Images go as base64 data URLs in `image_url` content parts. Timeouts, connection
 
 `sample` asks for n answers in one request (`n`), with `logprobs` / `top_logprobs` when asked:
 a provider that refuses `n` (HTTP 400 naming it) or returns fewer choices gets the missing ones
-as separate requests; one that refuses `logprobs` (HTTP 400 naming it) is asked without them,
+as separate requests, in parallel; one that refuses `logprobs` (HTTP 400 naming it) is asked without them,
 and the answers say why they have none.
 """
 
@@ -16,7 +16,9 @@ import base64
 import email.utils
 import math
 import re
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import nullcontext
 from typing import Any, Callable, Sequence
 
@@ -30,6 +32,8 @@ from worker.vlm.base import Answer, VLMError
 
 # Alternatives asked for the first token: at least the four digits of the Stage-2 scale.
 TOP_LOGPROBS = 5
+# Separate requests of one `sample` in flight at once, when `n` is refused (the shared limiter caps the fleet).
+MAX_PARALLEL = 16
 
 
 class TransientVLMError(VLMError):
@@ -213,40 +217,46 @@ class OpenAIVLM:
         return payload
 
     def sample(self, prompt: str, images: Sequence[bytes], max_tokens: int, n: int, logprobs: bool) -> list[Answer]:
-        content = _content(prompt, images)
         body: dict[str, Any] = {
             "model": self.model,
-            "messages": [{"role": "user", "content": content}],
+            "messages": [{"role": "user", "content": _content(prompt, images)}],
             "max_tokens": max_tokens,
         }
         if self.temperature is not None:
             body["temperature"] = self.temperature
-        refused_logprobs = None
         if logprobs:
             body |= {"logprobs": True, "top_logprobs": TOP_LOGPROBS}
-        answers: list[Answer] = []
-        with_n = n > 1
-        while len(answers) < n:  # bounded: each pass adds at least one answer or raises
-            want = n - len(answers) if with_n else 1
-            request = body | ({"n": want} if want > 1 else {})
-            try:
-                got = self.retrying(self._attempt, request, self._choices)
-            except VLMError as exc:
-                if want > 1 and refuses(exc, "n"):
-                    with_n = False  # k separate requests, each a distinct sample
-                    continue
-                if "logprobs" in body and refuses(exc, "logprobs|top_logprobs"):
-                    refused_logprobs = f"the provider refused log-probabilities: {exc}"
-                    body = {k: v for k, v in body.items() if k not in ("logprobs", "top_logprobs")}
-                    continue
-                raise
-            if len(got) < want:
-                with_n = False  # fewer choices than asked: the rest one request at a time
-            answers.extend(got[:want])
+        state: dict[str, Any] = {"body": body, "refused": None}
+        lock = threading.Lock()
+
+        def request(want: int) -> list[Answer]:
+            """One request for `want` answers: [] when the provider refuses `n`."""
+            while True:  # at most twice: once more without log-probabilities when they are refused
+                sent = state["body"] | ({"n": want} if want > 1 else {})
+                try:
+                    return self.retrying(self._attempt, sent, self._choices)[:want]
+                except VLMError as exc:
+                    if want > 1 and refuses(exc, "n"):
+                        return []
+                    if "logprobs" in sent and refuses(exc, "logprobs|top_logprobs"):
+                        with lock:
+                            state["refused"] = f"the provider refused log-probabilities: {exc}"
+                            state["body"] = {
+                                k: v for k, v in sent.items() if k not in ("n", "logprobs", "top_logprobs")
+                            }
+                        continue
+                    raise
+
+        answers = request(n)
+        missing = n - len(answers)  # n refused, or fewer choices came back: one request each, in parallel
+        if missing:
+            with ThreadPoolExecutor(max_workers=min(missing, MAX_PARALLEL)) as pool:
+                for got in pool.map(lambda _: request(1), range(missing)):
+                    answers.extend(got)
         if logprobs:
-            missing = refused_logprobs or "the provider returned no log-probabilities for the first token"
-            answers = [a if a.top_logprobs else Answer(a.text, None, missing) for a in answers]
-        return answers[:n]
+            why = state["refused"] or "the provider returned no log-probabilities for the first token"
+            answers = [a if a.top_logprobs else Answer(a.text, None, why) for a in answers]
+        return answers
 
     @staticmethod
     def _choices(response: httpx.Response) -> list[Answer]:
