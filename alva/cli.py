@@ -244,7 +244,7 @@ def assess(
     distribution: bool = typer.Option(
         False, "--distribution", help="The digits' probabilities from Stage 2's log-probabilities, expected score."
     ),
-    progress: bool = typer.Option(False, "--progress", help="Also score each prefix of the segments (1..k)."),
+    prefix_scores: bool = typer.Option(False, "--progress", help="Also score each prefix of the segments (1..k)."),
     explain: bool = typer.Option(False, "--explain", help="Ask which segment first went wrong."),
     influence: bool = typer.Option(False, "--influence", help="Score with each segment left out in turn."),
     timeout: float = typer.Option(600, help="Seconds to wait for the result."),
@@ -282,7 +282,7 @@ def assess(
         name: True
         for name, on in (
             ("distribution", distribution),
-            ("progress", progress),
+            ("progress", prefix_scores),
             ("explain", explain),
             ("influence", influence),
         )

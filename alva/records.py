@@ -308,7 +308,7 @@ def _running_progress(meta: dict, result: dict, progress_hash: dict | None) -> d
     if result or not meta["options"].get("progress") or not progress_hash:
         return {}
     scored = {int(k): json.loads(v)["score"] for k, v in _decode_hash(progress_hash).items()}
-    known = []
+    known: list[int | None] = []
     while len(known) + 1 in scored:
         known.append(scored[len(known) + 1])
     return {"progress": known}

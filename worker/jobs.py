@@ -194,8 +194,8 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
 
     options = meta["options"]
     if stage2_options.requested(options):  # samples, distribution, progress, explain, influence
-        status, fields = stage2_options.score(settings, redis, keys, meta, summaries, vlm)
-        return finalize(redis, keys, assessment_id, status, vlm=vlm, **fields)
+        final_status, fields = stage2_options.score(settings, redis, keys, meta, summaries, vlm)
+        return finalize(redis, keys, assessment_id, final_status, vlm=vlm, **fields)
     prompt = stage2_prompt(
         meta["instruction"], summaries, options["use_timesteps"], options.get("scene", DEFAULT_SCENE)
     )

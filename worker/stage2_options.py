@@ -157,8 +157,8 @@ class Calls:
 
         One answer without log-probabilities is the plain call, under the plain call's key."""
         if n == 1 and not logprobs:
-            text, latency, cached = self.text(option, prompt, _valid_score)
-            return [Answer(text)], latency, cached
+            text, latency, hit = self.text(option, prompt, _valid_score)
+            return [Answer(text)], latency, hit
         key = self._key(prompt, [json.dumps({"n": n, "logprobs": logprobs}).encode()])
         cached, _ = self.cache.get("stage2", key, self.use_cache)
         if cached is not None:
