@@ -331,8 +331,9 @@ class Client:
         PNGs in an `application/json` body instead. `options`: `segment_length`, `use_actions`,
         `use_timesteps`, `scene` (`household` or `gridworld`), `cache`, `mode` (`two-stage` or
         `one-stage`), `prompt_variant` (`paper`, `plain`, `checklist`), `frame_selection` (`all` or
-        `changed`), `metadata`.
-        `idempotency_key` defaults to a fresh one per call.
+        `changed`), `metadata`, and the Stage-2 options `samples` (1-16), `distribution`,
+        `progress`, `explain`, `influence` (the README's table of options; their result fields are
+        in the result JSON). `idempotency_key` defaults to a fresh one per call.
         """
         given = [x is not None for x in (trajectory, frames, video)]
         if sum(given) != 1:

@@ -19,7 +19,7 @@ import av
 import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from alva.settings import Settings
 from prompts import CONTROL_CHARS, DEFAULT_SCENE, DEFAULT_VARIANT, PROMPT_VARIANTS, SCENES
@@ -35,6 +35,10 @@ IMAGE_FORMATS = {"PNG", "JPEG"}
 # twice that) is left as it is, process-wide: our explicit per-frame limit (ALVA_MAX_FRAME_PIXELS,
 # 16.8 M by default) is checked from the header before anything is decoded, and an image past
 # Pillow's limit is refused as too large, like one past ours (`_open_image`).
+
+
+# The options that work on Stage 2's summaries (worker/stage2_options.py): two-stage mode only.
+TWO_STAGE_ONLY = ("samples", "distribution", "progress", "explain", "influence")
 
 
 class Options(BaseModel):
@@ -73,7 +77,45 @@ class Options(BaseModel):
         "shows no change from the frame before it (ALVA_FRAME_CHANGE_TOLERANCE) is left out, fewer image "
         "tokens; the action list still lists every action and notes each merge.",
     )
+    samples: int = Field(
+        1,
+        ge=1,
+        le=16,
+        description="Ask Stage 2 k times (1-16): `votes` (each 0-3 or null), `score` the most frequent valid vote "
+        "(ties to the lower), `agreement`. One request with n=k where the provider takes it, else k requests.",
+    )
+    distribution: bool = Field(
+        False,
+        description="Ask Stage 2 for the log-probabilities of its first token: `distribution` (the digits 0-3, "
+        "renormalised) and `expected_score`; `distribution: null` and `distribution_error` when the provider has none.",
+    )
+    progress: bool = Field(
+        False,
+        description="Also score each prefix of the summaries (segments 1..k, text only): `progress`, K entries "
+        "(0-3 or null), the last the full score; in a stream it grows as segments complete.",
+    )
+    explain: bool = Field(
+        False,
+        description="One more text-only call: which segment first went wrong (a number 1..K or `none`): "
+        '`localisation` {"segment": 0-based or null, "response", "valid"}. Never changes `score`.',
+    )
+    influence: bool = Field(
+        False,
+        description="Score again with each segment's summary left out in turn (K text-only calls): `influence`, "
+        "K entries of score minus the score without that segment (null where that answer was invalid).",
+    )
     metadata: Any = Field(None, description="Any JSON; echoed back in the result.")
+
+    @model_validator(mode="after")
+    def _two_stage_only(self) -> "Options":
+        """The Stage-2 options read Ψ_C's summaries, which a one-stage assessment has none of."""
+        asked = [name for name in TWO_STAGE_ONLY if getattr(self, name) != Options.model_fields[name].default]
+        if self.mode == "one-stage" and asked:
+            raise ValueError(
+                f"mode one-stage has no segment summaries, so {', '.join(asked)} cannot apply; "
+                'send mode "two-stage" (the default) or leave them out'
+            )
+        return self
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ from alva.settings import get_settings
 from alva.shared_metrics import STAGE_DURATION, VLM_CALL_DURATION, SharedMetrics
 from alva.store import Keys
 from prompts import DEFAULT_SCENE, DEFAULT_VARIANT
+from worker import stage2_options
 from worker.cache import AnswerCache
 from worker.classes import JobHandedBack
 from worker.prompts import prompt_version, stage1_parts, stage2_prompt
@@ -150,6 +151,7 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
     if cached and image is not None:  # a Stage-1 cache hit always has its image (see _answer)
         records.store_composite(redis, keys, assessment_id, index, image, ttl)
     records.segment_done(redis, keys, assessment_id, index, summary, latency, cached)
+    stage2_options.after_segment(redis, keys, assessment_id, meta, vlm)  # a stream's `progress`, as segments complete
     log.info(
         "segment %d (frames %d-%d) summarised in %.2f s%s", index, start, end, latency, " (cached)" if cached else ""
     )
@@ -196,7 +198,9 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
     if failures:
         error = "Stage 1 failed: " + "; ".join(failures)
         return finalize(redis, keys, assessment_id, "failed", vlm=vlm, variant=variant, error=error)
-
+    if stage2_options.requested(options):  # samples, distribution, progress, explain, influence
+        final_status, fields = stage2_options.score(settings, redis, keys, meta, summaries, vlm)
+        return finalize(redis, keys, assessment_id, final_status, vlm=vlm, variant=variant, **fields)
     prompt = stage2_prompt(
         meta["instruction"], summaries, options["use_timesteps"], options.get("scene", DEFAULT_SCENE), variant
     )

@@ -160,6 +160,8 @@ def test_exactly_one_frame_source(client):
         ({"segment_length": 65}, ["options.segment_length", "2 to 64"]),
         ({"segment_length": "ten"}, ["options.segment_length"]),
         ({"use_actions": "perhaps"}, ["options.use_actions"]),
+        ({"mode": "one-stage", "samples": 3, "explain": True}, ["options", "one-stage", "samples, explain"]),
+        ({"prompt_variant": "poetic"}, ["options.prompt_variant", "paper"]),
         ("[1, 2]", ["options", "JSON object"]),
         ("{", ["options", "not valid JSON"]),
     ],

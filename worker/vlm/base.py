@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Protocol, Sequence, Union
 
 # A prompt is one text, or its parts in order: the parts joined are the prompt. The openai provider
@@ -27,6 +28,19 @@ class VLMError(Exception):
         self.kind = kind
 
 
+@dataclass(frozen=True)
+class Answer:
+    """One sampled answer, and the log-probabilities of its first token's top alternatives.
+
+    `top_logprobs` maps a token's text to its natural-log probability; None when the provider
+    gave none (not asked, or it cannot); `logprobs_error` then says why, when it was asked.
+    """
+
+    text: str
+    top_logprobs: dict[str, float] | None = None
+    logprobs_error: str | None = None
+
+
 class VLM(Protocol):
     """A vision-language model that answers one prompt, with optional images.
 
@@ -39,3 +53,8 @@ class VLM(Protocol):
     model: str  # the model id: recorded in every result
 
     def complete(self, prompt: Prompt, images: Sequence[bytes], max_tokens: int) -> str: ...
+
+    def sample(self, prompt: Prompt, images: Sequence[bytes], max_tokens: int, n: int, logprobs: bool) -> list[Answer]:
+        """`n` distinct samples of the answer (each an `Answer`), with the first token's top
+        log-probabilities when `logprobs` is true and the provider has them. Exactly n answers."""
+        ...
