@@ -606,9 +606,10 @@ def calibration_metrics(records: list[dict], bins: int = 5) -> dict | None:
 
     Prediction p = expected_score / 3; target y = subtasks_done / num_subtasks (0, ½, 1 here),
     the ground-truth progress on the score's 0-3 scale normalised to [0, 1]. Also the binary
-    form: p = distribution["3"] against success (1 or 0). Results without a distribution
-    (`distribution: null`, with `distribution_error`) are counted in `n_missing` and left out;
-    so are failed and rejected ones. None when no result has a distribution.
+    form: p = distribution["3"] against success (1 or 0). Results that asked for one
+    (options.distribution) but have none (`distribution: null`, with `distribution_error`) are
+    counted in `n_missing` and left out; so are failed and rejected ones. None when no result
+    asked for a distribution.
     """
     pairs, binary = [], []
     missing = 0
@@ -616,9 +617,10 @@ def calibration_metrics(records: list[dict], bins: int = 5) -> dict | None:
         if r["status"] not in ("done", "invalid"):
             continue
         body = r.get("result") or {}
-        if "distribution" not in body and "expected_score" not in body:
-            continue
         dist, expected = body.get("distribution"), body.get("expected_score")
+        asked = bool((body.get("options") or {}).get("distribution")) or dist is not None
+        if not asked:  # the service returns `distribution: null` when it was not asked for
+            continue
         if dist is None or expected is None:
             missing += 1
             continue

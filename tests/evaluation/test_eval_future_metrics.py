@@ -168,14 +168,22 @@ def test_calibration_metrics_by_hand():
     records = [
         r("done", 3, True, 2, distribution=d(0.9), expected_score=2.9),  # p 0.967, y 1
         r("done", 2, False, 1, distribution=d(0.2), expected_score=2.1),  # p 0.7, y 0.5
-        r("done", 0, distribution=None, expected_score=None, distribution_error="no logprobs"),  # missing
-        r("done", 0),  # no distribution asked: ignored
+        r(
+            "done",
+            0,
+            options={"distribution": True},
+            distribution=None,
+            expected_score=None,
+            distribution_error="no logprobs",
+        ),  # asked, none came: missing
+        r("done", 0, distribution=None, expected_score=None),  # not asked (the service's null): ignored
     ]
     m = calibration_metrics(records, bins=5)
     assert m["n"] == 2 and m["n_missing"] == 1
     assert m["ece"] == pytest.approx(0.5 * abs(2.9 / 3 - 1) + 0.5 * abs(2.1 / 3 - 0.5))
     assert m["ece_success"] == pytest.approx(0.5 * 0.1 + 0.5 * 0.2)
     assert calibration_metrics([r("done", 0)]) is None
+    assert calibration_metrics([r("done", 0, distribution=None, expected_score=None)]) is None
 
 
 def test_spread():

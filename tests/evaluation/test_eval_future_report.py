@@ -66,7 +66,7 @@ def report(tmp_path_factory):
         "t1": {"votes": [3, 2, 2], "agreement": 2 / 3, "distribution": dist(0.3), "expected_score": 2.3,
                "localisation": loc(1)},
         "t2": {"votes": [0, 0, 0], "agreement": 1.0, "distribution": None, "expected_score": None,
-               "distribution_error": "no logprobs", "localisation": loc(0)},
+               "distribution_error": "no logprobs", "localisation": loc(0), "options": {"distribution": True}},
         "t3": {"votes": [3, 3, 3], "agreement": 1.0, "distribution": dist(1.0), "expected_score": 3.0,
                "localisation": loc(None)},
     }  # fmt: skip
