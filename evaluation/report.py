@@ -898,22 +898,27 @@ def _section_paraphrase(runs: list[Run], metrics: dict) -> list[str]:
         "",
         "The same data set and configuration under each paraphrase set of the prompts (`options.prompt_variant`); "
         "the spread is over the variants: max − min and the population std. The run without a variant "
-        "(the service's default prompts) is shown for reference, outside the spread.",
+        "(the service's default prompts) is shown for reference, outside the spread. *Cached*: answers the "
+        "service took from its cache (the same prompt asked before, e.g. the `paper` variant is the default "
+        "wording): run with `--no-cache` for fresh ones.",
         "",
     ]
     header = ["variant", "run", "scored"] + ["accuracy", "precision", "recall", "F1", "invalid share", "mean score"]
+    header.append("cached")
     by_name = {r.config: r for r in runs}
     for plain, variants in groups.items():
         rows = []
         if plain in by_name:
             ref = metrics[by_name[plain].name]["evaluative"]["overall"]
-            rows.append(["(default)", f"`{by_name[plain].name}`", ref["n_scored"]] + _metric_row(ref))
+            cached = metrics[by_name[plain].name]["latency"]["cached_answers"]
+            rows.append(["(default)", f"`{by_name[plain].name}`", ref["n_scored"]] + _metric_row(ref) + [cached])
         ms = [metrics[v.name]["evaluative"]["overall"] for v in variants]
         for v, m in zip(variants, ms, strict=True):
-            rows.append([f"`{v.config.prompt_variant}`", f"`{v.name}`", m["n_scored"]] + _metric_row(m))
+            cached = metrics[v.name]["latency"]["cached_answers"]
+            rows.append([f"`{v.config.prompt_variant}`", f"`{v.name}`", m["n_scored"]] + _metric_row(m) + [cached])
         spreads = {k: spread(m[k] for m in ms) for k in METRIC_KEYS}
-        rows.append(["**range (max − min)**", "—", "—"] + [f3(spreads[k]["range"]) for k in METRIC_KEYS])
-        rows.append(["**std**", "—", "—"] + [f3(spreads[k]["std"]) for k in METRIC_KEYS])
+        rows.append(["**range (max − min)**", "—", "—"] + [f3(spreads[k]["range"]) for k in METRIC_KEYS] + ["—"])
+        rows.append(["**std**", "—", "—"] + [f3(spreads[k]["std"]) for k in METRIC_KEYS] + ["—"])
         lines += [f"{plain.label}:", "", table(header, rows), ""]
     return lines
 

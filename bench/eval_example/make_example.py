@@ -17,6 +17,8 @@ What it runs, from a clean checkout (no model, no network):
 5. `alva eval run` of F10-both and F10-timesteps (no actions) on each degraded data set;
 6. `alva eval report sweep degraded-action-failure degraded-occlusion --out bench/eval_example`.
 
+Steps 3-5 run with `--no-cache`: every answer is a fresh call, none is read from another run's.
+
 The simulated VLM is NOT a model. It recognises which trajectory a call is about (the instruction
 in the prompt, then the image compared with the composites of the candidate trajectories and
 segmentations), writes a summary that names it, and answers every other call from the
@@ -344,7 +346,7 @@ def main() -> None:
         "ALVA_VLM_API_KEY": "none",
     }
     stack = None
-    quiet = ["-j", "4", "--no-progress"]
+    quiet = ["-j", "4", "--no-progress", "--no-cache"]  # fresh answers: no run reads another's from the cache
     try:
         stack = start_stack(service_env, workers=2)  # with an embedded Redis of its own
         url = ["--url", stack.url]
