@@ -1,6 +1,6 @@
 """Regenerate the example evaluation report in this folder, against a *simulated* VLM.
 
-    python bench/eval_example/make_example.py            # about ten minutes on two cores
+    python bench/eval_example/make_example.py            # about six minutes on two cores
 
 What it runs, from a clean checkout (no model, no network):
 
