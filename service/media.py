@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import io
+import re
 import struct
 import threading
 from collections.abc import Iterator
@@ -94,6 +95,10 @@ PNG_KEPT_CHUNKS = {b"IHDR", b"PLTE", b"IDAT", b"IEND", b"tRNS"}
 # to read CMYK/YCCK colour). EXIF (APP1) goes too: its orientation would make decoders disagree
 # about the frame's size.
 JPEG_KEPT_APP = {0xE0, 0xEE}
+# The end of a scan's entropy-coded data: the first 0xFF followed by a marker, i.e. not by a
+# stuffed 0x00, a restart marker (RST0-RST7) or a fill byte (another 0xFF). A regular expression
+# finds it in C: walking the 0xFF bytes of a scan in Python was a third of a POST's CPU.
+SCAN_END = re.compile(rb"\xff(?=[^\x00\xd0-\xd7\xff])")
 
 
 def clean_png(data: bytes, field: str) -> bytes:
@@ -112,6 +117,54 @@ def clean_png(data: bytes, field: str) -> bytes:
             return b"".join(kept)
         at = end
     raise InvalidTrajectory(f"{field}: the PNG is truncated (no complete IEND chunk); re-encode it")
+
+
+# Start-of-frame markers read by `jpeg_header`: baseline, extended and progressive Huffman JPEG.
+PLAIN_SOF = {0xC0, 0xC1, 0xC2}
+# Every start-of-frame marker (0xC4 DHT, 0xC8 JPG and 0xCC DAC share the range but are not one).
+ALL_SOF = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def jpeg_header(data: bytes, max_pixels: int) -> tuple[int, int] | None:
+    """(width, height) of a plain JPEG, read from its markers up to the first scan; None for
+    anything else, which then goes through Pillow's header parser as before.
+
+    Plain: JPEG's start of image, then well-formed segments up to the scan, exactly one start of
+    frame (baseline, extended or progressive) of 8-bit samples with 1 (grey) or 3 (colour)
+    components, a size over zero and at most `max_pixels`, and no APP2 segment (a multi-picture
+    MPO file, which Pillow refuses, keeps Pillow's answer). These are the files Pillow opens as
+    "L" or "RGB", the modes stored without a decode: reading the few markers here costs a tenth
+    of `Image.open`, which was a quarter of a POST's CPU.
+    """
+    n = len(data)
+    if data[:3] != b"\xff\xd8\xff":
+        return None
+    at, size = 2, None
+    while at + 4 <= n:
+        if data[at] != 0xFF:
+            return None
+        marker = data[at + 1]
+        if marker == 0xFF:
+            at += 1
+            continue
+        if 0xD0 <= marker <= 0xD9 or marker == 0x01 or marker == 0xE2:
+            return None  # a marker without a length before the scan, or APP2: not plain
+        end = at + 2 + int.from_bytes(data[at + 2 : at + 4], "big")
+        if end > n or end < at + 4:
+            return None
+        if marker == 0xDA:  # the first scan: every frame header has been seen
+            if size is None or not 0 < size[0] * size[1] <= max_pixels:
+                return None
+            return size
+        if marker in ALL_SOF:
+            if size is not None or marker not in PLAIN_SOF or end - at < 10:
+                return None
+            precision, components = data[at + 4], data[at + 9]
+            if precision != 8 or components not in (1, 3):
+                return None
+            size = (int.from_bytes(data[at + 7 : at + 9], "big"), int.from_bytes(data[at + 5 : at + 7], "big"))
+        at = end
+    return None
 
 
 def clean_jpeg(data: bytes, field: str) -> bytes:
@@ -142,19 +195,11 @@ def clean_jpeg(data: bytes, field: str) -> bytes:
             kept.append(data[at:end])
         at = end
         if marker == 0xDA:  # a scan: entropy-coded data runs to the next real marker
-            scan = at
-            while True:
-                at = data.find(b"\xff", at)
-                if at < 0 or at + 1 >= n:
-                    raise InvalidTrajectory(f"{field}: the JPEG is truncated (no end marker); re-encode it")
-                following = data[at + 1]
-                if following == 0x00 or 0xD0 <= following <= 0xD7:  # a stuffed byte, a restart marker
-                    at += 2
-                elif following == 0xFF:
-                    at += 1
-                else:
-                    break
-            kept.append(data[scan:at])
+            found = SCAN_END.search(data, at)
+            if found is None:
+                raise InvalidTrajectory(f"{field}: the JPEG is truncated (no end marker); re-encode it")
+            kept.append(data[at : found.start()])
+            at = found.start()
     raise InvalidTrajectory(f"{field}: the JPEG is truncated (no end marker); re-encode it")
 
 
