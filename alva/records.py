@@ -36,6 +36,7 @@ from rq import Queue, Retry
 from rq.callbacks import Callback
 from rq.job import Dependency, Job, JobStatus
 from rq.serializers import JSONSerializer
+from rq.utils import now
 
 from alva.segments import Segment
 from alva.settings import Settings
@@ -134,13 +135,35 @@ def queues(redis: Redis, settings: Settings) -> tuple[Queue, Queue]:
     return stage1, stage2
 
 
+def enqueue_new_jobs(pipe, queue: Queue, jobs: list[Job]) -> None:
+    """Queue on `pipe` what RQ's `Queue.enqueue_job` writes for new jobs without dependencies,
+    in 2 commands a job and 2 for all (RQ's takes 8 a job: a status HSET that the job's own HSET
+    repeats, EXPIREs of dependency sets such a job does not have, an SADD and an RPUSH each).
+
+    The same state results: each job's hash as RQ saves it (status queued, origin, enqueued_at,
+    the server version), its TTL, the ids pushed in order, the queue in RQ's set of queues.
+    tests/worker/test_rq_internals.py checks the RQ attributes this sets.
+    """
+    if not jobs:
+        return
+    version, enqueued_at = queue.get_redis_server_version(), now()
+    for job in jobs:
+        job.origin, job.redis_server_version, job.enqueued_at = queue.name, version, enqueued_at
+        job._status = JobStatus.QUEUED
+        pipe.hset(job.key, mapping=job.to_dict())
+        if job.ttl:
+            pipe.expire(job.key, job.ttl)
+    pipe.rpush(queue.key, *(job.id for job in jobs))
+    pipe.sadd(queue.redis_queues_keys, queue.key)
+
+
 def defer_on_new_parents(pipe, job: Job, queue: Queue) -> None:
     """Register `job` as deferred on parents created in this same transaction.
 
     The parents cannot have run yet, which is what RQ's setup_dependencies would find out with
     WATCH; doing it by hand keeps the whole write in one MULTI/EXEC.
     """
-    job.set_status(JobStatus.DEFERRED, pipeline=pipe)
+    job._status = JobStatus.DEFERRED  # written by job.save below (RQ's set_status would HSET it first)
     job.register_dependency(pipeline=pipe)
     job.save(pipeline=pipe)
     pipe.sadd(queue.redis_queues_keys, queue.key)
@@ -183,8 +206,7 @@ def write_assessment(
     pipe.expire(keys.assessment(aid), ttl)
     pipe.expire(keys.frames(aid), ttl)
     defer_on_new_parents(pipe, stage2_job(redis, settings, aid, len(segments)), stage2)
-    for segment in segments:
-        stage1.enqueue_job(stage1_job(redis, settings, aid, segment), pipeline=pipe)
+    enqueue_new_jobs(pipe, stage1, [stage1_job(redis, settings, aid, segment) for segment in segments])
 
 
 def read_meta(redis: Redis, keys: Keys, aid: str) -> dict | None:
@@ -280,6 +302,18 @@ def assemble(assessment_hash: dict, segment_hashes: list[dict]) -> dict[str, Any
         "created_at": meta["created_at"],
         "finished_at": result.get("finished_at"),
     }
+
+
+def read_timeline(redis: Redis, keys: Keys, aid: str) -> list[tuple[str | None, str | None]]:
+    """Each segment's (started_at, finished_at) as written by its Stage-1 job (for bench/perf.py's
+    breakdown of where an assessment's time goes); empty when there is no such assessment."""
+    meta = read_meta(redis, keys, aid)
+    if meta is None:
+        return []
+    with redis.pipeline(transaction=False) as pipe:
+        for k in range(len(meta["segments"])):
+            pipe.hmget(keys.segment(aid, k), "started_at", "finished_at")
+        return [(_text(s), _text(f)) for s, f in pipe.execute()]
 
 
 def final_counts(redis: Redis, keys: Keys) -> dict[str, int]:
@@ -443,8 +477,7 @@ def write_append(
     for key in (keys.assessment(aid), keys.frames(aid)):
         pipe.expire(key, settings.data_ttl_s)
     pipe.zadd(keys.open_streams, {aid: now}, xx=True)  # its last activity
-    for segment in ready:
-        stage1.enqueue_job(stage1_job(redis, settings, aid, segment), pipeline=pipe)
+    enqueue_new_jobs(pipe, stage1, [stage1_job(redis, settings, aid, segment) for segment in ready])
 
 
 def write_close(pipe, redis: Redis, settings: Settings, meta: dict, rest: list[Segment]) -> None:
@@ -455,8 +488,7 @@ def write_close(pipe, redis: Redis, settings: Settings, meta: dict, rest: list[S
     pipe.hset(keys.assessment(aid), mapping={"meta": json.dumps(meta), "status": "running"})
     pipe.zrem(keys.open_streams, aid)
     defer_on_new_parents(pipe, stage2_job(redis, settings, aid, len(meta["segments"])), stage2)
-    for segment in rest:
-        stage1.enqueue_job(stage1_job(redis, settings, aid, segment), pipeline=pipe)
+    enqueue_new_jobs(pipe, stage1, [stage1_job(redis, settings, aid, segment) for segment in rest])
 
 
 # --- assessments: written by the workers --------------------------------------------------------
@@ -582,7 +614,7 @@ def write_comparison(pipe, redis: Redis, settings: Settings, meta: dict) -> None
     _, stage2 = queues(redis, settings)
     pipe.hset(keys.comparison(cid), mapping={"meta": json.dumps(meta), "status": "queued"})
     pipe.expire(keys.comparison(cid), settings.data_ttl_s)
-    stage2.enqueue_job(compare_job(redis, settings, cid, meta["a"], meta["b"]), pipeline=pipe)
+    enqueue_new_jobs(pipe, stage2, [compare_job(redis, settings, cid, meta["a"], meta["b"])])
 
 
 def read_comparison_meta(redis: Redis, keys: Keys, cid: str) -> dict | None:

@@ -91,7 +91,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         docs_url="/docs" if docs_open else None,
         redoc_url="/redoc" if docs_open else None,
     )
-    app.dependency_overrides[get_settings] = lambda: settings
+    app.state.settings = settings  # what every route's SettingsDep gives (service/deps.py)
     _with_request_schemas(app)
     if not docs_open:
         _docs_behind_key(app)

@@ -15,7 +15,7 @@ from fastapi import Depends, Path, Request
 from pydantic import AfterValidator
 from redis import Redis
 
-from alva.settings import Settings, get_settings
+from alva.settings import Settings
 from alva.store import Keys
 from service.errors import NotFound, Unauthorized
 from service.waiters import CompletionWaiters
@@ -37,7 +37,13 @@ async def _waiters(request: Request) -> CompletionWaiters:
     return request.app.state.waiters
 
 
-SettingsDep = Annotated[Settings, Depends(get_settings)]
+async def _settings(request: Request) -> Settings:
+    # The app's own settings (create_app's), not a dependency override: with any override set,
+    # FastAPI re-inspects every dependency's signature on every request.
+    return request.app.state.settings
+
+
+SettingsDep = Annotated[Settings, Depends(_settings)]
 RedisDep = Annotated[Redis, Depends(_redis)]
 AsyncRedisDep = Annotated[aioredis.Redis, Depends(_async_redis)]
 KeysDep = Annotated[Keys, Depends(_keys)]

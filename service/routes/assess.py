@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
+from redis import Redis
 from starlette.formparsers import MultiPartException
 
 from alva import records
+from alva.settings import Settings
 from service.deps import AsyncRedisDep, KeysDep, RecordId, RedisDep, SegmentIndex, SettingsDep, WaitersDep
 from service.errors import InvalidTrajectory, NotFound, PayloadTooLarge, UnsupportedMediaType
 from service.intake import from_form, from_json
@@ -64,16 +67,16 @@ async def post_assess(
                 raise PayloadTooLarge(f"frames: more than {settings.max_frames} files; split the trajectory") from None
             raise InvalidTrajectory(f"body: malformed multipart form ({message})") from None
         try:
-            trajectory = await run_in_threadpool(from_form, form, settings)
+            accepted, replayed = await run_in_threadpool(_accept, from_form, form, settings, redis, idempotency_key)
         finally:
             await form.close()
     elif content_type.startswith("application/json"):
-        trajectory = await run_in_threadpool(from_json, await request.body(), settings)
+        body = await request.body()
+        accepted, replayed = await run_in_threadpool(_accept, from_json, body, settings, redis, idempotency_key)
     else:
         raise UnsupportedMediaType(
             f"Content-Type {content_type or '(none)'} is not supported; send multipart/form-data or application/json"
         )
-    accepted, replayed = await run_in_threadpool(create_assessment, redis, settings, trajectory, idempotency_key)
     if not replayed:
         ASSESSMENTS_ACCEPTED.inc()
         log.info(
@@ -84,6 +87,12 @@ async def post_assess(
         )
     response.headers["Location"] = f"/assess/{accepted['id']}"
     return accepted
+
+
+def _accept(parse: Callable, request_body: Any, settings: Settings, redis: Redis, key: str | None) -> tuple[dict, bool]:
+    """Check the trajectory and create the assessment, in one trip to the thread pool (each trip
+    costs the event loop a thread hand-off)."""
+    return create_assessment(redis, settings, parse(request_body, settings), key)
 
 
 def not_found(aid: str) -> NotFound:

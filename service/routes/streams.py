@@ -17,7 +17,6 @@ from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException
 from starlette.formparsers import MultiPartException
 
-from alva.settings import get_settings
 from service.deps import RecordId, RedisDep, SettingsDep
 from service.errors import InvalidTrajectory, PayloadTooLarge, UnsupportedMediaType
 from service.routes.assess import ERRORS
@@ -44,7 +43,7 @@ log = logging.getLogger("alva.api")
 
 
 async def _sweep_forever(app) -> None:
-    settings = app.dependency_overrides.get(get_settings, get_settings)()
+    settings = app.state.settings
     while True:
         await asyncio.sleep(sweep_interval_s(settings))
         try:

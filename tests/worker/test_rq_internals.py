@@ -138,3 +138,61 @@ def test_helpers_imported_from_rq_modules():
     assert callable(now) and now().tzinfo is not None, "rq.utils.now() must stay timezone-aware (request_force_stop)"
     assert {WorkerStatus.IDLE, WorkerStatus.BUSY} <= set(WorkerStatus)
     assert hasattr(TimerDeathPenalty, "setup_death_penalty")
+
+
+def _state(redis: Redis, prefix_keys: list[bytes]) -> dict:
+    """Every key's type, TTL (rounded to 10 s) and content, the times (created_at, enqueued_at) left out."""
+    state = {}
+    for key in sorted(prefix_keys):
+        kind = redis.type(key)
+        if kind == b"hash":
+            value = {k: v for k, v in redis.hgetall(key).items() if k not in (b"enqueued_at", b"created_at")}
+        elif kind == b"list":
+            value = redis.lrange(key, 0, -1)
+        elif kind == b"set":
+            value = sorted(redis.smembers(key))
+        else:
+            value = redis.get(key)
+        state[key] = (kind, round(redis.ttl(key), -1), value)
+    return state
+
+
+def test_enqueue_new_jobs_writes_what_rq_enqueue_job_writes(redis_url):
+    """alva.records.enqueue_new_jobs writes new jobs in fewer commands than RQ's enqueue_job; the
+    Redis state must be the same, field for field (the job hashes, TTLs, the queue, RQ's set of
+    queues), so that RQ's workers cannot tell the difference."""
+    from rq.serializers import JSONSerializer
+
+    from alva.records import enqueue_new_jobs
+
+    redis = Redis.from_url(redis_url)
+    states = []
+    for way in ("rq", "alva"):
+        redis.flushdb()
+        queue = Queue("q-internals", connection=redis, serializer=JSONSerializer)
+        jobs = [
+            Job.create(
+                "worker.jobs.summarise_segment",
+                args=["aid", k],
+                id=f"aid-s1-{k}",
+                connection=redis,
+                serializer=JSONSerializer,
+                timeout=600,
+                ttl=3600,
+                result_ttl=3600,
+                failure_ttl=3600,
+            )
+            for k in range(3)
+        ]
+        with redis.pipeline(transaction=True) as pipe:
+            if way == "rq":
+                for job in jobs:
+                    queue.enqueue_job(job, pipeline=pipe)
+            else:
+                enqueue_new_jobs(pipe, queue, jobs)
+            pipe.execute()
+        states.append(_state(redis, list(redis.scan_iter(count=1000))))
+    assert states[0] == states[1]
+    assert b"aid-s1-2" in states[1][b"rq:queue:q-internals"][2]
+    assert states[1][b"rq:job:aid-s1-0"][2][b"status"] == b"queued"
+    redis.flushdb()
