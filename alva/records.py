@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any
 
 from redis import Redis
 from rq import Queue, Retry
@@ -518,20 +518,73 @@ if redis.call('HGET', KEYS[1], 'status') == 'running' then redis.call('HSET', KE
 """
 
 
-def mark_assessment_running(redis: Redis, keys: Keys, aid: str, provider: str, model: str, prompt_version: str) -> None:
-    redis.eval(MARK_RUNNING, 1, keys.assessment(aid), provider, model, prompt_version)
+# A Stage-1 job's start in one round trip: the record's meta, queued -> running (as MARK_RUNNING),
+# the segment running, and the segment's frames. KEYS[1] the record, KEYS[2] the segment,
+# KEYS[3] the frames; ARGV[1] the segment index, ARGV[2..4] provider, model, prompt version,
+# ARGV[5] now, ARGV[6] the composite's image format, ARGV[7] the data TTL.
+# Returns false without the record (nothing written), else {meta, frames} (frames empty when gone).
+START_SEGMENT = """
+local meta = redis.call('HGET', KEYS[1], 'meta')
+if not meta then return false end
+if redis.call('HGET', KEYS[1], 'status') == 'queued' then
+  redis.call('HSET', KEYS[1], 'status', 'running', 'provider', ARGV[2], 'model', ARGV[3], 'prompt_version', ARGV[4])
+end
+redis.call('HSET', KEYS[2], 'status', 'running', 'started_at', ARGV[5], 'image_format', ARGV[6])
+redis.call('EXPIRE', KEYS[2], ARGV[7])
+local segment = cjson.decode(meta)['segments'][tonumber(ARGV[1]) + 1]
+if not segment then return {meta, {}} end
+return {meta, redis.call('LRANGE', KEYS[3], segment[1], segment[2])}
+"""
 
 
-def read_frames(redis: Redis, keys: Keys, aid: str, start: int, end: int) -> list[bytes]:
-    """The encoded frames start..end (inclusive); empty when they are gone."""
-    # bytes: the connections do not decode replies (redis's stubs cannot know that).
-    return cast("list[bytes]", redis.lrange(keys.frames(aid), start, end))
+def start_segment(
+    redis: Redis,
+    keys: Keys,
+    aid: str,
+    index: int,
+    vlm_label: tuple[str, str, str],
+    image_format: str,
+    ttl: int,
+) -> tuple[dict, list[bytes]] | None:
+    """Start segment `index`'s Stage-1 job in one round trip: mark the assessment running (with
+    `vlm_label`: provider, model, prompt version) and the segment running, and read the meta and
+    the segment's encoded frames (empty when they are gone). None when there is no assessment."""
+    provider, model, version = vlm_label
+    answer = redis.eval(
+        START_SEGMENT,
+        3,
+        keys.assessment(aid),
+        keys.segment(aid, index),
+        keys.frames(aid),
+        index,
+        provider,
+        model,
+        version,
+        utcnow(),
+        image_format,
+        ttl,
+    )
+    if not answer:
+        return None
+    meta, frames = answer
+    return json.loads(meta), list(frames)
 
 
-def segment_started(redis: Redis, keys: Keys, aid: str, index: int, image_format: str, ttl: int) -> None:
-    key = keys.segment(aid, index)
-    redis.hset(key, mapping={"status": "running", "started_at": utcnow(), "image_format": image_format})
-    redis.expire(key, ttl)
+@dataclass(frozen=True)
+class SegmentOutcome:
+    """What Stage 2 reads of one segment's record: its status, summary and failure reason."""
+
+    status: str | None
+    summary: str | None
+    error: str | None
+
+
+def read_segment_outcomes(redis: Redis, keys: Keys, aid: str, num_segments: int) -> list[SegmentOutcome]:
+    """Every segment's status, summary and error, in one round trip (Stage 2's input)."""
+    with redis.pipeline(transaction=False) as pipe:
+        for k in range(num_segments):
+            pipe.hmget(keys.segment(aid, k), "status", "summary", "error")
+        return [SegmentOutcome(_text(st), _text(su), _text(e)) for st, su, e in pipe.execute()]
 
 
 def store_composite(redis: Redis, keys: Keys, aid: str, index: int, image: bytes, ttl: int) -> None:
@@ -550,11 +603,6 @@ def segment_done(redis: Redis, keys: Keys, aid: str, index: int, summary: str, l
             "finished_at": utcnow(),
         },
     )
-
-
-def segment_error(redis: Redis, keys: Keys, aid: str, index: int) -> str | None:
-    """Why segment `index` failed, if its failure callback recorded it."""
-    return _text(redis.hget(keys.segment(aid, index), "error"))
 
 
 def segment_handed_back(redis: Redis, keys: Keys, aid: str, index: int, ttl: int) -> None:

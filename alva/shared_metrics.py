@@ -5,7 +5,9 @@ Workers write with `SharedMetrics.inc` / `.observe` (one pipelined round trip ea
 this works however the workers are spread out, with no scrape target per worker.
 
 Layout: `{p}:metrics:{name}` hashes. Counters: field = labels JSON, value = total. Histograms:
-fields `labels JSON|le` (cumulative bucket counts), `labels JSON|sum`, `labels JSON|count`.
+fields `labels JSON|bucket:le` (observations in the bucket ending at le, not cumulative: one
+HINCRBY an observation instead of one per bucket above it; `collect` sums them up),
+`labels JSON|sum`, `labels JSON|count`.
 """
 
 from __future__ import annotations
@@ -79,11 +81,10 @@ class SharedMetrics:
 
     def observe(self, metric: Metric, value: float, **labels) -> None:
         field = self._labels(metric, labels)
+        le = next((le for le in BUCKETS if value <= le), BUCKETS[-1])  # +Inf holds the rest
         try:
             with self.redis.pipeline(transaction=False) as pipe:
-                for le in BUCKETS:
-                    if value <= le:
-                        pipe.hincrby(self.key(metric), f"{field}|{le}", 1)
+                pipe.hincrby(self.key(metric), f"{field}|bucket:{le}", 1)
                 pipe.hincrbyfloat(self.key(metric), f"{field}|sum", value)
                 pipe.hincrby(self.key(metric), f"{field}|count", 1)
                 pipe.execute()
@@ -108,6 +109,9 @@ class SharedMetrics:
                 labels, _, part = field.rpartition("|")
                 series.setdefault(labels, {})[part] = value
             for labels, parts in series.items():
-                buckets = [(str(le) if le != float("inf") else "+Inf", float(parts.get(str(le), 0))) for le in BUCKETS]
+                buckets, below = [], 0.0
+                for le in BUCKETS:  # Prometheus buckets are cumulative
+                    below += float(parts.get(f"bucket:{le}", 0))
+                    buckets.append((str(le) if le != float("inf") else "+Inf", below))
                 histogram.add_metric(json.loads(labels), buckets, float(parts.get("sum", 0)))
             yield histogram

@@ -15,7 +15,7 @@ from contextlib import contextmanager
 from redis import Redis
 from rq import get_current_job
 from rq.exceptions import AbandonedJobError, NoSuchJobError
-from rq.job import Job, JobStatus
+from rq.job import Job
 from rq.serializers import JSONSerializer
 
 from alva import records
@@ -110,14 +110,14 @@ def summarise_segment(assessment_id: str, index: int) -> dict:
 
 
 def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str, index: int) -> dict:
-    meta = _meta(redis, keys, assessment_id)
+    vlm = get_vlm()
+    label = (vlm.provider, vlm.model, prompt_version())
+    started = records.start_segment(redis, keys, assessment_id, index, label, settings.composite_format, ttl)
+    if started is None:
+        raise LookupError(f"assessment {assessment_id} is gone from Redis (expired or deleted)")
+    meta, encoded = started
     start, end = meta["segments"][index]
     options = meta["options"]
-    vlm = get_vlm()
-    records.mark_assessment_running(redis, keys, assessment_id, vlm.provider, vlm.model, prompt_version())
-    records.segment_started(redis, keys, assessment_id, index, settings.composite_format, ttl)
-
-    encoded = records.read_frames(redis, keys, assessment_id, start, end)
     if not encoded:
         raise LookupError(f"assessment {assessment_id}: its frames are gone (an expired stream, or expired data)")
     timesteps = list(range(start, end + 1)) if options["use_timesteps"] else None
@@ -172,21 +172,16 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
     meta = _meta(redis, keys, assessment_id)
     vlm = get_vlm()
     summaries, failures = [], []
-    for k, job_id in enumerate(stage1_job_ids):
-        try:
-            job = Job.fetch(job_id, connection=redis, serializer=JSONSerializer)
-            status = job.get_status()
-        except NoSuchJobError:
-            job, status = None, None
-        if job is not None and status == JobStatus.FINISHED:
-            result = job.return_value()
-            if result is None:
-                raise LookupError(f"assessment {assessment_id}: the result of Stage-1 job {job_id} is gone from Redis")
+    # The segments' own records, in one round trip: a segment is `done` with its summary exactly
+    # when its job finished (segment_done is the job's last write). RQ's job records (three reads
+    # a segment) are read only to name how a segment without a recorded error ended.
+    outcomes = records.read_segment_outcomes(redis, keys, assessment_id, len(stage1_job_ids))
+    for k, (job_id, outcome) in enumerate(zip(stage1_job_ids, outcomes, strict=True)):
+        if outcome.status == "done" and outcome.summary is not None:
             start, end = meta["segments"][k]
-            summaries.append((start, end, result["summary"]))
+            summaries.append((start, end, outcome.summary))
         else:
-            reason = records.segment_error(redis, keys, assessment_id, k)
-            failures.append(f"segment {k}: {reason or f'Stage-1 job ended {status}'}")
+            failures.append(f"segment {k}: {outcome.error or f'Stage-1 job ended {_job_status(redis, job_id)}'}")
     if failures:
         return finalize(redis, keys, assessment_id, "failed", vlm=vlm, error="Stage 1 failed: " + "; ".join(failures))
 
@@ -219,6 +214,13 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
             error="invalid evaluator output: Stage 2 answered something other than exactly one of 0, 1, 2, 3",
         )
     return finalize(redis, keys, assessment_id, "done", vlm=vlm, stage2=stage2, score=score)
+
+
+def _job_status(redis: Redis, job_id: str) -> str | None:
+    try:
+        return Job.fetch(job_id, connection=redis, serializer=JSONSerializer).get_status()
+    except NoSuchJobError:
+        return None
 
 
 def finalize(redis: Redis, keys: Keys, aid: str, status: str, vlm=None, **result) -> dict:
