@@ -25,17 +25,23 @@ import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
 from PIL import Image
+from redis import Redis
 
+from alva import records
 from alva.client import FINAL_STATUSES, write_npz
 from alva.processes import Supervisor, descendants
 from alva.redis_server import EmbeddedRedis, free_port
+from alva.store import Keys
 from alva.testing import Stack, clean_env, start_stack
 
 ROOT = Path(__file__).resolve().parent.parent
+# Put first on the children's PYTHONPATH: its sitecustomize counts their Redis round trips.
+PROBE = ROOT / "bench" / "redis_probe"
 
 EXAMPLE = ROOT / "examples" / "pickup_key_random.npz"  # 50 actions, 51 frames of 224x224: 6 segments
 # The fake VLM's summaries name only the frame range, so Stage-2 prompts repeat across
@@ -76,6 +82,26 @@ def npz(frames, actions, instruction) -> bytes:
     return write_npz(frames, actions, instruction, compress=False)  # uncompressed, as the figures were measured
 
 
+def cpu_s(pids: list[int]) -> float:
+    """User + system CPU seconds the processes have used (Linux /proc)."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            total += int(fields[11]) + int(fields[12])  # utime, stime
+        except (OSError, IndexError, ValueError):
+            pass
+    return total / ticks
+
+
+def wall(iso: str) -> float:
+    """A record's UTC timestamp ("...Z") as Unix time."""
+    from datetime import datetime
+
+    return datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
+
+
 def jpegs(frames) -> list[bytes]:
     out = []
     for f in frames:
@@ -91,6 +117,8 @@ class Bench:
         self.redis = EmbeddedRedis(Path(tempfile.mkdtemp()), persist=False).start()
         self.fake_port = free_port()
         self.fake = None
+        self.rtt_dir = Path(tempfile.mkdtemp(prefix="alva-bench-rtt-"))
+        self.code: Path | None = None  # the source tree the stack runs (None: this one); see --baseline
 
     def fake_vlm(self, l1: float, l2: float) -> str:
         if self.fake:
@@ -128,9 +156,27 @@ class Bench:
     def stack(self, workers: int, vlm_url: str, env: dict | None = None, api_processes: int = 1) -> Stack:
         """The API and W workers as P processes x T threads (`alva worker -n P --threads T`)."""
         environment = (
-            clean_env() | {"ALVA_KEY_PREFIX": f"bench{uuid.uuid4().hex[:8]}", "ALVA_LOG_LEVEL": "WARNING"} | (env or {})
+            clean_env()
+            | {
+                "ALVA_KEY_PREFIX": f"bench{uuid.uuid4().hex[:8]}",
+                "ALVA_LOG_LEVEL": "WARNING",
+                "BENCH_REDIS_RTT_DIR": str(self.rtt_dir),
+                "PYTHONPATH": os.pathsep.join(
+                    p for p in (str(PROBE), str(self.code) if self.code else os.environ.get("PYTHONPATH")) if p
+                ),
+            }
+            | (env or {})
         )
         processes = min(self.args.worker_processes, workers) if workers else 0
+        # `python -m alva` puts the working directory first on sys.path: the children start in the tree they run.
+        here = os.getcwd()
+        os.chdir(self.code or ROOT)
+        try:
+            return self._start(environment, vlm_url, workers, processes, api_processes)
+        finally:
+            os.chdir(here)
+
+    def _start(self, environment: dict, vlm_url: str, workers: int, processes: int, api_processes: int) -> Stack:
         return start_stack(
             environment,
             redis_url=self.redis.url,
@@ -142,6 +188,24 @@ class Bench:
             ready_timeout_s=90,
             grace_s=20,
         )
+
+    def redis_counts(self, api_pids: set[int] = frozenset()) -> dict:
+        """Commands the bench's Redis has run, by command (INFO commandstats, the bench's own INFO
+        left out), and the round trips the stack's processes have made (bench/redis_probe):
+        those of `api_pids` and of the rest (the workers)."""
+        stats = Redis.from_url(self.redis.url).info("commandstats")
+        commands = {k.removeprefix("cmdstat_"): v["calls"] for k, v in stats.items() if k != "cmdstat_info"}
+        api = workers = 0
+        for path in self.rtt_dir.glob("*.json"):
+            try:
+                n = json.loads(path.read_text())["round_trips"]
+            except (OSError, ValueError):
+                continue
+            if int(path.stem) in api_pids:
+                api += n
+            else:
+                workers += n
+        return {"commands": commands, "api_round_trips": api, "worker_round_trips": workers}
 
     def close(self):
         if self.fake:
@@ -188,24 +252,142 @@ def wait_final(client: httpx.Client, aid: str, timeout: float = 300) -> dict:
 # --- workloads -----------------------------------------------------------------------------
 
 
+IDLE_S = 6.0  # how long the idle stack's own Redis traffic is measured, to take it out of the counts
+SETTLE_S = 0.5  # after the last result: the workers' bookkeeping of the last job, and the probes' writes
+OVERHEAD_LIMIT_S = 0.1
+
+
+def count_delta(before: dict, after: dict) -> dict:
+    return {
+        "commands": {k: v - before["commands"].get(k, 0) for k, v in after["commands"].items()},
+        "api_round_trips": after["api_round_trips"] - before["api_round_trips"],
+        "worker_round_trips": after["worker_round_trips"] - before["worker_round_trips"],
+    }
+
+
+def per_item(delta: dict, idle: dict, idle_s: float, window_s: float, n: int) -> dict:
+    """Counts per item (an assessment, a POST): the window's, less what the idle stack does in as
+    long (blocking dequeues timing out, heartbeats), divided by n."""
+    scale = window_s / idle_s
+
+    def each(value: float, idle_value: float) -> float:
+        return round((value - scale * idle_value) / n, 1)
+
+    commands = {k: each(v, idle["commands"].get(k, 0)) for k, v in delta["commands"].items()}
+    commands = {k: v for k, v in sorted(commands.items(), key=lambda kv: -kv[1]) if v > 0}
+    api = each(delta["api_round_trips"], idle["api_round_trips"])
+    workers = each(delta["worker_round_trips"], idle["worker_round_trips"])
+    return {
+        "commands": round(sum(commands.values()), 1),
+        "round_trips": round(api + workers, 1),
+        "api_round_trips": api,
+        "worker_round_trips": workers,
+        "by_command": commands,
+    }
+
+
+def upload_body(url: str, frames, actions, instruction, form: str, options: dict | None) -> tuple[bytes, dict]:
+    """A POST /assess body: 51 JPEG frame parts ("frames") or one uncompressed .npz ("npz")."""
+    if form == "frames":
+        files: Any = [("frames", (f"{i:03d}.jpg", data, "image/jpeg")) for i, data in enumerate(jpegs(frames))]
+        data = {"instruction": instruction, "actions": json.dumps(actions)}
+    else:
+        files, data = {"trajectory": ("t.npz", npz(frames, actions, instruction))}, {}
+    if options:
+        data["options"] = json.dumps(options)
+    request = httpx.Client().build_request("POST", url + "/assess", files=files, data=data)
+    return request.read(), {"content-type": request.headers["content-type"]}
+
+
+def breakdown(began: float, accepted: float, received: float, result: dict, timeline, l1: float, l2: float) -> dict:
+    """Where an assessment's time beyond L1 + L2 went, along its critical path (the segment that
+    finished last, then Stage 2), from the record's timestamps (ms) and the client's clock."""
+    ends = [wall(finished) for _, finished in timeline]
+    last = max(range(len(ends)), key=ends.__getitem__)
+    start_last, end_last = wall(timeline[last][0]), ends[last]
+    vlm_last = result["segments"][last]["latency_s"]
+    stage2_vlm = result["stage2"]["latency_s"]
+    finished = wall(result["finished_at"])
+    return {
+        "post": accepted - began,  # the POST, as the client sees it
+        "queue_to_last_segment": start_last - accepted,  # until the last-finishing segment's job starts
+        "last_segment_work": end_last - start_last - vlm_last,  # its reads, composite and writes
+        "stage1_vlm_excess": vlm_last - l1,  # HTTP to the fake VLM beyond its L1 sleep
+        "stage2_handoff": finished - end_last - stage2_vlm,  # RQ's release of Stage 2, its dequeue, reads, finalize
+        "stage2_vlm_excess": stage2_vlm - l2,
+        "wake_up": received - finished,  # the published final status to the ?wait= answer
+    }
+
+
+def assessment_memory(redis: Redis, prefix: str, aid: str) -> dict[str, int]:
+    """Redis bytes (MEMORY USAGE, every element counted) of one assessment's keys, by kind: its
+    frames, its composites, its record and segment hashes, and RQ's keys for its jobs."""
+    kinds = {"frames": 0, "composites": 0, "record": 0, "rq_jobs": 0}
+    for key in redis.scan_iter(match=f"*{aid}*", count=1000):
+        name = key.decode()
+        if name.endswith(":frames"):
+            kind = "frames"
+        elif ":img:" in name:
+            kind = "composites"
+        elif name.startswith(f"{prefix}:"):
+            kind = "record"
+        else:
+            kind = "rq_jobs"
+        kinds[kind] += int(redis.memory_usage(key, samples=0) or 0)
+    return kinds | {"total": sum(kinds.values())}
+
+
 def latency(b: Bench) -> dict:
     l1, l2, workers, repeats = 2.0, 0.2, 8, b.args.repeats
     vlm = b.fake_vlm(l1, l2)
     frames, actions, instruction = trajectory(1)
-    reference = statistics.median(sequential_reference(vlm, frames, actions, instruction) for _ in range(2))
+    reference = (
+        statistics.median(sequential_reference(vlm, frames, actions, instruction) for _ in range(2))
+        if b.code is None
+        else float("nan")  # a baseline run: the reference is this tree's, measured in the main run
+    )
     stack = b.stack(workers, vlm)
-    times = []
+    keys, redis = Keys(stack.prefix), Redis.from_url(b.redis.url)
+    forms: dict[str, dict] = {}
     try:
+        api = {stack.pid("api"), *descendants(stack.pid("api"))}
+        idle_began = b.redis_counts(api)
+        time.sleep(IDLE_S)
+        idle = count_delta(idle_began, b.redis_counts(api))
         with httpx.Client(base_url=stack.url, timeout=60) as client:
-            for i in range(repeats):
-                payload = npz(*trajectory(100 + i))
-                began = time.perf_counter()
-                result = wait_final(client, post_npz(client, payload, NO_CACHE)["id"])
-                times.append(time.perf_counter() - began)
-                assert result["status"] == "done", result
+            for n, form in enumerate(("frames", "npz")):
+                bodies = [upload_body(stack.url, *trajectory(100 + 50 * n + i), form, NO_CACHE) for i in range(repeats)]
+                before, window_began = b.redis_counts(api), time.monotonic()
+                times, parts = [], []
+                for body, headers in bodies:
+                    began = time.time()
+                    r = client.post("/assess", content=body, headers=headers)
+                    accepted = time.time()
+                    r.raise_for_status()
+                    aid = r.json()["id"]
+                    result = wait_final(client, aid)
+                    received = time.time()
+                    assert result["status"] == "done", result
+                    times.append(received - began)
+                    timeline = records.read_timeline(redis, keys, aid)
+                    parts.append(breakdown(began, accepted, received, result, timeline, l1, l2))
+                    memory = assessment_memory(redis, stack.prefix, aid)
+                time.sleep(SETTLE_S)
+                window_s = time.monotonic() - window_began
+                counts = per_item(count_delta(before, b.redis_counts(api)), idle, IDLE_S, window_s, repeats)
+                overhead = [t - (l1 + l2) for t in times]
+                forms[form] = {
+                    "p50_s": round(percentile(times, 50), 3),
+                    "p95_s": round(percentile(times, 95), 3),
+                    "overhead_p50_ms": round(percentile(overhead, 50) * 1000, 1),
+                    "overhead_max_ms": round(max(overhead) * 1000, 1),
+                    "breakdown_p50_ms": {k: round(percentile([p[k] for p in parts], 50) * 1000, 1) for k in parts[0]},
+                    "redis_per_assessment": counts,
+                    "redis_bytes_per_assessment": memory,  # the last one's, once done
+                }
     finally:
         stack.supervisor.stop()
-    p50 = percentile(times, 50)
+    p50 = forms["frames"]["p50_s"]
     return {
         "name": "latency",
         "workers": workers,
@@ -213,14 +395,17 @@ def latency(b: Bench) -> dict:
         "l2_s": l2,
         "segments": 6,
         "repeats": repeats,
-        "p50_s": round(p50, 3),
-        "p95_s": round(percentile(times, 95), 3),
+        "frames": len(frames),
+        "p50_s": p50,
+        "p95_s": forms["frames"]["p95_s"],
         "limit_s": round(1.15 * (l1 + l2), 3),
         "critical_path_s": l1 + l2,
+        "overhead_limit_ms": OVERHEAD_LIMIT_S * 1000,
+        "uploads": forms,
         "sequential_reference_s": round(reference, 3),
         "speedup": round(reference / p50, 2),
         "speedup_target": 4.5,
-        "met": p50 <= 1.15 * (l1 + l2) and reference / p50 >= 4.5,
+        "met": forms["frames"]["overhead_p50_ms"] <= OVERHEAD_LIMIT_S * 1000 and reference / p50 >= 4.5,
     }
 
 
@@ -266,6 +451,10 @@ def throughput(b: Bench) -> dict:
     }
 
 
+SERIAL_POSTS = 100
+POST_CPU_LIMIT_MS = 4.0
+
+
 def post_time(b: Bench) -> dict:
     clients, posts = 16, b.args.posts
     vlm = b.fake_vlm(0.0, 0.0)
@@ -278,12 +467,28 @@ def post_time(b: Bench) -> dict:
     body, headers = request.read(), {"content-type": request.headers["content-type"]}
     times: list[float] = []
     try:
+        api = [stack.pid("api"), *descendants(stack.pid("api"))]
         with httpx.Client(base_url=stack.url, timeout=60) as client:
+            for _ in range(10):  # warm up: imports, connections, first-call caches
+                client.post("/assess", content=body, headers=headers).raise_for_status()
             serial = []
-            for _ in range(20):
+            before, cpu_before, window_began = b.redis_counts(set(api)), cpu_s(api), time.monotonic()
+            for _ in range(SERIAL_POSTS):
                 began = time.perf_counter()
                 client.post("/assess", content=body, headers=headers).raise_for_status()
                 serial.append(time.perf_counter() - began)
+            time.sleep(SETTLE_S)
+            cpu_per_post = (cpu_s(api) - cpu_before) / SERIAL_POSTS
+            # A poll (GET /assess/{id}, no wait) of one of them: what a client checking costs the API.
+            aid = client.post("/assess", content=body, headers=headers).json()["id"]
+            cpu_before = cpu_s(api)
+            for _ in range(SERIAL_POSTS):
+                client.get(f"/assess/{aid}").raise_for_status()
+            cpu_per_get = (cpu_s(api) - cpu_before) / SERIAL_POSTS
+            no_idle = {"commands": {}, "api_round_trips": 0, "worker_round_trips": 0}  # the API alone is quiet
+            counts = per_item(
+                count_delta(before, b.redis_counts(set(api))), no_idle, 1, time.monotonic() - window_began, SERIAL_POSTS
+            )
 
         def one(_):
             with httpx.Client(base_url=stack.url, timeout=60) as client:
@@ -308,6 +513,11 @@ def post_time(b: Bench) -> dict:
         "frames": len(frames),
         "api_processes": b.args.api_processes,
         "serial_p50_ms": round(percentile(serial, 50) * 1000, 1),
+        "serial_posts": SERIAL_POSTS,
+        "api_cpu_per_post_ms": round(cpu_per_post * 1000, 2),
+        "api_cpu_limit_ms": POST_CPU_LIMIT_MS,
+        "api_cpu_per_get_ms": round(cpu_per_get * 1000, 2),
+        "redis_per_post": counts,
         # With every client always waiting on a POST, a request queues behind the others:
         # p50 is bounded below by about clients x serial time / cores.
         "queueing_bound_ms": round(clients * percentile(serial, 50) * 1000 / (os.cpu_count() or 1), 1),
@@ -353,7 +563,7 @@ def streaming(b: Bench) -> dict:
                 rows[length] = times
     finally:
         stack.supervisor.stop()
-    limit = 1.2 * (l1 + l2)
+    limit = l1 + l2 + OVERHEAD_LIMIT_S
     p50 = {n: round(percentile(t, 50), 3) for n, t in rows.items()}
     return {
         "name": "streaming",
@@ -434,24 +644,62 @@ def markdown(rows: list[dict]) -> str:
     lines = ["| workload | figure | measured | limit | met |", "|---|---|---|---|---|"]
     for r in rows:
         if r["name"] == "latency":
+            frames = r["uploads"]["frames"]
             lines.append(
                 _row(
-                    f"latency (6 segments, W={r['workers']}, L1={r['l1_s']} s, L2={r['l2_s']} s)",
+                    f"latency ({r['frames']} JPEG frames multipart, 6 segments, W={r['workers']}, "
+                    f"L1={r['l1_s']} s, L2={r['l2_s']} s)",
                     "p50 / p95",
                     f"{r['p50_s']} / {r['p95_s']} s",
                     f"p50 ≤ {r['limit_s']} s",
                     r["p50_s"] <= r["limit_s"],
                 )
             )
+            for form, u in r["uploads"].items():
+                lines.append(
+                    _row(
+                        f"latency, {'JPEG frame parts' if form == 'frames' else 'one .npz'}",
+                        "overhead p50 (latency − (L1 + L2)); max",
+                        f"{u['overhead_p50_ms']} ms; {u['overhead_max_ms']} ms",
+                        f"≤ {r['overhead_limit_ms']:.0f} ms" if form == "frames" else "—",
+                        u["overhead_p50_ms"] <= r["overhead_limit_ms"] if form == "frames" else "—",
+                    )
+                )
+            parts = ", ".join(f"{k} {v}" for k, v in frames["breakdown_p50_ms"].items())
+            lines.append(_row("latency, JPEG frame parts", "overhead by step, p50 (ms)", parts, "—", "—"))
+            counts = frames["redis_per_assessment"]
             lines.append(
                 _row(
-                    "latency",
-                    f"speedup over the sequential reference ({r['sequential_reference_s']} s)",
-                    f"{r['speedup']}×",
-                    "≥ 4.5×",
-                    r["speedup"] >= 4.5,
+                    "latency, JPEG frame parts",
+                    "Redis per assessment: commands; round trips (API + workers)",
+                    f"{counts['commands']:.0f}; {counts['round_trips']:.0f} "
+                    f"({counts['api_round_trips']:.0f} + {counts['worker_round_trips']:.0f})",
+                    "minimised",
+                    "—",
                 )
             )
+            memory = frames["redis_bytes_per_assessment"]
+            lines.append(
+                _row(
+                    "latency, JPEG frame parts",
+                    "Redis bytes per assessment, once done",
+                    f"{memory['total'] / 1e3:.0f} kB ("
+                    + ", ".join(f"{k} {v / 1e3:.0f}" for k, v in memory.items() if k != "total")
+                    + ")",
+                    "—",
+                    "—",
+                )
+            )
+            if r["speedup"] == r["speedup"]:  # not NaN: a baseline run has no reference of its own
+                lines.append(
+                    _row(
+                        "latency",
+                        f"speedup over the sequential reference ({r['sequential_reference_s']} s)",
+                        f"{r['speedup']}×",
+                        "≥ 4.5×",
+                        r["speedup"] >= 4.5,
+                    )
+                )
         elif r["name"] == "throughput":
             lines.append(
                 _row(
@@ -490,6 +738,26 @@ def markdown(rows: list[dict]) -> str:
                     "—",
                 )
             )
+            if "api_cpu_per_post_ms" in r:
+                lines.append(
+                    _row(
+                        f"POST, one client at a time ({r['serial_posts']} POSTs)",
+                        "API CPU per POST (user + system, all API processes)",
+                        f"{r['api_cpu_per_post_ms']} ms (a GET of the record: {r.get('api_cpu_per_get_ms', '?')} ms)",
+                        f"≤ {r['api_cpu_limit_ms']} ms",
+                        r["api_cpu_per_post_ms"] <= r["api_cpu_limit_ms"],
+                    )
+                )
+                counts = r["redis_per_post"]
+                lines.append(
+                    _row(
+                        "POST, one client at a time",
+                        "Redis per POST: commands; round trips",
+                        f"{counts['commands']:.0f}; {counts['round_trips']:.0f}",
+                        "minimised",
+                        "—",
+                    )
+                )
         elif r["name"] == "streaming":
             for n, v in r["close_to_result_p50_s"].items():
                 lines.append(
@@ -523,6 +791,19 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+BASELINE_WORKLOADS = ("latency", "post")
+
+
+def checkout(ref: str) -> Path:
+    """The tree of commit `ref`, extracted to a temporary folder (its stack is run from there)."""
+    import subprocess
+
+    folder = Path(tempfile.mkdtemp(prefix="alva-bench-baseline-"))
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", ref], check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(folder)], input=archive, check=True)
+    return folder
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", nargs="+", choices=list(WORKLOADS), default=list(WORKLOADS))
@@ -534,12 +815,25 @@ def main() -> None:
     parser.add_argument(
         "--worker-processes", type=int, default=2, help="W workers run as this many processes x W/P threads"
     )
+    parser.add_argument(
+        "--baseline",
+        metavar="GIT_REF",
+        help="also run the latency and post workloads with the stack of this commit (e.g. main), each just "
+        "before the same workload of this tree, for before/after figures under the same load",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "perf")
     args = parser.parse_args()
     bench = Bench(args)
-    rows = []
+    rows, baseline_rows = [], []
+    baseline_src = checkout(args.baseline) if args.baseline else None
     try:
         for name in args.only:
+            if baseline_src is not None and name in BASELINE_WORKLOADS:
+                print(f"running {name} with {args.baseline} ...", file=sys.stderr, flush=True)
+                bench.code = baseline_src
+                baseline_rows.append(WORKLOADS[name](bench) | {"code": args.baseline})
+                bench.code = None
+                print(json.dumps(baseline_rows[-1]), file=sys.stderr, flush=True)
             print(f"running {name} ...", file=sys.stderr, flush=True)
             rows.append(WORKLOADS[name](bench))
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
@@ -551,8 +845,16 @@ def main() -> None:
         kept = [r for r in json.loads(previous.read_text())["rows"] if r["name"] not in args.only]
         rows = sorted(kept + rows, key=lambda r: list(WORKLOADS).index(r["name"]))
     report = {"date": time.strftime("%Y-%m-%d %H:%M"), "cpus": os.cpu_count(), "rows": rows}
+    if baseline_rows:
+        report["baseline"] = {"ref": args.baseline, "rows": baseline_rows}
+    elif previous.exists() and "baseline" in json.loads(previous.read_text()):
+        report["baseline"] = json.loads(previous.read_text())["baseline"]
     args.out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
     table = markdown(rows)
+    if "baseline" in report:
+        ref = report["baseline"]["ref"]
+        table += f"\n\nThe same workloads, each run just before its row above, with the stack of {ref}:\n\n"
+        table += markdown(report["baseline"]["rows"])
     args.out.with_suffix(".md").write_text(table + "\n")
     print(table)
 
