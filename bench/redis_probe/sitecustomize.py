@@ -41,6 +41,7 @@ def _install(directory: str) -> None:
 
     sync_connection.AbstractConnection.send_packed_command = counted_send  # type: ignore[method-assign]
     async_connection.AbstractConnection.send_packed_command = counted_async_send  # type: ignore[method-assign]
+
     def write() -> None:
         path = os.path.join(directory, f"{os.getpid()}.json")
         last = -1

@@ -7,9 +7,9 @@ from collections.abc import Callable
 from typing import Any
 
 from fastapi import APIRouter, Header, Query, Request, Response
+from redis import Redis
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
-from redis import Redis
 from starlette.formparsers import MultiPartException
 
 from alva import records
