@@ -358,7 +358,7 @@ def latency(b: Bench) -> dict:
             for n, form in enumerate(("frames", "npz")):
                 bodies = [upload_body(stack.url, *trajectory(100 + 50 * n + i), form, NO_CACHE) for i in range(repeats)]
                 before, window_began = b.redis_counts(api), time.monotonic()
-                times, parts = [], []
+                times, marks = [], []
                 for body, headers in bodies:
                     began = time.time()
                     r = client.post("/assess", content=body, headers=headers)
@@ -369,12 +369,16 @@ def latency(b: Bench) -> dict:
                     received = time.time()
                     assert result["status"] == "done", result
                     times.append(received - began)
-                    timeline = records.read_timeline(redis, keys, aid)
-                    parts.append(breakdown(began, accepted, received, result, timeline, l1, l2))
-                    memory = assessment_memory(redis, stack.prefix, aid)
+                    marks.append((aid, began, accepted, received, result))
                 time.sleep(SETTLE_S)
                 window_s = time.monotonic() - window_began
                 counts = per_item(count_delta(before, b.redis_counts(api)), idle, IDLE_S, window_s, repeats)
+                # Read after the counting window, so the bench's own reads are not counted.
+                parts = [
+                    breakdown(began, accepted, received, result, records.read_timeline(redis, keys, aid), l1, l2)
+                    for aid, began, accepted, received, result in marks
+                ]
+                memory = assessment_memory(redis, stack.prefix, marks[-1][0])
                 overhead = [t - (l1 + l2) for t in times]
                 forms[form] = {
                     "p50_s": round(percentile(times, 50), 3),
