@@ -316,6 +316,7 @@ def breakdown(began: float, accepted: float, received: float, result: dict, time
         "stage2_handoff": finished - end_last - stage2_vlm,  # RQ's release of Stage 2, its dequeue, reads, finalize
         "stage2_vlm_excess": stage2_vlm - l2,
         "wake_up": received - finished,  # the published final status to the ?wait= answer
+        "vlm_calls": vlm_last + stage2_vlm,  # the critical path's two VLM calls, as the workers timed them
     }
 
 
@@ -380,11 +381,14 @@ def latency(b: Bench) -> dict:
                 ]
                 memory = assessment_memory(redis, stack.prefix, marks[-1][0])
                 overhead = [t - (l1 + l2) for t in times]
+                # Beyond the critical path's VLM calls as timed: the fake VLM's own HTTP time left out.
+                beyond_vlm = [t - p.pop("vlm_calls") for t, p in zip(times, parts, strict=True)]
                 forms[form] = {
                     "p50_s": round(percentile(times, 50), 3),
                     "p95_s": round(percentile(times, 95), 3),
                     "overhead_p50_ms": round(percentile(overhead, 50) * 1000, 1),
                     "overhead_max_ms": round(max(overhead) * 1000, 1),
+                    "overhead_beyond_vlm_calls_p50_ms": round(percentile(beyond_vlm, 50) * 1000, 1),
                     "breakdown_p50_ms": {k: round(percentile([p[k] for p in parts], 50) * 1000, 1) for k in parts[0]},
                     "redis_per_assessment": counts,
                     "redis_bytes_per_assessment": memory,  # the last one's, once done
@@ -483,16 +487,16 @@ def post_time(b: Bench) -> dict:
                 serial.append(time.perf_counter() - began)
             time.sleep(SETTLE_S)
             cpu_per_post = (cpu_s(api) - cpu_before) / SERIAL_POSTS
+            no_idle = {"commands": {}, "api_round_trips": 0, "worker_round_trips": 0}  # the API alone is quiet
+            counts = per_item(
+                count_delta(before, b.redis_counts(set(api))), no_idle, 1, time.monotonic() - window_began, SERIAL_POSTS
+            )
             # A poll (GET /assess/{id}, no wait) of one of them: what a client checking costs the API.
             aid = client.post("/assess", content=body, headers=headers).json()["id"]
             cpu_before = cpu_s(api)
             for _ in range(SERIAL_POSTS):
                 client.get(f"/assess/{aid}").raise_for_status()
             cpu_per_get = (cpu_s(api) - cpu_before) / SERIAL_POSTS
-            no_idle = {"commands": {}, "api_round_trips": 0, "worker_round_trips": 0}  # the API alone is quiet
-            counts = per_item(
-                count_delta(before, b.redis_counts(set(api))), no_idle, 1, time.monotonic() - window_began, SERIAL_POSTS
-            )
 
         def one(_):
             with httpx.Client(base_url=stack.url, timeout=60) as client:
@@ -663,8 +667,9 @@ def markdown(rows: list[dict]) -> str:
                 lines.append(
                     _row(
                         f"latency, {'JPEG frame parts' if form == 'frames' else 'one .npz'}",
-                        "overhead p50 (latency − (L1 + L2)); max",
-                        f"{u['overhead_p50_ms']} ms; {u['overhead_max_ms']} ms",
+                        "overhead p50 (latency − (L1 + L2)); max; p50 beyond the two VLM calls as timed",
+                        f"{u['overhead_p50_ms']} ms; {u['overhead_max_ms']} ms; "
+                        f"{u.get('overhead_beyond_vlm_calls_p50_ms', '?')} ms",
                         f"≤ {r['overhead_limit_ms']:.0f} ms" if form == "frames" else "—",
                         u["overhead_p50_ms"] <= r["overhead_limit_ms"] if form == "frames" else "—",
                     )

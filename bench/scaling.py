@@ -28,7 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from alva.redis_server import EmbeddedRedis
+from alva.redis_server import EmbeddedRedis, redis_binary
 from alva.settings import Settings
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -36,22 +36,25 @@ RESULTS = ROOT / "bench" / "results"
 DAY_S = 24 * 3600
 
 
-def benchmark(port: int, *args: str, requests: int = 200_000, clients: int = 32) -> float:
-    """Requests per second of one redis-benchmark test (the first CSV row)."""
-    out = subprocess.run(
-        ["redis-benchmark", "-p", str(port), "-n", str(requests), "-c", str(clients), "--csv", *args],
-        check=True,
-        capture_output=True,
-        text=True,
-    ).stdout
-    rows = list(csv.DictReader(io.StringIO(out)))
-    return float(rows[0]["rps"])
+def benchmark(port: int, *args: str, requests: int = 200_000, clients: int = 32, runs: int = 3) -> float:
+    """Requests per second of one redis-benchmark test (the first CSV row), the best of `runs`:
+    the machine is shared, and the ceiling is what Redis can do when it gets the cores."""
+    best = 0.0
+    for _ in range(runs):
+        out = subprocess.run(
+            ["redis-benchmark", "-p", str(port), "-n", str(requests), "-c", str(clients), "--csv", *args],
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout
+        best = max(best, float(next(csv.DictReader(io.StringIO(out)))["rps"]))
+    return best
 
 
 def measure_redis(requests: int) -> dict:
     server = EmbeddedRedis(Path(tempfile.mkdtemp(prefix="alva-scaling-redis-")), persist=False).start()
     try:
-        version = subprocess.run(["redis-server", "--version"], capture_output=True, text=True).stdout.split()[2]
+        version = subprocess.run([redis_binary(), "--version"], capture_output=True, text=True).stdout.split()[2]
         small_p1 = benchmark(server.port, "-t", "set", "-d", "32", "-P", "1", requests=requests)
         small_p16 = benchmark(server.port, "-t", "set", "-d", "32", "-P", "16", requests=requests)
         frame_p16 = benchmark(server.port, "-t", "set", "-d", "8600", "-P", "16", requests=requests // 4)
