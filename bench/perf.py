@@ -24,6 +24,7 @@ import tempfile
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -111,14 +112,35 @@ def jpegs(frames) -> list[bytes]:
     return out
 
 
+@dataclass
+class Side:
+    """One stack's code and its own Redis and round-trip counts: this tree, or a baseline commit
+    (--baseline) run beside it, each assessment of one interleaved with the other's."""
+
+    label: str
+    code: Path | None  # the source tree the stack runs; None: this one
+    redis: EmbeddedRedis
+    rtt_dir: Path
+
+
 class Bench:
     def __init__(self, args):
         self.args = args
-        self.redis = EmbeddedRedis(Path(tempfile.mkdtemp()), persist=False).start()
         self.fake_port = free_port()
         self.fake = None
-        self.rtt_dir = Path(tempfile.mkdtemp(prefix="alva-bench-rtt-"))
-        self.code: Path | None = None  # the source tree the stack runs (None: this one); see --baseline
+        self.sides = [self._side("this tree", None)]
+        if args.baseline:
+            self.sides.insert(0, self._side(args.baseline, checkout(args.baseline)))
+        self.redis = self.sides[-1].redis  # this tree's
+
+    @staticmethod
+    def _side(label: str, code: Path | None) -> Side:
+        redis = EmbeddedRedis(Path(tempfile.mkdtemp()), persist=False).start()
+        return Side(label, code, redis, Path(tempfile.mkdtemp(prefix="alva-bench-rtt-")))
+
+    @property
+    def this(self) -> Side:
+        return self.sides[-1]
 
     def fake_vlm(self, l1: float, l2: float) -> str:
         if self.fake:
@@ -153,16 +175,20 @@ class Bench:
                 time.sleep(0.1)
         return f"http://127.0.0.1:{port}/v1"
 
-    def stack(self, workers: int, vlm_url: str, env: dict | None = None, api_processes: int = 1) -> Stack:
-        """The API and W workers as P processes x T threads (`alva worker -n P --threads T`)."""
+    def stack(
+        self, workers: int, vlm_url: str, env: dict | None = None, api_processes: int = 1, side: Side | None = None
+    ) -> Stack:
+        """The API and W workers as P processes x T threads (`alva worker -n P --threads T`), of
+        `side` (default: this tree)."""
+        side = side or self.this
         environment = (
             clean_env()
             | {
                 "ALVA_KEY_PREFIX": f"bench{uuid.uuid4().hex[:8]}",
                 "ALVA_LOG_LEVEL": "WARNING",
-                "BENCH_REDIS_RTT_DIR": str(self.rtt_dir),
+                "BENCH_REDIS_RTT_DIR": str(side.rtt_dir),
                 "PYTHONPATH": os.pathsep.join(
-                    p for p in (str(PROBE), str(self.code) if self.code else os.environ.get("PYTHONPATH")) if p
+                    p for p in (str(PROBE), str(side.code) if side.code else os.environ.get("PYTHONPATH")) if p
                 ),
             }
             | (env or {})
@@ -170,16 +196,18 @@ class Bench:
         processes = min(self.args.worker_processes, workers) if workers else 0
         # `python -m alva` puts the working directory first on sys.path: the children start in the tree they run.
         here = os.getcwd()
-        os.chdir(self.code or ROOT)
+        os.chdir(side.code or ROOT)
         try:
-            return self._start(environment, vlm_url, workers, processes, api_processes)
+            return self._start(environment, side.redis.url, vlm_url, workers, processes, api_processes)
         finally:
             os.chdir(here)
 
-    def _start(self, environment: dict, vlm_url: str, workers: int, processes: int, api_processes: int) -> Stack:
+    def _start(
+        self, environment: dict, redis_url: str, vlm_url: str, workers: int, processes: int, api_processes: int
+    ) -> Stack:
         return start_stack(
             environment,
-            redis_url=self.redis.url,
+            redis_url=redis_url,
             vlm=vlm_url,
             workers=processes,
             worker_threads=-(-workers // processes) if workers else None,
@@ -189,14 +217,15 @@ class Bench:
             grace_s=20,
         )
 
-    def redis_counts(self, api_pids: set[int] = frozenset()) -> dict:
-        """Commands the bench's Redis has run, by command (INFO commandstats, the bench's own INFO
-        left out), and the round trips the stack's processes have made (bench/redis_probe):
+    def redis_counts(self, api_pids: set[int] = frozenset(), side: Side | None = None) -> dict:
+        """Commands the side's Redis has run, by command (INFO commandstats, the bench's own INFO
+        left out), and the round trips the side's processes have made (bench/redis_probe):
         those of `api_pids` and of the rest (the workers)."""
-        stats = Redis.from_url(self.redis.url).info("commandstats")
+        side = side or self.this
+        stats = Redis.from_url(side.redis.url).info("commandstats")
         commands = {k.removeprefix("cmdstat_"): v["calls"] for k, v in stats.items() if k != "cmdstat_info"}
         api = workers = 0
-        for path in self.rtt_dir.glob("*.json"):
+        for path in side.rtt_dir.glob("*.json"):
             try:
                 n = json.loads(path.read_text())["round_trips"]
             except (OSError, ValueError):
@@ -210,7 +239,8 @@ class Bench:
     def close(self):
         if self.fake:
             self.fake.stop()
-        self.redis.stop()
+        for side in self.sides:
+            side.redis.stop()
 
 
 def sequential_reference(vlm_url: str, frames, actions, instruction) -> float:
@@ -339,81 +369,123 @@ def assessment_memory(redis: Redis, prefix: str, aid: str) -> dict[str, int]:
 
 
 def latency(b: Bench) -> dict:
+    """With a baseline, both stacks run at once and take turns: each assessment of one is
+    followed by the same assessment on the other, so both see the same load."""
     l1, l2, workers, repeats = 2.0, 0.2, 8, b.args.repeats
     vlm = b.fake_vlm(l1, l2)
     frames, actions, instruction = trajectory(1)
-    reference = (
-        statistics.median(sequential_reference(vlm, frames, actions, instruction) for _ in range(2))
-        if b.code is None
-        else float("nan")  # a baseline run: the reference is this tree's, measured in the main run
-    )
-    stack = b.stack(workers, vlm)
-    keys, redis = Keys(stack.prefix), Redis.from_url(b.redis.url)
-    forms: dict[str, dict] = {}
+    reference = statistics.median(sequential_reference(vlm, frames, actions, instruction) for _ in range(2))
+    stacks: dict[str, Stack] = {}
+    results: dict[str, dict[str, dict]] = {side.label: {} for side in b.sides}
     try:
-        api = {stack.pid("api"), *descendants(stack.pid("api"))}
-        idle_began = b.redis_counts(api)
+        for side in b.sides:
+            stacks[side.label] = b.stack(workers, vlm, side=side)
+        api = {label: {st.pid("api"), *descendants(st.pid("api"))} for label, st in stacks.items()}
+        warm_up, warm_headers = upload_body("http://x", *trajectory(99), "frames", NO_CACHE)
+        for st in stacks.values():  # a first job pays the workers' lazy imports: not measured
+            with httpx.Client(base_url=st.url, timeout=60) as client:
+                aid = client.post("/assess", content=warm_up, headers=warm_headers).json()["id"]
+                wait_final(client, aid)
+        idle_began = {side.label: b.redis_counts(api[side.label], side) for side in b.sides}
         time.sleep(IDLE_S)
-        idle = count_delta(idle_began, b.redis_counts(api))
-        with httpx.Client(base_url=stack.url, timeout=60) as client:
+        idle = {
+            side.label: count_delta(idle_began[side.label], b.redis_counts(api[side.label], side)) for side in b.sides
+        }
+        clients = {label: httpx.Client(base_url=st.url, timeout=60) for label, st in stacks.items()}
+        try:
             for n, form in enumerate(("frames", "npz")):
-                bodies = [upload_body(stack.url, *trajectory(100 + 50 * n + i), form, NO_CACHE) for i in range(repeats)]
-                before, window_began = b.redis_counts(api), time.monotonic()
-                times, marks = [], []
+                bodies = [
+                    upload_body("http://x", *trajectory(100 + 50 * n + i), form, NO_CACHE) for i in range(repeats)
+                ]
+                before = {side.label: b.redis_counts(api[side.label], side) for side in b.sides}
+                window_began = time.monotonic()
+                marks: dict[str, list] = {side.label: [] for side in b.sides}
                 for body, headers in bodies:
-                    began = time.time()
-                    r = client.post("/assess", content=body, headers=headers)
-                    accepted = time.time()
-                    r.raise_for_status()
-                    aid = r.json()["id"]
-                    result = wait_final(client, aid)
-                    received = time.time()
-                    assert result["status"] == "done", result
-                    times.append(received - began)
-                    marks.append((aid, began, accepted, received, result))
+                    for side in b.sides:
+                        client = clients[side.label]
+                        began = time.time()
+                        r = client.post("/assess", content=body, headers=headers)
+                        accepted = time.time()
+                        r.raise_for_status()
+                        aid = r.json()["id"]
+                        result = wait_final(client, aid)
+                        received = time.time()
+                        assert result["status"] == "done", result
+                        marks[side.label].append((aid, began, accepted, received, result))
                 time.sleep(SETTLE_S)
                 window_s = time.monotonic() - window_began
-                counts = per_item(count_delta(before, b.redis_counts(api)), idle, IDLE_S, window_s, repeats)
-                # Read after the counting window, so the bench's own reads are not counted.
-                parts = [
-                    breakdown(began, accepted, received, result, records.read_timeline(redis, keys, aid), l1, l2)
-                    for aid, began, accepted, received, result in marks
-                ]
-                memory = assessment_memory(redis, stack.prefix, marks[-1][0])
-                overhead = [t - (l1 + l2) for t in times]
-                # Beyond the critical path's VLM calls as timed: the fake VLM's own HTTP time left out.
-                beyond_vlm = [t - p.pop("vlm_calls") for t, p in zip(times, parts, strict=True)]
-                forms[form] = {
-                    "p50_s": round(percentile(times, 50), 3),
-                    "p95_s": round(percentile(times, 95), 3),
-                    "overhead_p50_ms": round(percentile(overhead, 50) * 1000, 1),
-                    "overhead_max_ms": round(max(overhead) * 1000, 1),
-                    "overhead_beyond_vlm_calls_p50_ms": round(percentile(beyond_vlm, 50) * 1000, 1),
-                    "breakdown_p50_ms": {k: round(percentile([p[k] for p in parts], 50) * 1000, 1) for k in parts[0]},
-                    "redis_per_assessment": counts,
-                    "redis_bytes_per_assessment": memory,  # the last one's, once done
-                }
+                for side in b.sides:
+                    delta = count_delta(before[side.label], b.redis_counts(api[side.label], side))
+                    counts = per_item(delta, idle[side.label], IDLE_S, window_s, repeats)
+                    # Read after the counting window, so the bench's own reads are not counted.
+                    stack, redis = stacks[side.label], Redis.from_url(side.redis.url)
+                    results[side.label][form] = upload_figures(
+                        marks[side.label], Keys(stack.prefix), redis, stack.prefix, counts, l1, l2
+                    )
+        finally:
+            for client in clients.values():
+                client.close()
     finally:
-        stack.supervisor.stop()
-    p50 = forms["frames"]["p50_s"]
+        for stack in stacks.values():
+            stack.supervisor.stop()
+    rows = [
+        latency_row(results[side.label], side, workers, l1, l2, repeats, len(frames), reference) for side in b.sides
+    ]
+    row = rows[-1]
+    if len(rows) > 1:
+        row["baseline"] = rows[0]
+    return row
+
+
+def upload_figures(marks: list, keys: Keys, redis: Redis, prefix: str, counts: dict, l1: float, l2: float) -> dict:
+    """One upload form's figures on one side: latencies, overheads, their breakdown, Redis costs."""
+    times = [received - began for _, began, _, received, _ in marks]
+    parts = [
+        breakdown(began, accepted, received, result, records.read_timeline(redis, keys, aid), l1, l2)
+        for aid, began, accepted, received, result in marks
+    ]
+    overhead = [t - (l1 + l2) for t in times]
+    # Beyond the critical path's VLM calls as timed: the fake VLM's own HTTP time left out.
+    beyond_vlm = [t - p.pop("vlm_calls") for t, p in zip(times, parts, strict=True)]
     return {
+        "p50_s": round(percentile(times, 50), 3),
+        "p95_s": round(percentile(times, 95), 3),
+        "overhead_p50_ms": round(percentile(overhead, 50) * 1000, 1),
+        "overhead_max_ms": round(max(overhead) * 1000, 1),
+        "overhead_beyond_vlm_calls_p50_ms": round(percentile(beyond_vlm, 50) * 1000, 1),
+        "breakdown_p50_ms": {k: round(percentile([p[k] for p in parts], 50) * 1000, 1) for k in parts[0]},
+        "redis_per_assessment": counts,
+        "redis_bytes_per_assessment": assessment_memory(redis, prefix, marks[-1][0]),  # the last one, done
+    }
+
+
+def latency_row(
+    forms: dict, side: Side, workers: int, l1: float, l2: float, repeats: int, frames: int, reference
+) -> dict:
+    p50 = forms["frames"]["p50_s"]
+    row = {
         "name": "latency",
         "workers": workers,
         "l1_s": l1,
         "l2_s": l2,
         "segments": 6,
         "repeats": repeats,
-        "frames": len(frames),
+        "frames": frames,
         "p50_s": p50,
         "p95_s": forms["frames"]["p95_s"],
         "limit_s": round(1.15 * (l1 + l2), 3),
         "critical_path_s": l1 + l2,
         "overhead_limit_ms": OVERHEAD_LIMIT_S * 1000,
         "uploads": forms,
+        "met": forms["frames"]["overhead_p50_ms"] <= OVERHEAD_LIMIT_S * 1000,
+    }
+    if side.code is not None:
+        return row | {"code": side.label}
+    return row | {
         "sequential_reference_s": round(reference, 3),
         "speedup": round(reference / p50, 2),
         "speedup_target": 4.5,
-        "met": forms["frames"]["overhead_p50_ms"] <= OVERHEAD_LIMIT_S * 1000 and reference / p50 >= 4.5,
+        "met": row["met"] and reference / p50 >= 4.5,
     }
 
 
@@ -464,68 +536,100 @@ POST_CPU_LIMIT_MS = 4.0
 
 
 def post_time(b: Bench) -> dict:
+    """With a baseline, both APIs run at once; the one-client POSTs and GETs take turns in
+    batches of 10, each batch's CPU counted to its API, then each API gets the 16 clients alone."""
     clients, posts = 16, b.args.posts
     vlm = b.fake_vlm(0.0, 0.0)
     frames, actions, instruction = trajectory(5)
     files = [("frames", (f"{i:03d}.jpg", data, "image/jpeg")) for i, data in enumerate(jpegs(frames))]
     form = {"instruction": instruction, "actions": json.dumps(actions)}
-    stack = b.stack(0, vlm, api_processes=b.args.api_processes)  # the API alone: what a POST costs it
     # The multipart body is built once, so the load generator (on the same cores) costs little.
-    request = httpx.Client().build_request("POST", stack.url + "/assess", files=files, data=form)
+    request = httpx.Client().build_request("POST", "http://x/assess", files=files, data=form)
     body, headers = request.read(), {"content-type": request.headers["content-type"]}
-    times: list[float] = []
+    stacks: dict[str, Stack] = {}
+    figures: dict[str, dict] = {side.label: {"serial": [], "cpu_post": 0.0, "cpu_get": 0.0} for side in b.sides}
     try:
-        api = [stack.pid("api"), *descendants(stack.pid("api"))]
-        with httpx.Client(base_url=stack.url, timeout=60) as client:
-            for _ in range(10):  # warm up: imports, connections, first-call caches
-                client.post("/assess", content=body, headers=headers).raise_for_status()
-            serial = []
-            before, cpu_before, window_began = b.redis_counts(set(api)), cpu_s(api), time.monotonic()
-            for _ in range(SERIAL_POSTS):
-                began = time.perf_counter()
-                client.post("/assess", content=body, headers=headers).raise_for_status()
-                serial.append(time.perf_counter() - began)
+        for side in b.sides:  # the API alone: what a POST costs it
+            stacks[side.label] = b.stack(0, vlm, api_processes=b.args.api_processes, side=side)
+        api = {label: [st.pid("api"), *descendants(st.pid("api"))] for label, st in stacks.items()}
+        http = {label: httpx.Client(base_url=st.url, timeout=60) for label, st in stacks.items()}
+        try:
+            for side in b.sides:
+                for _ in range(10):  # warm up: imports, connections, first-call caches
+                    http[side.label].post("/assess", content=body, headers=headers).raise_for_status()
+            polled = {label: c.post("/assess", content=body, headers=headers).json()["id"] for label, c in http.items()}
+            before = {side.label: b.redis_counts(set(api[side.label]), side) for side in b.sides}
+            window_began = time.monotonic()
+            for _ in range(SERIAL_POSTS // 10):
+                for side in b.sides:
+                    mine, client, pids = figures[side.label], http[side.label], api[side.label]
+                    cpu_before = cpu_s(pids)
+                    for _ in range(10):
+                        began = time.perf_counter()
+                        client.post("/assess", content=body, headers=headers).raise_for_status()
+                        mine["serial"].append(time.perf_counter() - began)
+                    mine["cpu_post"] += cpu_s(pids) - cpu_before
             time.sleep(SETTLE_S)
-            cpu_per_post = (cpu_s(api) - cpu_before) / SERIAL_POSTS
             no_idle = {"commands": {}, "api_round_trips": 0, "worker_round_trips": 0}  # the API alone is quiet
-            counts = per_item(
-                count_delta(before, b.redis_counts(set(api))), no_idle, 1, time.monotonic() - window_began, SERIAL_POSTS
-            )
-            # A poll (GET /assess/{id}, no wait) of one of them: what a client checking costs the API.
-            aid = client.post("/assess", content=body, headers=headers).json()["id"]
-            cpu_before = cpu_s(api)
-            for _ in range(SERIAL_POSTS):
-                client.get(f"/assess/{aid}").raise_for_status()
-            cpu_per_get = (cpu_s(api) - cpu_before) / SERIAL_POSTS
-
-        def one(_):
-            with httpx.Client(base_url=stack.url, timeout=60) as client:
-                mine = []
-                for _ in range(posts // clients):
-                    began = time.perf_counter()
-                    r = client.post("/assess", content=body, headers=headers)
-                    mine.append(time.perf_counter() - began)
-                    assert r.status_code == 202, r.text
-                return mine
-
-        with ThreadPoolExecutor(clients) as pool:
-            for mine in pool.map(one, range(clients)):
-                times.extend(mine)
+            for side in b.sides:
+                delta = count_delta(before[side.label], b.redis_counts(set(api[side.label]), side))
+                window_s = time.monotonic() - window_began
+                figures[side.label]["counts"] = per_item(delta, no_idle, 1, window_s, SERIAL_POSTS)
+            # A poll (GET /assess/{id}, no wait): what a client checking costs the API.
+            for _ in range(SERIAL_POSTS // 10):
+                for side in b.sides:
+                    cpu_before = cpu_s(api[side.label])
+                    for _ in range(10):
+                        http[side.label].get(f"/assess/{polled[side.label]}").raise_for_status()
+                    figures[side.label]["cpu_get"] += cpu_s(api[side.label]) - cpu_before
+        finally:
+            for client in http.values():
+                client.close()
+        for side in b.sides:
+            figures[side.label]["concurrent"] = concurrent_posts(stacks[side.label].url, body, headers, clients, posts)
     finally:
-        stack.supervisor.stop()
+        for stack in stacks.values():
+            stack.supervisor.stop()
+    rows = [post_row(figures[side.label], side, clients, len(frames), b.args.api_processes) for side in b.sides]
+    row = rows[-1]
+    if len(rows) > 1:
+        row["baseline"] = rows[0]
+    return row
+
+
+def concurrent_posts(url: str, body: bytes, headers: dict, clients: int, posts: int) -> list[float]:
+    def one(_):
+        with httpx.Client(base_url=url, timeout=60) as client:
+            mine = []
+            for _ in range(posts // clients):
+                began = time.perf_counter()
+                r = client.post("/assess", content=body, headers=headers)
+                mine.append(time.perf_counter() - began)
+                assert r.status_code == 202, r.text
+            return mine
+
+    times: list[float] = []
+    with ThreadPoolExecutor(clients) as pool:
+        for mine in pool.map(one, range(clients)):
+            times.extend(mine)
+    return times
+
+
+def post_row(figures: dict, side: Side, clients: int, frames: int, api_processes: int) -> dict:
+    times, serial = figures["concurrent"], figures["serial"]
     p50, p99 = percentile(times, 50) * 1000, percentile(times, 99) * 1000
-    return {
+    row = {
         "name": "post",
         "clients": clients,
         "posts": len(times),
-        "frames": len(frames),
-        "api_processes": b.args.api_processes,
+        "frames": frames,
+        "api_processes": api_processes,
         "serial_p50_ms": round(percentile(serial, 50) * 1000, 1),
-        "serial_posts": SERIAL_POSTS,
-        "api_cpu_per_post_ms": round(cpu_per_post * 1000, 2),
+        "serial_posts": len(serial),
+        "api_cpu_per_post_ms": round(figures["cpu_post"] / len(serial) * 1000, 2),
         "api_cpu_limit_ms": POST_CPU_LIMIT_MS,
-        "api_cpu_per_get_ms": round(cpu_per_get * 1000, 2),
-        "redis_per_post": counts,
+        "api_cpu_per_get_ms": round(figures["cpu_get"] / SERIAL_POSTS * 1000, 2),
+        "redis_per_post": figures["counts"],
         # With every client always waiting on a POST, a request queues behind the others:
         # p50 is bounded below by about clients x serial time / cores.
         "queueing_bound_ms": round(clients * percentile(serial, 50) * 1000 / (os.cpu_count() or 1), 1),
@@ -535,6 +639,7 @@ def post_time(b: Bench) -> dict:
         "limit_p99_ms": 100,
         "met": p50 <= 25 and p99 <= 100,
     }
+    return row | ({"code": side.label} if side.code is not None else {})
 
 
 def streaming(b: Bench) -> dict:
@@ -699,7 +804,7 @@ def markdown(rows: list[dict]) -> str:
                     "—",
                 )
             )
-            if r["speedup"] == r["speedup"]:  # not NaN: a baseline run has no reference of its own
+            if "speedup" in r:  # a baseline's row has no reference of its own
                 lines.append(
                     _row(
                         "latency",
@@ -800,9 +905,6 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-BASELINE_WORKLOADS = ("latency", "post")
-
-
 def checkout(ref: str) -> Path:
     """The tree of commit `ref`, extracted to a temporary folder (its stack is run from there)."""
     import subprocess
@@ -827,27 +929,21 @@ def main() -> None:
     parser.add_argument(
         "--baseline",
         metavar="GIT_REF",
-        help="also run the latency and post workloads with the stack of this commit (e.g. main), each just "
-        "before the same workload of this tree, for before/after figures under the same load",
+        help="also run the latency and post workloads with the stack of this commit (e.g. main), beside this "
+        "tree's and taking turns with it, for before/after figures under the same load",
     )
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "perf")
     args = parser.parse_args()
     bench = Bench(args)
-    rows, baseline_rows = [], []
-    baseline_src = checkout(args.baseline) if args.baseline else None
+    rows = []
     try:
         for name in args.only:
-            if baseline_src is not None and name in BASELINE_WORKLOADS:
-                print(f"running {name} with {args.baseline} ...", file=sys.stderr, flush=True)
-                bench.code = baseline_src
-                baseline_rows.append(WORKLOADS[name](bench) | {"code": args.baseline})
-                bench.code = None
-                print(json.dumps(baseline_rows[-1]), file=sys.stderr, flush=True)
             print(f"running {name} ...", file=sys.stderr, flush=True)
             rows.append(WORKLOADS[name](bench))
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     finally:
         bench.close()
+    baseline_rows = [row.pop("baseline") for row in rows if "baseline" in row]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     previous = args.out.with_suffix(".json")
     if previous.exists() and set(args.only) != set(WORKLOADS):  # a partial run replaces its own rows only
@@ -862,7 +958,7 @@ def main() -> None:
     table = markdown(rows)
     if "baseline" in report:
         ref = report["baseline"]["ref"]
-        table += f"\n\nThe same workloads, each run just before its row above, with the stack of {ref}:\n\n"
+        table += f"\n\nThe same workloads with the stack of {ref}, run beside the rows above, taking turns:\n\n"
         table += markdown(report["baseline"]["rows"])
     args.out.with_suffix(".md").write_text(table + "\n")
     print(table)
