@@ -45,6 +45,7 @@ from rq import Queue, Retry
 from rq.callbacks import Callback
 from rq.job import Dependency, Job, JobStatus
 from rq.serializers import JSONSerializer
+from rq.utils import now
 
 from alva.segments import Segment
 from alva.settings import Settings
@@ -155,13 +156,35 @@ def queues(redis: Redis, settings: Settings) -> tuple[Queue, Queue]:
     return stage1, stage2
 
 
+def enqueue_new_jobs(pipe, queue: Queue, jobs: list[Job]) -> None:
+    """Queue on `pipe` what RQ's `Queue.enqueue_job` writes for new jobs without dependencies,
+    in 2 commands a job and 2 for all (RQ's takes 8 a job: a status HSET that the job's own HSET
+    repeats, EXPIREs of dependency sets such a job does not have, an SADD and an RPUSH each).
+
+    The same state results: each job's hash as RQ saves it (status queued, origin, enqueued_at,
+    the server version), its TTL, the ids pushed in order, the queue in RQ's set of queues.
+    tests/worker/test_rq_internals.py checks the RQ attributes this sets.
+    """
+    if not jobs:
+        return
+    version, enqueued_at = queue.get_redis_server_version(), now()
+    for job in jobs:
+        job.origin, job.redis_server_version, job.enqueued_at = queue.name, version, enqueued_at
+        job._status = JobStatus.QUEUED
+        pipe.hset(job.key, mapping=job.to_dict())
+        if job.ttl:
+            pipe.expire(job.key, job.ttl)
+    pipe.rpush(queue.key, *(job.id for job in jobs))
+    pipe.sadd(queue.redis_queues_keys, queue.key)
+
+
 def defer_on_new_parents(pipe, job: Job, queue: Queue) -> None:
     """Register `job` as deferred on parents created in this same transaction.
 
     The parents cannot have run yet, which is what RQ's setup_dependencies would find out with
     WATCH; doing it by hand keeps the whole write in one MULTI/EXEC.
     """
-    job.set_status(JobStatus.DEFERRED, pipeline=pipe)
+    job._status = JobStatus.DEFERRED  # written by job.save below (RQ's set_status would HSET it first)
     job.register_dependency(pipeline=pipe)
     job.save(pipeline=pipe)
     pipe.sadd(queue.redis_queues_keys, queue.key)
@@ -205,8 +228,7 @@ def write_assessment(
     pipe.expire(keys.frames(aid), ttl)
     one_stage = _one_stage(meta)
     defer_on_new_parents(pipe, stage2_job(redis, settings, aid, len(segments), one_stage), stage2)
-    for segment in segments:
-        stage1.enqueue_job(stage1_job(redis, settings, aid, segment, one_stage), pipeline=pipe)
+    enqueue_new_jobs(pipe, stage1, [stage1_job(redis, settings, aid, segment, one_stage) for segment in segments])
 
 
 def read_meta(redis: Redis, keys: Keys, aid: str) -> dict | None:
@@ -331,6 +353,18 @@ def _running_progress(meta: dict, result: dict, progress_hash: dict | None) -> d
     while len(known) + 1 in scored:
         known.append(scored[len(known) + 1])
     return {"progress": known}
+
+
+def read_timeline(redis: Redis, keys: Keys, aid: str) -> list[tuple[str | None, str | None]]:
+    """Each segment's (started_at, finished_at) as written by its Stage-1 job (for bench/perf.py's
+    breakdown of where an assessment's time goes); empty when there is no such assessment."""
+    meta = read_meta(redis, keys, aid)
+    if meta is None:
+        return []
+    with redis.pipeline(transaction=False) as pipe:
+        for k in range(len(meta["segments"])):
+            pipe.hmget(keys.segment(aid, k), "started_at", "finished_at")
+        return [(_text(s), _text(f)) for s, f in pipe.execute()]
 
 
 def final_counts(redis: Redis, keys: Keys) -> dict[str, int]:
@@ -494,8 +528,7 @@ def write_append(
     for key in (keys.assessment(aid), keys.frames(aid)):
         pipe.expire(key, settings.data_ttl_s)
     pipe.zadd(keys.open_streams, {aid: now}, xx=True)  # its last activity
-    for segment in ready:
-        stage1.enqueue_job(stage1_job(redis, settings, aid, segment, _one_stage(meta)), pipeline=pipe)
+    enqueue_new_jobs(pipe, stage1, [stage1_job(redis, settings, aid, segment, _one_stage(meta)) for segment in ready])
 
 
 def write_close(pipe, redis: Redis, settings: Settings, meta: dict, rest: list[Segment]) -> None:
@@ -507,8 +540,7 @@ def write_close(pipe, redis: Redis, settings: Settings, meta: dict, rest: list[S
     pipe.zrem(keys.open_streams, aid)
     one_stage = _one_stage(meta)
     defer_on_new_parents(pipe, stage2_job(redis, settings, aid, len(meta["segments"]), one_stage), stage2)
-    for segment in rest:
-        stage1.enqueue_job(stage1_job(redis, settings, aid, segment, one_stage), pipeline=pipe)
+    enqueue_new_jobs(pipe, stage1, [stage1_job(redis, settings, aid, segment, one_stage) for segment in rest])
 
 
 # --- assessments: written by the workers --------------------------------------------------------
@@ -538,20 +570,78 @@ if redis.call('HGET', KEYS[1], 'status') == 'running' then redis.call('HSET', KE
 """
 
 
-def mark_assessment_running(redis: Redis, keys: Keys, aid: str, provider: str, model: str, prompt_version: str) -> None:
-    redis.eval(MARK_RUNNING, 1, keys.assessment(aid), provider, model, prompt_version)
+# A Stage-1 job's start in one round trip: the record's meta, queued -> running (as MARK_RUNNING),
+# the segment running, and the segment's frames. KEYS[1] the record, KEYS[2] the segment,
+# KEYS[3] the frames; ARGV[1] the segment index, ARGV[2..4] provider, model, prompt version,
+# ARGV[5] now, ARGV[6] the composite's image format, ARGV[7] the data TTL.
+# Returns false without the record (nothing written), else {meta, frames} (frames empty when gone).
+START_SEGMENT = """
+local meta = redis.call('HGET', KEYS[1], 'meta')
+if not meta then return false end
+local decoded = cjson.decode(meta)
+if redis.call('HGET', KEYS[1], 'status') == 'queued' then
+  local variant = decoded['options']['prompt_variant'] or ARGV[8]
+  local version = cjson.decode(ARGV[4])[variant] or ''
+  redis.call('HSET', KEYS[1], 'status', 'running', 'provider', ARGV[2], 'model', ARGV[3], 'prompt_version', version)
+end
+redis.call('HSET', KEYS[2], 'status', 'running', 'started_at', ARGV[5], 'image_format', ARGV[6])
+redis.call('EXPIRE', KEYS[2], ARGV[7])
+local segment = decoded['segments'][tonumber(ARGV[1]) + 1]
+if not segment then return {meta, {}} end
+return {meta, redis.call('LRANGE', KEYS[3], segment[1], segment[2])}
+"""
 
 
-def read_frames(redis: Redis, keys: Keys, aid: str, start: int, end: int) -> list[bytes]:
-    """The encoded frames start..end (inclusive); empty when they are gone."""
-    # bytes: the connections do not decode replies (redis's stubs cannot know that).
-    return cast("list[bytes]", redis.lrange(keys.frames(aid), start, end))
+def start_segment(
+    redis: Redis,
+    keys: Keys,
+    aid: str,
+    index: int,
+    vlm_label: tuple[str, str, dict[str, str]],
+    image_format: str,
+    ttl: int,
+) -> tuple[dict, list[bytes]] | None:
+    """Start segment `index`'s Stage-1 job in one round trip: mark the assessment running (with
+    `vlm_label`: provider, model, and the prompt version of each variant, of which the script
+    records the one the assessment's options name) and the segment running, and read the meta and
+    the segment's encoded frames (empty when they are gone). None when there is no assessment."""
+    provider, model, versions = vlm_label
+    answer = redis.eval(
+        START_SEGMENT,
+        3,
+        keys.assessment(aid),
+        keys.segment(aid, index),
+        keys.frames(aid),
+        index,
+        provider,
+        model,
+        json.dumps(versions),
+        utcnow(),
+        image_format,
+        ttl,
+        DEFAULT_VARIANT,
+    )
+    if not answer:
+        return None
+    meta, frames = answer
+    return json.loads(meta), list(frames)
 
 
-def segment_started(redis: Redis, keys: Keys, aid: str, index: int, image_format: str, ttl: int) -> None:
-    key = keys.segment(aid, index)
-    redis.hset(key, mapping={"status": "running", "started_at": utcnow(), "image_format": image_format})
-    redis.expire(key, ttl)
+@dataclass(frozen=True)
+class SegmentOutcome:
+    """What Stage 2 reads of one segment's record: its status, summary and failure reason."""
+
+    status: str | None
+    summary: str | None
+    error: str | None
+
+
+def read_segment_outcomes(redis: Redis, keys: Keys, aid: str, num_segments: int) -> list[SegmentOutcome]:
+    """Every segment's status, summary and error, in one round trip (Stage 2's input)."""
+    with redis.pipeline(transaction=False) as pipe:
+        for k in range(num_segments):
+            pipe.hmget(keys.segment(aid, k), "status", "summary", "error")
+        return [SegmentOutcome(_text(st), _text(su), _text(e)) for st, su, e in pipe.execute()]
 
 
 def store_composite(redis: Redis, keys: Keys, aid: str, index: int, image: bytes, ttl: int) -> None:
@@ -677,7 +767,7 @@ def write_comparison(pipe, redis: Redis, settings: Settings, meta: dict) -> None
     _, stage2 = queues(redis, settings)
     pipe.hset(keys.comparison(cid), mapping={"meta": json.dumps(meta), "status": "queued"})
     pipe.expire(keys.comparison(cid), settings.data_ttl_s)
-    stage2.enqueue_job(compare_job(redis, settings, cid, meta["a"], meta["b"]), pipeline=pipe)
+    enqueue_new_jobs(pipe, stage2, [compare_job(redis, settings, cid, meta["a"], meta["b"])])
 
 
 def read_comparison_meta(redis: Redis, keys: Keys, cid: str) -> dict | None:

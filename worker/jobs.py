@@ -14,7 +14,7 @@ from contextlib import contextmanager
 from redis import Redis
 from rq import get_current_job
 from rq.exceptions import AbandonedJobError, NoSuchJobError
-from rq.job import Job, JobStatus
+from rq.job import Job
 from rq.serializers import JSONSerializer
 
 from alva import records
@@ -22,7 +22,7 @@ from alva.logs import current_assessment
 from alva.settings import get_settings
 from alva.shared_metrics import STAGE_DURATION, VLM_CALL_DURATION, SharedMetrics
 from alva.store import Keys
-from prompts import DEFAULT_SCENE, DEFAULT_VARIANT
+from prompts import DEFAULT_SCENE, DEFAULT_VARIANT, PROMPT_VARIANTS
 from worker import stage2_options
 from worker.cache import AnswerCache
 from worker.classes import JobHandedBack
@@ -111,14 +111,12 @@ def summarise_segment(assessment_id: str, index: int) -> dict:
 
 
 def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str, index: int) -> dict:
-    meta = _meta(redis, keys, assessment_id)
+    vlm = get_vlm()
+    meta, encoded = start_segment(settings, redis, keys, ttl, assessment_id, index, vlm)
     start, end = meta["segments"][index]
     options = meta["options"]
-    vlm = get_vlm()
     variant = options.get("prompt_variant", DEFAULT_VARIANT)
-    records.mark_assessment_running(redis, keys, assessment_id, vlm.provider, vlm.model, prompt_version(variant))
-    records.segment_started(redis, keys, assessment_id, index, settings.composite_format, ttl)
-    view = view_segment(read_segment_frames(redis, keys, assessment_id, start, end), start, end, options, settings)
+    view = view_segment(require_frames(encoded, assessment_id), start, end, options, settings)
 
     def composite() -> list[bytes]:  # on a cache miss only; stored at once, for debugging a slow call
         image = view.image(settings)
@@ -158,9 +156,18 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
     return {"summary": summary, "latency_s": latency, "cached": cached}
 
 
-def read_segment_frames(redis: Redis, keys: Keys, aid: str, start: int, end: int) -> list[bytes]:
-    """The stored frames start..end of an assessment; LookupError when they are gone."""
-    encoded = records.read_frames(redis, keys, aid, start, end)
+def start_segment(settings, redis: Redis, keys: Keys, ttl: int, aid: str, index: int, vlm) -> tuple[dict, list[bytes]]:
+    """Mark the assessment and segment `index` running, and read the meta and the segment's frames
+    (one round trip: records.start_segment); LookupError when the assessment is gone."""
+    label = (vlm.provider, vlm.model, {variant: prompt_version(variant) for variant in PROMPT_VARIANTS})
+    started = records.start_segment(redis, keys, aid, index, label, settings.composite_format, ttl)
+    if started is None:
+        raise LookupError(f"assessment {aid} is gone from Redis (expired or deleted)")
+    return started
+
+
+def require_frames(encoded: list[bytes], aid: str) -> list[bytes]:
+    """A segment's stored frames; LookupError when they are gone."""
     if not encoded:
         raise LookupError(f"assessment {aid}: its frames are gone (an expired stream, or expired data)")
     return encoded
@@ -178,21 +185,16 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
     meta = _meta(redis, keys, assessment_id)
     vlm = get_vlm()
     summaries, failures = [], []
-    for k, job_id in enumerate(stage1_job_ids):
-        try:
-            job = Job.fetch(job_id, connection=redis, serializer=JSONSerializer)
-            status = job.get_status()
-        except NoSuchJobError:
-            job, status = None, None
-        if job is not None and status == JobStatus.FINISHED:
-            result = job.return_value()
-            if result is None:
-                raise LookupError(f"assessment {assessment_id}: the result of Stage-1 job {job_id} is gone from Redis")
+    # The segments' own records, in one round trip: a segment is `done` with its summary exactly
+    # when its job finished (segment_done is the job's last write). RQ's job records (three reads
+    # a segment) are read only to name how a segment without a recorded error ended.
+    outcomes = records.read_segment_outcomes(redis, keys, assessment_id, len(stage1_job_ids))
+    for k, (job_id, outcome) in enumerate(zip(stage1_job_ids, outcomes, strict=True)):
+        if outcome.status == "done" and outcome.summary is not None:
             start, end = meta["segments"][k]
-            summaries.append((start, end, result["summary"]))
+            summaries.append((start, end, outcome.summary))
         else:
-            reason = records.segment_error(redis, keys, assessment_id, k)
-            failures.append(f"segment {k}: {reason or f'Stage-1 job ended {status}'}")
+            failures.append(f"segment {k}: {outcome.error or f'Stage-1 job ended {_job_status(redis, job_id)}'}")
     options = meta["options"]
     variant = options.get("prompt_variant", DEFAULT_VARIANT)
     if failures:
@@ -230,6 +232,13 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
             error="invalid evaluator output: Stage 2 answered something other than exactly one of 0, 1, 2, 3",
         )
     return finalize(redis, keys, assessment_id, "done", vlm=vlm, variant=variant, stage2=stage2, score=score)
+
+
+def _job_status(redis: Redis, job_id: str) -> str | None:
+    try:
+        return Job.fetch(job_id, connection=redis, serializer=JSONSerializer).get_status()
+    except NoSuchJobError:
+        return None
 
 
 def finalize(redis: Redis, keys: Keys, aid: str, status: str, vlm=None, variant: str | None = None, **result) -> dict:

@@ -29,10 +29,11 @@ from worker.jobs import (
     _stage,
     failure_reason,
     finalize,
-    read_segment_frames,
+    require_frames,
+    start_segment,
     will_run_again,
 )
-from worker.prompts import one_stage_parts, prompt_version
+from worker.prompts import one_stage_parts
 from worker.scoring import parse_score
 from worker.segment_view import view_segment
 from worker.vlm import get_vlm
@@ -45,15 +46,9 @@ def compose_segment(assessment_id: str, index: int) -> dict:
     settings = get_settings()
     redis, keys, ttl = _context()
     with _stage(redis, keys.prefix, assessment_id, "composite"):
-        meta = _meta(redis, keys, assessment_id)
+        meta, encoded = start_segment(settings, redis, keys, ttl, assessment_id, index, get_vlm())
         start, end = meta["segments"][index]
-        options = meta["options"]
-        vlm = get_vlm()
-        variant = options.get("prompt_variant", DEFAULT_VARIANT)
-        records.mark_assessment_running(redis, keys, assessment_id, vlm.provider, vlm.model, prompt_version(variant))
-        records.segment_started(redis, keys, assessment_id, index, settings.composite_format, ttl)
-        encoded = read_segment_frames(redis, keys, assessment_id, start, end)
-        view = view_segment(encoded, start, end, options, settings)
+        view = view_segment(require_frames(encoded, assessment_id), start, end, meta["options"], settings)
         records.store_composite(redis, keys, assessment_id, index, view.image(settings), ttl)
         records.segment_composed(redis, keys, assessment_id, index)
         return {"merged": sorted(view.merged), "frames_shown": len(view.encoded)}
