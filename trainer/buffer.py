@@ -4,10 +4,11 @@ An `Episode` is what the collector hands to an evaluator: the compact per-step f
 policy uses (T+1 of them), the T actions (ids and readable names), the mission and, for
 evaluators that need them, the T+1 RGB frames.
 
-The buffer stores evaluated episodes only. Rewards: every transition gets 0 except the last,
-which gets the evaluator's score; the last transition is terminal (no bootstrap past the
-score). Samples are transitions with their context: the last `context_len` steps ending at s
-(left-padded within the episode) and the same for s'.
+The buffer stores evaluated episodes only, with the per-transition rewards the trainer gives it
+(trainer/rewards.py: by default every transition gets 0 except the last, which gets the
+evaluator's score); the last transition is terminal (no bootstrap past the score). Samples
+are transitions with their context: the last `context_len` steps ending at s (left-padded
+within the episode) and the same for s'.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ class Episode:
     demo: bool = False
     meta: dict = field(default_factory=dict)
     stream: int | None = None  # the evaluator's streaming token, when it was streamed while it ran
+    ended_at: float | None = None  # time.monotonic() at its last step: the start of its reward latency
 
     @property
     def length(self) -> int:
@@ -131,13 +133,24 @@ class ReplayBuffer:
         self.ep_len = _Grow((), np.int64)
 
     # -- adding -----------------------------------------------------------------------------
-    def add(self, ep: Episode, final_reward: float, mission_tokens: np.ndarray) -> None:
-        """Store an evaluated episode: rewards 0, the last one `final_reward`, last one terminal."""
+    def add(self, ep: Episode, rewards: float | np.ndarray, mission_tokens: np.ndarray) -> None:
+        """Store an evaluated episode; the last transition is terminal.
+
+        `rewards`: one per transition (trainer/rewards.py places them), or a number, the terminal
+        reward of the paper's placement (0 everywhere else).
+        """
         T = ep.length
         if T < 1:
             return
         if len(ep.feats) != T + 1:
             raise ValueError(f"episode {ep.uid}: {len(ep.feats)} observations for {T} actions")
+        if np.ndim(rewards) == 0:
+            per_step = np.zeros(T, np.float32)
+            per_step[-1] = float(rewards)  # type: ignore[arg-type]
+        else:
+            per_step = np.asarray(rewards, np.float32)
+            if per_step.shape != (T,):
+                raise ValueError(f"episode {ep.uid}: {per_step.shape} rewards for {T} actions")
         base = self.feats.n
         e = self.mission.n
         self.feats.extend(ep.feats.astype(self.spec.dtype, copy=False))
@@ -148,15 +161,13 @@ class ReplayBuffer:
         self.obs_episode.extend(np.full(T + 1, e, np.int64))
         self.tr_obs.extend(base + np.arange(T, dtype=np.int64))
         self.action.extend(ep.actions.astype(np.int64))
-        rewards = np.zeros(T, np.float32)
-        rewards[-1] = final_reward
-        self.reward.extend(rewards)
+        self.reward.extend(per_step)
         dones = np.zeros(T, np.float32)
         dones[-1] = 1.0
         self.done.extend(dones)
         self.mission.extend(mission_tokens[None])
         self.ep_demo.extend(np.array([ep.demo]))
-        self.ep_reward.extend(np.array([final_reward], np.float32))
+        self.ep_reward.extend(np.array([per_step.sum()], np.float32))  # the return (the score in every mode)
         self.ep_len.extend(np.array([T]))
         if self.num_transitions > self.capacity:
             self._evict()

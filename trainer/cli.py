@@ -95,6 +95,19 @@ def train(
         None, "--api-key", envvar="ALVA_API_KEY", show_envvar=True, help="bearer token for the API"
     ),
     progress: bool = typer.Option(None, "--progress/--no-progress", help="show a progress bar [config: on]"),
+    reward: str = typer.Option(
+        None,
+        "--reward",
+        help="terminal: the score as the last step's reward (the paper's) | expected: the service's expected_score "
+        "there (sends distribution: true) | progress: the increase of the per-prefix score at each segment's last "
+        "step (sends progress: true; beyond the paper) [terminal]",
+    ),
+    samples: int = typer.Option(
+        None, "--samples", help="alva: Stage 2 asked k times (1-16), the score their majority vote [once]"
+    ),
+    demos_per_task: int = typer.Option(
+        None, "--demos-per-task", help="bot demonstrations per task in the buffer; 0: learn without any [config: 10]"
+    ),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="log the evaluator's retries"),
 ) -> None:
     """Run (or resume) one training run; see `alva train report` for the curves and table."""
@@ -128,6 +141,9 @@ def train(
             api_key=api_key,
             progress=progress,
             evaluator_model=evaluator_model,
+            reward=reward,
+            samples=samples,
+            demos_per_task=demos_per_task,
         )
     except (ValueError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)

@@ -16,11 +16,13 @@ from pathlib import Path
 from typing import Any
 
 from .iql import IQLConfig
+from .rewards import REWARD_MODES
 
 EVALUATORS = ("oracle", "alva", "clip", "r3m", "roboclip")  # make_evaluator (trainer/evaluators.py) builds each
 OBS_KINDS = ("symbolic", "rgb", "cnn")
 DEMO_REWARDS = ("evaluator", "max", "oracle")
 PRESETS = ("quick", "paper")
+UPDATE_SCHEDULES = ("spread", "batched")
 
 # The paper trains 500k steps per floor plan, 800k for Bedroom, its hardest (the lowest oracle and
 # ALVA rates of its Table 2). KeyUnlock stands in for it: the lowest oracle rate of our benchmark
@@ -58,12 +60,16 @@ class TrainConfig(IQLConfig):
     total_env_steps: int = 200_000  # stop after this many training env steps (paper: 500k, 800k hardest)
     time_budget_s: float | None = None  # stop (and evaluate) once this much wall clock is spent
     num_envs: int = 8  # envs stepped in lock-step, one batched policy call per step
+    stagger_starts: bool = True  # env i starts after i/num_envs of the step limit, so episodes end one at a time
     torch_threads: int = 1  # torch.set_num_threads
     progress: bool = True  # a tqdm bar on stderr
 
     # --- the update schedule -------------------------------------------------------------
     update_period: int = 8  # gradient steps of Q/V and of π per training iteration (Table A1)
     iteration_env_steps: int = 64  # environment steps collected per training iteration (ours)
+    # spread: the iteration's gradient steps evenly through it (one per iteration_env_steps / update_period
+    # env steps) | batched: all at the iteration's end; the same count per env step either way
+    update_schedule: str = "spread"
     train_while_waiting: bool = False  # also take gradient steps while collection waits for rewards
     # (not the paper's protocol: a slow evaluator would then get more updates per env step)
 
@@ -99,6 +105,9 @@ class TrainConfig(IQLConfig):
     service_url: str = "http://127.0.0.1:8000"  # alva: the API base URL
     api_key: str | None = None  # alva: bearer token; default $ALVA_API_KEY; never written to disk
     max_in_flight: int = 8  # most episodes pending at the evaluator at once
+    # alva: most Stage-1 segments handed to the service and not known finished (None: no bound);
+    # about W + 2 for W worker slots keeps them busy with a short queue (docs/trainer.md)
+    max_segments_in_flight: int | None = None
     poll_wait_s: float = 2.0  # alva: ?wait= of the long poll when nothing finished
     request_timeout_s: float = 60.0  # alva: HTTP timeout (plus the wait)
     backoff_s: float = 1.0  # alva: first retry wait
@@ -108,6 +117,10 @@ class TrainConfig(IQLConfig):
     use_timesteps: bool = True  # alva: timestep labels go to the VLM
     cache: bool = True  # alva: the service's answer cache; false makes the VLM answer every episode afresh
     stream: bool = False  # alva: stream each episode while it runs (reward about one VLM call after the end)
+    # terminal: the score on the last step (paper) | expected: expected_score there | progress: the
+    # increase of the per-prefix score at each segment's last step (beyond the paper); trainer/rewards.py
+    reward: str = "terminal"
+    samples: int | None = None  # alva: Stage 2 asked k times (1-16), the score the majority vote; None: once
 
     def iql(self) -> IQLConfig:
         return IQLConfig(**{f.name: getattr(self, f.name) for f in fields(IQLConfig)})
@@ -230,6 +243,24 @@ def validate(cfg: TrainConfig) -> None:
             "(e.g. ImageNet's resnet18-f37072fd.pth). A random frozen encoder is not the paper's "
             "(a frozen ImageNet ResNet-18), so the run refuses to start without one"
         )
+    if cfg.reward not in REWARD_MODES:
+        raise ValueError(f"reward must be one of {', '.join(REWARD_MODES)}, not {cfg.reward!r}")
+    if cfg.reward != "terminal" and cfg.evaluator != "alva":
+        raise ValueError(
+            f"--reward {cfg.reward} reads the ALVA service's result: use it with --evaluator alva, "
+            f"or --reward terminal with {cfg.evaluator}"
+        )
+    if cfg.samples is not None:
+        if isinstance(cfg.samples, bool) or not isinstance(cfg.samples, int) or not 1 <= cfg.samples <= 16:
+            raise ValueError(f"samples must be an integer from 1 to 16, not {cfg.samples!r}")
+        if cfg.evaluator != "alva":
+            raise ValueError("--samples asks the ALVA service for k Stage-2 votes: use it with --evaluator alva")
+    if isinstance(cfg.demos_per_task, bool) or not isinstance(cfg.demos_per_task, int) or cfg.demos_per_task < 0:
+        raise ValueError(
+            f"demos_per_task must be an integer >= 0 (0: learn without demonstrations), not {cfg.demos_per_task!r}"
+        )
+    if cfg.update_schedule not in UPDATE_SCHEDULES:
+        raise ValueError(f"update_schedule must be one of {', '.join(UPDATE_SCHEDULES)}, not {cfg.update_schedule!r}")
     if cfg.update_period < 0 or cfg.iteration_env_steps < 1:
         raise ValueError("update_period must be >= 0 and iteration_env_steps >= 1")
 

@@ -17,7 +17,8 @@ trainer stores nothing and counts it).
 
 - `oracle`: the env's ground truth, `score_max` (3) when both sub-tasks are done, else 0.
 - `alva`: the assessment service (docs/design.md) through `alva.client.Client`: POST /assess with one `.npz`,
-  poll GET /assess/{id}?wait=S. A background thread does the network; a service that is down
+  long-poll GET /assess/{id}?wait=S. Background threads do the network (one sender, one watcher
+  per accepted assessment); a service that is down
   or slow (connection errors, timeouts, 429, 5xx) only delays rewards: the post is retried with
   the client's back-off (scheduled here, one try per pass, so one slow episode never holds up
   the others) under the same Idempotency-Key, and accepted ids are kept and polled until they
@@ -46,6 +47,7 @@ from alva.client import (
 )
 
 from .buffer import Episode
+from .rewards import reward_from_result, service_options
 
 log = logging.getLogger("alva.trainer")
 
@@ -57,6 +59,8 @@ class Result:
     status: str  # done | invalid | failed | rejected
     detail: str | None = None
     latency_s: float = 0.0  # from submit to result
+    progress: list[int | None] | None = None  # --reward progress: the per-prefix scores (trainer/rewards.py)
+    segment_ends: list[int] | None = None  # --reward progress: each segment's last frame
 
 
 class EvaluatorError(RuntimeError):
@@ -126,6 +130,9 @@ class _Item:
     attempts: int = 0
     next_try: float = 0.0
     key: str = field(default_factory=lambda: uuid.uuid4().hex)  # its Idempotency-Key, the same on every retry
+    segments: int = 0  # Stage-1 segments of its assessment (the segment rule on its length)
+    done_segments: int = 0  # of them, known to be finished (from a progress GET)
+    checked_at: float = 0.0  # when a progress GET last looked
 
 
 @dataclass
@@ -140,15 +147,36 @@ class _Stream:
     attempts: int = 0
     next_try: float = 0.0
     key: str = field(default_factory=lambda: uuid.uuid4().hex)  # Idempotency-Key of its opening
+    sent_actions: int = 0  # actions appended so far (frames 0..sent_actions are at the service)
+    done_segments: int = 0  # segments known to be finished (from a progress GET)
+    checked_at: float = 0.0
 
 
 class AlvaEvaluator:
     """The ALVA service as the evaluator (HTTP only, see module docstring).
 
+    Two kinds of thread do the network, so that nothing the trainer hands over waits behind a
+    slow request: one *sender* posts episodes (and streams' steps), and each accepted
+    assessment gets a *watcher* that long-polls it (`?wait=poll_wait_s`; the service answers as
+    soon as it is final), so a reward is seen the moment it exists and a long poll never holds up
+    a post.
+
     With `stream=True`, each episode is opened as a streaming assessment when it starts and its
     steps are appended while it runs (`POST /assess/stream`, `/steps`, `/close`), so Stage 1 is
-    mostly done when it ends and the reward comes about one VLM call after the last step. A
-    stream the service refuses falls back to the one-shot upload.
+    mostly done when it ends and the reward comes about one VLM call after the last step. Steps
+    go one segment's worth at a time: the service queues a segment's Stage 1 once the frame
+    after its last one arrives, so a request is sent exactly when it lets one more segment start
+    (smaller batches would only cost requests). A stream the service refuses falls back to the
+    one-shot upload.
+
+    `max_segments_in_flight` (None: no bound) bounds the Stage-1 segments handed to the service
+    and not known to be finished; `can_submit()` is False beyond it, which pauses the
+    collector. It keeps the service's queue short (a long queue only delays every reward) while
+    enough work waits to keep its workers busy: about W + 2 for W worker slots. While the bound
+    holds collection back, a *progress* thread GETs (no wait) the assessment with the oldest
+    unconfirmed segment every `progress_poll_s`, to learn which segments finished.
+
+    `reward_mode` (trainer/rewards.py) says what of a `done` result becomes the reward.
     """
 
     name = "alva"
@@ -167,17 +195,25 @@ class AlvaEvaluator:
         backoff_max_s: float = 30.0,
         transport=None,
         stream: bool = False,
+        reward_mode: str = "terminal",
+        segment_length: int = 10,
+        max_segments_in_flight: int | None = None,
+        progress_poll_s: float = 0.05,
     ):
         self.stream = stream
         self._streams: dict[int, _Stream] = {}
         self._next_token = 0
+        self.segment_length = segment_length  # the service's segment rule (alva/segments.py), for counting
+        self.max_segments_in_flight = max_segments_in_flight
+        self.progress_poll_s = progress_poll_s
+        self.reward_mode = reward_mode
 
         self.url = url.rstrip("/")
         self.max_in_flight = max_in_flight
         self.options = dict(options or {})
         self.poll_wait_s = poll_wait_s
         self.poll_interval_s = poll_interval_s
-        # One try per request: the network thread schedules the retries itself (`next_try`).
+        # One try per request: the threads schedule the retries themselves (`next_try`).
         self._client = Client(
             self.url,
             api_key,
@@ -190,36 +226,69 @@ class AlvaEvaluator:
         self._lock = threading.Lock()
         self._to_post: collections.deque[_Item] = collections.deque()
         self._accepted: collections.OrderedDict[str, _Item] = collections.OrderedDict()
+        self._watchers: dict[str, threading.Thread] = {}
         self._results: list[Result] = []
         self._fatal: str | None = None
         self._counts: collections.Counter[str] = collections.Counter()
+        self._agreement: list[float] = []
         self._stop = threading.Event()
         self._wake = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="alva-evaluator", daemon=True)
+        self._thread = threading.Thread(target=self._send_loop, name="alva-evaluator-sender", daemon=True)
         self._thread.start()
+        self._progress: threading.Thread | None = None
+        if max_segments_in_flight is not None:
+            self._progress = threading.Thread(target=self._progress_loop, name="alva-evaluator-progress", daemon=True)
+            self._progress.start()
 
     # -- the interface ----------------------------------------------------------------------
     def can_submit(self) -> bool:
         self._raise_fatal()
         with self._lock:
             closing = sum(s.episode is not None for s in self._streams.values())
-            return len(self._to_post) + len(self._accepted) + closing < self.max_in_flight
+            if len(self._to_post) + len(self._accepted) + closing >= self.max_in_flight:
+                return False
+            return self.max_segments_in_flight is None or self._segments_in_flight() < self.max_segments_in_flight
+
+    # -- counting segments (the service's segment rule) ----------------------------------------
+    def _segments_of(self, num_actions: int) -> int:
+        """Segments of an episode of `num_actions` steps (alva/segments.py)."""
+        return -(-num_actions // (self.segment_length - 1)) if num_actions > 0 else 0
+
+    def _queued_segments(self, sent_actions: int) -> int:
+        """Segments of an open stream the service has queued: those whose next frame has arrived."""
+        return max(0, (sent_actions - 1) // (self.segment_length - 1))
+
+    def _segments_in_flight(self) -> int:
+        """Stage-1 segments handed over (or about to be) and not known to be finished; under the lock."""
+        total = sum(i.segments for i in self._to_post)
+        total += sum(i.segments - i.done_segments for i in self._accepted.values())
+        for stream in self._streams.values():
+            if stream.failed:
+                continue
+            if stream.episode is not None:  # ended: every segment is coming
+                total += self._segments_of(stream.episode.length) - stream.done_segments
+            else:
+                total += self._queued_segments(stream.sent_actions) - stream.done_segments
+        return total
 
     def submit(self, episode: Episode) -> str:
         self._raise_fatal()
         if episode.frames is None:
             raise ValueError("the alva evaluator needs the episode's RGB frames")
-        with self._lock:  # encoded to .npz by the network thread, off the collector's path
+        with self._lock:  # encoded to .npz by the sender, off the collector's path
             stream = self._streams.get(episode.stream) if episode.stream is not None else None
             if stream is not None and not stream.failed:
                 stream.episode = episode
             else:
                 if episode.stream is not None:
                     self._streams.pop(episode.stream, None)
-                self._to_post.append(_Item(episode, None, time.monotonic()))
+                self._to_post.append(self._upload(episode))
             self._counts["submitted"] += 1
         self._wake.set()
         return str(episode.uid)
+
+    def _upload(self, episode: Episode, npz: bytes | None = None) -> _Item:
+        return _Item(episode, npz, time.monotonic(), segments=self._segments_of(episode.length))
 
     def stream_start(self, mission: str, frame) -> int | None:
         """An episode starts (streaming only): returns the token its steps and Episode carry."""
@@ -234,8 +303,12 @@ class AlvaEvaluator:
     def stream_step(self, token: int | None, action: str, frame) -> None:
         with self._lock:
             stream = self._streams.get(token) if token is not None else None
-            if stream is not None:
-                stream.steps.append((action, frame))
+            if stream is None:
+                return
+            stream.steps.append((action, frame))
+            ready = stream.id is not None and self._batch_ready(stream)
+        if ready:
+            self._wake.set()
 
     def poll(self) -> list[Result]:
         self._raise_fatal()
@@ -257,6 +330,16 @@ class AlvaEvaluator:
                 "poll_errors": self._counts["poll_errors"],
                 "streamed": self._counts["streamed"],
                 "stream_fallbacks": self._counts["stream_fallbacks"],
+                "step_requests": self._counts["step_requests"],
+                "segments_in_flight": self._segments_in_flight(),
+                "progress_gets": self._counts["progress_gets"],
+                # work ready to go and not yet sent: uploads, streams' full segments, closes
+                "ready_to_send": len(self._to_post)
+                + sum(
+                    not st.failed and (st.episode is not None or self._batch_ready(st)) for st in self._streams.values()
+                ),
+                "no_reward": self._counts["no_reward"],  # done, but the --reward mode found nothing to use
+                "agreement_mean": round(sum(self._agreement) / len(self._agreement), 4) if self._agreement else None,
             }
 
     def state(self) -> dict:
@@ -265,7 +348,7 @@ class AlvaEvaluator:
             for token, stream in list(self._streams.items()):  # finished but not closed: upload whole on resume
                 if stream.episode is not None:
                     self._streams.pop(token)
-                    self._to_post.append(_Item(stream.episode, None, time.monotonic()))
+                    self._to_post.append(self._upload(stream.episode))
             for item in self._to_post:
                 self._encode(item)
             return {
@@ -276,11 +359,12 @@ class AlvaEvaluator:
 
     def load_state(self, state: dict) -> None:
         now = time.monotonic()
+        for rid, c in state.get("accepted", []):
+            episode = Episode.from_compact(c)
+            self._accept(rid, _Item(episode, None, now, id=rid, segments=self._segments_of(episode.length)))
         with self._lock:
-            for rid, c in state.get("accepted", []):
-                self._accepted[rid] = _Item(Episode.from_compact(c), None, now, id=rid)
             for c, npz in state.get("to_post", []):
-                self._to_post.append(_Item(Episode.from_compact(c), npz, now))
+                self._to_post.append(self._upload(Episode.from_compact(c), npz))
             for c, reward, status, detail in state.get("results", []):
                 self._results.append(Result(Episode.from_compact(c), reward, status, detail))
         self._wake.set()
@@ -289,9 +373,16 @@ class AlvaEvaluator:
         self._stop.set()
         self._wake.set()
         self._thread.join(timeout=10)
+        if self._progress is not None:
+            self._progress.join(timeout=10)
+        with self._lock:
+            watchers = list(self._watchers.values())
+        deadline = time.monotonic() + 10
+        for watcher in watchers:
+            watcher.join(timeout=max(0.0, deadline - time.monotonic()))
         self._client.close()
 
-    # -- the network thread -----------------------------------------------------------------
+    # -- the threads --------------------------------------------------------------------------
     def _raise_fatal(self) -> None:
         if self._fatal:
             raise EvaluatorError(self._fatal)
@@ -302,18 +393,80 @@ class AlvaEvaluator:
     def _refused_key(self, exc: AuthError) -> None:
         self._fatal = f"the service refused the API key ({exc.status}): {exc.detail}"
 
-    def _run(self) -> None:
+    def _send_loop(self) -> None:
+        """The sender: streams' requests and posts, until close()."""
         while not self._stop.is_set():
             try:
                 busy = self._stream_some() if self.stream else False
                 busy |= self._post_some()
-                busy |= self._poll_some()
             except Exception as exc:  # noqa: BLE001 - the thread must outlive any surprise
-                log.exception("evaluator thread: %s", exc)
+                log.exception("evaluator sender: %s", exc)
                 busy = False
             if not busy:
                 self._wake.wait(self.poll_interval_s)
                 self._wake.clear()
+
+    def _accept(self, rid: str, item: _Item) -> None:
+        """The service took an assessment: a watcher follows it to its final status."""
+        with self._lock:
+            self._accepted[rid] = item
+            watcher = threading.Thread(target=self._watch, args=(rid,), name=f"alva-watch-{rid}", daemon=True)
+            self._watchers[rid] = watcher
+        watcher.start()
+
+    def _watch(self, rid: str) -> None:
+        """Long-poll one assessment until it is final (or close())."""
+        try:
+            while not self._stop.is_set() and not self._fatal:
+                with self._lock:
+                    item = self._accepted.get(rid)
+                if item is None:
+                    return
+                delay = item.next_try - time.monotonic()
+                if delay > 0:  # backing off after an error
+                    self._stop.wait(delay)
+                    continue
+                outcome = self._get(rid, self.poll_wait_s)
+                if outcome == "final":
+                    return
+                if self.poll_wait_s <= 0:  # no long poll to pace the GETs
+                    self._stop.wait(self.poll_interval_s)
+        except Exception as exc:  # noqa: BLE001 - log and let close() or a resume pick it up
+            log.exception("evaluator watcher %s: %s", rid, exc)
+        finally:
+            with self._lock:
+                self._watchers.pop(rid, None)
+
+    def _progress_loop(self) -> None:
+        """While `max_segments_in_flight` holds collection back: learn which segments finished."""
+        while not self._stop.is_set() and not self._fatal:
+            with self._lock:
+                bound = self.max_segments_in_flight or 0
+                held = self._segments_in_flight() >= bound
+                candidates: list = [
+                    s
+                    for s in self._streams.values()
+                    if s.id is not None and not s.failed and self._queued_segments(s.sent_actions) > s.done_segments
+                ]
+                candidates += [i for i in self._accepted.values() if i.segments > i.done_segments]
+            if not held or not candidates:
+                self._stop.wait(min(self.progress_poll_s, 0.02))
+                continue
+            target = min(candidates, key=lambda x: x.checked_at)  # round robin, the least recently seen first
+            target.checked_at = time.monotonic()
+            try:
+                body = self._client.get(target.id, 0, stop=self._stop)
+            except AuthError as exc:
+                self._refused_key(exc)
+                return
+            except (Unreachable, Refused):
+                self._stop.wait(max(self.progress_poll_s, 0.5))  # the watchers count and back off on errors
+                continue
+            finished = sum(seg.get("status") in ("done", "failed") for seg in (body or {}).get("segments") or [])
+            with self._lock:
+                target.done_segments = max(target.done_segments, finished)
+                self._counts["progress_gets"] += 1
+            self._stop.wait(self.progress_poll_s)
 
     @staticmethod
     def _encode(item: _Item) -> None:
@@ -328,8 +481,11 @@ class AlvaEvaluator:
         if item is None or full or time.monotonic() < item.next_try:
             return False
         try:
-            with self._lock:
-                self._encode(item)
+            if item.npz is None:  # outside the lock: encoding takes tens of ms, the collector must not wait on it
+                npz = item.episode.to_npz()
+                with self._lock:
+                    if item.npz is None:  # (a checkpoint's state() may have encoded it meanwhile)
+                        item.npz, item.episode.frames = npz, None
         except BadInput as exc:  # frames and actions that disagree: the service would refuse it too
             with self._lock:
                 self._to_post.popleft()
@@ -362,38 +518,30 @@ class AlvaEvaluator:
         with self._lock:
             self._to_post.popleft()
             item.id, item.npz = rid, None
-            self._accepted[rid] = item
+        self._accept(rid, item)
         return True
 
-    def _poll_some(self) -> bool:
-        """GET every accepted id once (wait=0); when none finished, long-poll the oldest."""
-        with self._lock:
-            now = time.monotonic()
-            ids = [rid for rid, it in self._accepted.items() if now >= it.next_try]
-        if not ids:
-            return False
-        for rid in ids:
-            if self._stop.is_set():
-                return False
-            outcome = self._get(rid, 0)
-            if outcome == "error":
-                return False
-            if outcome == "final":
-                return True
-        with self._lock:
-            can_post = bool(self._to_post) and len(self._accepted) < self.max_in_flight
-            streaming = any(s.steps or s.episode for s in self._streams.values())
-        if can_post or streaming or self._stop.is_set():  # a long poll would hold up the streams
-            return False
-        return self._get(ids[0], self.poll_wait_s) == "final"
+    @staticmethod
+    def _actions_waiting(stream: _Stream) -> int:
+        return sum(action is not None for action, _ in stream.steps)
+
+    def _batch_ready(self, stream: _Stream) -> bool:
+        """Would appending the waiting steps let the service queue one more segment?"""
+        sent = stream.sent_actions
+        return self._queued_segments(sent + self._actions_waiting(stream)) > self._queued_segments(sent)
 
     def _stream_some(self) -> bool:
-        """One request for each stream with work to do: open, append its steps, or close."""
+        """One request for each stream with work to do: open, append a segment's steps, or close."""
         with self._lock:
             now = time.monotonic()
-            todo = [
-                (t, s) for t, s in self._streams.items() if now >= s.next_try and (s.steps or s.episode or s.failed)
-            ]
+            todo = []
+            for t, s in self._streams.items():
+                if now < s.next_try:
+                    continue
+                if s.failed:  # refused: its episode goes as one upload when it ends (submit)
+                    continue
+                if s.id is None or s.episode is not None or (s.steps and self._batch_ready(s)):
+                    todo.append((t, s))
         busy = False
         for token, stream in todo:
             try:
@@ -405,12 +553,17 @@ class AlvaEvaluator:
                     self._client.append_steps(stream.id, [f for _, f in batch], [a for a, _ in batch if a is not None])
                     with self._lock:
                         del stream.steps[: len(batch)]
+                        stream.sent_actions += sum(a is not None for a, _ in batch)
+                        self._counts["step_requests"] += 1
                 elif stream.episode is not None:
                     self._client.close_stream(stream.id)
                     with self._lock:
                         self._streams.pop(token, None)
-                        self._accepted[stream.id] = _Item(stream.episode, None, time.monotonic(), id=stream.id)
                         self._counts["streamed"] += 1
+                    item = _Item(stream.episode, None, time.monotonic(), id=stream.id)
+                    item.segments = self._segments_of(stream.episode.length)
+                    item.done_segments = stream.done_segments
+                    self._accept(stream.id, item)
                 else:
                     continue
             except AuthError as exc:
@@ -436,7 +589,7 @@ class AlvaEvaluator:
             stream.failed, stream.steps = True, []
             if stream.episode is not None:
                 self._streams.pop(token, None)
-                self._to_post.append(_Item(stream.episode, None, time.monotonic()))
+                self._to_post.append(self._upload(stream.episode))
             self._counts["stream_fallbacks"] += 1
 
     def _get(self, rid: str, wait: float) -> str:
@@ -446,39 +599,46 @@ class AlvaEvaluator:
         if item is None:
             return "pending"
         try:
-            body = self._client.get(rid, wait)
+            body = self._client.get(rid, wait, stop=self._stop)
         except AuthError as exc:
             self._refused_key(exc)
             return "error"
         except Unreachable as exc:
+            if self._stop.is_set():
+                return "error"
             self._poll_error(item, str(exc), exc.retry_after)
             return "error"
         except Refused as exc:
             self._poll_error(item, str(exc))
             return "error"
+        latency = time.monotonic() - item.submitted_at
         if body is None:
-            self._finish(
-                rid,
-                Result(
-                    item.episode,
-                    None,
-                    "failed",
-                    f"assessment {rid} is gone (404)",
-                    time.monotonic() - item.submitted_at,
-                ),
-            )
+            self._finish(rid, Result(item.episode, None, "failed", f"assessment {rid} is gone (404)", latency))
             return "final"
         status = body.get("status")
         if status not in FINAL_STATUSES:
             return "pending"
-        reward = float(body["score"]) if status == "done" else None
-        detail = None
+        if status == "done":
+            self._finish(rid, self._reward(item.episode, body, latency))
+            return "final"
         if status == "invalid":
             detail = f"stage 2 answered {((body.get('stage2') or {}).get('response'))!r}"
-        elif status == "failed":
+        else:
             detail = str(body.get("error"))
-        self._finish(rid, Result(item.episode, reward, status, detail, time.monotonic() - item.submitted_at))
+        self._finish(rid, Result(item.episode, None, status, detail, latency))
         return "final"
+
+    def _reward(self, episode: Episode, body: dict, latency: float) -> Result:
+        """A `done` result under this run's `--reward` mode (trainer/rewards.py)."""
+        if body.get("agreement") is not None:
+            with self._lock:
+                self._agreement.append(float(body["agreement"]))
+        reward = reward_from_result(body, self.reward_mode)
+        if reward.reward is None:  # e.g. --reward expected and a provider without log-probabilities
+            with self._lock:
+                self._counts["no_reward"] += 1
+            return Result(episode, None, "failed", reward.detail, latency)
+        return Result(episode, reward.reward, "done", None, latency, reward.progress, reward.segment_ends)
 
     def _finish(self, rid: str, result: Result) -> None:
         with self._lock:
@@ -515,6 +675,7 @@ def make_evaluator(cfg) -> Evaluator:
             }.items()
             if v is not None
         }
+        options.update(service_options(cfg.reward, cfg.samples))  # samples, distribution, progress
         return AlvaEvaluator(
             cfg.service_url,
             api_key=cfg.api_key,
@@ -525,6 +686,9 @@ def make_evaluator(cfg) -> Evaluator:
             backoff_s=cfg.backoff_s,
             backoff_max_s=cfg.backoff_max_s,
             stream=cfg.stream,
+            reward_mode=cfg.reward,
+            segment_length=cfg.segment_length or 10,  # (the service's default segment is 10 frames)
+            max_segments_in_flight=cfg.max_segments_in_flight,
         )
     from .baselines import BASELINES, make_baseline
 

@@ -25,6 +25,8 @@ import logging
 import os
 import time
 from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import SupportsFloat, cast
 
@@ -38,6 +40,7 @@ from .config import TrainConfig, config_from_dict
 from .evaluators import Evaluator, Result, make_evaluator
 from .features import FeatureSpec, Featurizer, MissionTokenizer, infer_spec, step_features
 from .iql import IQLAgent
+from .rewards import Reward, step_rewards
 
 log = logging.getLogger("alva.trainer")
 
@@ -86,6 +89,29 @@ EVAL_GENERATOR_OFFSET = 12345
 # often the final drain looks for rewards.
 WAIT_FOR_ROOM_SLEEP_S = 0.02
 DRAIN_POLL_S = 0.1
+
+
+# Where the trainer's wall clock goes (Trainer.time_breakdown): acting (contexts and the policy),
+# env_steps (env.step, resets, features), recording (the episode recorders; with streaming, handing
+# each step to the evaluator), submit (finishing an episode and handing it over), ingest (taking in
+# rewards, placing them, the buffer), updates (IQL gradient steps), waiting (collection stands still:
+# `max_in_flight` pending), final_drain, evaluation, checkpoints.
+TIME_ACTIVITIES = (
+    "acting",
+    "env_steps",
+    "recording",
+    "submit",
+    "ingest",
+    "updates",
+    "waiting",
+    "final_drain",
+    "evaluation",
+    "checkpoints",
+)
+
+
+def _p50(values: list[float]) -> float | None:
+    return round(float(np.median(values)), 3) if values else None
 
 
 # -- environments ---------------------------------------------------------------------------
@@ -262,13 +288,17 @@ class Trainer:
         self.env_steps = 0
         self.updates = 0
         self.since_update = 0  # env steps into the current training iteration
+        self.iteration_slots = 0  # update slots of this iteration used (taken, or skipped before learning_starts)
+        self.start_delay = [0] * cfg.num_envs  # vector steps each env still sits out (stagger_starts)
         self.updates_while_waiting = 0  # only with train_while_waiting
         self.demo_label_s = 0.0  # wall clock spent waiting for the demonstrations' labels
         self.episodes = 0
         self.next_uid = 0
         self.counts: Counter = Counter()
         self.reward_wait_s = 0.0
-        self.latencies: list[float] = []
+        self.latencies: list[float] = []  # submit to result, as the evaluator saw it
+        self.buffer_latencies: list[float] = []  # episode end to reward in the buffer
+        self.time_in: Counter[str] = Counter()  # wall clock by activity (TIME_ACTIVITIES), this session
         self.recent_success: list[bool] = []
         self.last_losses: dict[str, float] = {}
         self.elapsed_before = 0.0
@@ -278,6 +308,8 @@ class Trainer:
         self.best_success = 0.0
         self._last_eval_at: tuple[int, int] | None = None
         self._last_row: dict = {}
+        self.collection_started_at: float | None = None  # time.monotonic() when the env loop began
+        self.collection_ended_at: float | None = None  # and when it ended (before the final drain)
 
         (self.run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
         if resume and ckpt.exists():
@@ -366,28 +398,48 @@ class Trainer:
 
     # -- storing results ---------------------------------------------------------------------
     def _store(self, res: Result) -> None:
+        """A returned episode into the buffer, its rewards placed by `--reward` (trainer/rewards.py)."""
         ep = res.episode
         if res.status != "done" or res.reward is None:
             self.counts[res.status] += 1
             return
+        try:
+            rewards = step_rewards(ep.length, Reward(float(res.reward), None, res.progress, res.segment_ends))
+        except ValueError as exc:  # segments that do not match the episode: a malformed result
+            log.warning("episode %s: %s; not stored", ep.uid, exc)
+            self.counts["failed"] += 1
+            return
         self.counts["stored"] += 1
         self.latencies.append(res.latency_s)
-        self.buffer.add(ep, float(res.reward), self.tokenizer.encode(ep.mission))
+        self.buffer.add(ep, rewards, self.tokenizer.encode(ep.mission))
+        if ep.ended_at is not None:
+            self.buffer_latencies.append(time.monotonic() - ep.ended_at)
 
     def _ingest(self) -> int:
-        results = self.evaluator.poll()
-        for r in results:
-            self._store(r)
+        with self._timed("ingest"):
+            results = self.evaluator.poll()
+            for r in results:
+                self._store(r)
         return len(results)
+
+    @contextmanager
+    def _timed(self, activity: str) -> Iterator[None]:
+        """Adds the block's wall clock to `time_in[activity]` (the summary's `time_breakdown_s`)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.time_in[activity] += time.perf_counter() - t0
 
     # -- learning ------------------------------------------------------------------------------
     def _update(self, n: int) -> None:
         if self.buffer.num_transitions < max(self.cfg.learning_starts, 1):
             return
-        for _ in range(n):
-            batch = self.buffer.sample(self.cfg.batch_size, self.rng)
-            self.last_losses = self.agent.update(to_torch(batch))
-            self.updates += 1
+        with self._timed("updates"):
+            for _ in range(n):
+                batch = self.buffer.sample(self.cfg.batch_size, self.rng)
+                self.last_losses = self.agent.update(to_torch(batch))
+                self.updates += 1
 
     # -- evaluation points -----------------------------------------------------------------------
     def evaluate(self) -> dict:
@@ -466,7 +518,8 @@ class Trainer:
         return row
 
     def _log_eval(self) -> dict:
-        ev = self.evaluate()
+        with self._timed("evaluation"):
+            ev = self.evaluate()
         row = self._metrics_row(ev)
         path = self.run_dir / "metrics.csv"
         new = not path.exists()
@@ -501,10 +554,12 @@ class Trainer:
                 self.next_eval = self.env_steps + cfg.eval_every_steps
                 if bar:
                     bar.set_postfix(success=row["success_rate"])
+            self.collection_started_at = time.monotonic()  # (for benchmarks: the loop proper)
             while self.env_steps < cfg.total_env_steps:
                 if cfg.time_budget_s and self.elapsed() >= cfg.time_budget_s:
                     break
                 self._iteration(recs, bar)
+            self.collection_ended_at = time.monotonic()
             self._drain()
             if self._last_eval_at != (self.env_steps, self.updates):
                 self._log_eval()
@@ -538,7 +593,19 @@ class Trainer:
         feats, dirs = self.featurize([obs for obs, _ in starts])
         for i, (rec, (obs, info)) in enumerate(zip(recs, starts, strict=True)):
             rec.start(obs, info, (feats[i], dirs[i]))
+        limit = self._episode_limit()
+        if self.cfg.stagger_starts and limit and len(self.envs) > 1:
+            # env i sits out its first i * limit / num_envs vector steps, so that episodes cut at the
+            # step limit end one after another rather than all at once: the evaluator then gets a
+            # steady flow of episodes (and, streamed, of segments) instead of bursts
+            self.start_delay = [i * limit // len(self.envs) for i in range(len(self.envs))]
         return recs
+
+    def _episode_limit(self) -> int | None:
+        """The training env's step limit, where it declares one."""
+        env = self.envs[0]
+        limit = getattr(env.unwrapped, "max_steps", None) or getattr(env.spec, "max_episode_steps", None)
+        return int(limit) if limit else None
 
     def _iteration(self, recs: list[EpisodeRecorder], bar) -> None:
         """One turn of the loop: take in rewards, step the envs (or wait for room), and update,
@@ -551,9 +618,7 @@ class Trainer:
         self._collect_step(recs)
         if bar:
             bar.update(len(self.envs))
-        if self.since_update >= cfg.iteration_env_steps:  # one training iteration
-            self.since_update -= cfg.iteration_env_steps
-            self._update(cfg.update_period)
+        self._scheduled_updates()
         if self.env_steps >= self.next_eval:
             row = self._log_eval()
             self.next_eval += cfg.eval_every_steps
@@ -567,6 +632,30 @@ class Trainer:
         if self.env_steps >= self.next_ckpt:
             self.save()
             self.next_ckpt += cfg.checkpoint_every_steps
+
+    def _scheduled_updates(self) -> None:
+        """`update_period` gradient steps per `iteration_env_steps` env steps, exactly.
+
+        `update_schedule = "spread"` (default) takes them evenly through the iteration (one after
+        every iteration_env_steps / update_period env steps: with 8 envs, one per vector step), so
+        the learner never holds collection, and with it the stream of work to the evaluator, for a
+        whole iteration's updates at once; `batched` takes all of them at the iteration's end.
+        """
+        cfg = self.cfg
+        while True:
+            into = min(self.since_update, cfg.iteration_env_steps)
+            if cfg.update_schedule == "batched":
+                target = cfg.update_period if into == cfg.iteration_env_steps else 0
+            else:
+                target = into * cfg.update_period // cfg.iteration_env_steps
+            owed = target - self.iteration_slots
+            if owed > 0:
+                self.iteration_slots += owed
+                self._update(owed)
+            if self.since_update < cfg.iteration_env_steps:
+                return
+            self.since_update -= cfg.iteration_env_steps
+            self.iteration_slots = 0
 
     def _summary(self) -> dict:
         return {
@@ -582,32 +671,59 @@ class Trainer:
             "rejected": self.counts["rejected"],
             "reward_wait_s": round(self.reward_wait_s, 2),
             "demo_label_s": round(self.demo_label_s, 2),
+            "reward": self.cfg.reward,
+            "samples": self.cfg.samples,
+            "demos_per_task": self.cfg.demos_per_task,
+            "demonstration_free": self.cfg.demos_per_task == 0,
+            "demo_episodes": int(self.buffer.ep_demo.view().sum()),
+            "reward_latency_p50_s": _p50(self.buffer_latencies),
+            "time_breakdown_s": self.time_breakdown(),
         }
+
+    def time_breakdown(self) -> dict[str, float]:
+        """This session's wall clock by activity (TIME_ACTIVITIES); `other` is the rest (bookkeeping,
+        the progress bar, the demonstrations and the wait for their labels)."""
+        out = {k: round(self.time_in[k], 3) for k in TIME_ACTIVITIES}
+        out["total"] = round(time.monotonic() - self._t0, 3)
+        out["other"] = round(out["total"] - sum(self.time_in[k] for k in TIME_ACTIVITIES), 3)
+        return out
 
     def _collect_step(self, recs: list[EpisodeRecorder]) -> None:
         """One step of every env with the policy; finished episodes go to the evaluator."""
         cfg = self.cfg
-        ctx = contexts(recs, cfg.context_len, self.num_actions, self.tokenizer)
-        acts = self.agent.act(ctx, temperature=cfg.sample_temperature, generator=self.torch_gen).numpy()
-        steps = [env.step(int(a)) for env, a in zip(self.envs, acts, strict=True)]
-        feats, dirs = self.featurize([st[0] for st in steps])
+        live = [i for i, delay in enumerate(self.start_delay) if delay == 0]
+        self.start_delay = [max(0, d - 1) for d in self.start_delay]
+        with self._timed("acting"):
+            ctx = contexts([recs[i] for i in live], cfg.context_len, self.num_actions, self.tokenizer)
+            acts = self.agent.act(ctx, temperature=cfg.sample_temperature, generator=self.torch_gen).numpy()
+        with self._timed("env_steps"):
+            steps = [self.envs[i].step(int(a)) for i, a in zip(live, acts, strict=True)]
+            feats, dirs = self.featurize([st[0] for st in steps])
         restarted = []
-        for i, (rec, a, (obs, r, term, trunc, info)) in enumerate(zip(recs, acts, steps, strict=True)):
-            rec.step(int(a), obs, (feats[i], dirs[i]))
+        for j, (i, a, (obs, r, term, trunc, info)) in enumerate(zip(live, acts, steps, strict=True)):
+            rec = recs[i]
+            with self._timed("recording"):  # (with streaming: hands the step to the evaluator's sender)
+                rec.step(int(a), obs, (feats[j], dirs[j]))
             self.env_steps += 1
             self.since_update += 1
             if term or trunc:
-                ok = success_of(info, r, term)  # ground truth: for the metrics (and the oracle) only
-                ep = self._finish(rec, info, ok)
-                ep.meta = {"task": ep.task, "workspace": cfg.workspace, "env_steps": self.env_steps}
-                self.episodes += 1
-                self.recent_success.append(ok)
-                self.evaluator.submit(ep)
-                restarted.append((i, self.envs[i].reset()))
+                ended_at = time.monotonic()
+                with self._timed("submit"):
+                    ok = success_of(info, r, term)  # ground truth: for the metrics (and the oracle) only
+                    ep = self._finish(rec, info, ok)
+                    ep.meta = {"task": ep.task, "workspace": cfg.workspace, "env_steps": self.env_steps}
+                    ep.ended_at = ended_at
+                    self.episodes += 1
+                    self.recent_success.append(ok)
+                    self.evaluator.submit(ep)
+                with self._timed("env_steps"):
+                    restarted.append((i, self.envs[i].reset()))
         if restarted:
-            feats, dirs = self.featurize([obs for _, (obs, _) in restarted])
-            for j, (i, (obs, info)) in enumerate(restarted):
-                recs[i].start(obs, info, (feats[j], dirs[j]))
+            with self._timed("env_steps"):
+                feats, dirs = self.featurize([obs for _, (obs, _) in restarted])
+            with self._timed("recording"):
+                for j, (i, (obs, info)) in enumerate(restarted):
+                    recs[i].start(obs, info, (feats[j], dirs[j]))
 
     def _wait_for_room(self) -> None:
         """`max_in_flight` episodes pending: collection stands still until a result comes back.
@@ -621,7 +737,8 @@ class Trainer:
             self._update(1)
             self.updates_while_waiting += self.updates - before
         else:
-            time.sleep(WAIT_FOR_ROOM_SLEEP_S)
+            with self._timed("waiting"):
+                time.sleep(WAIT_FOR_ROOM_SLEEP_S)
         self.reward_wait_s += time.monotonic() - t0
 
     def _drain(self) -> None:
@@ -629,7 +746,8 @@ class Trainer:
         t0 = time.monotonic()
         self._ingest()
         while self.evaluator.pending() and time.monotonic() - t0 < self.cfg.final_drain_s:
-            time.sleep(DRAIN_POLL_S)
+            with self._timed("final_drain"):
+                time.sleep(DRAIN_POLL_S)
             self._ingest()
         self.reward_wait_s += time.monotonic() - t0
 
@@ -640,6 +758,10 @@ class Trainer:
 
     # -- checkpoints -----------------------------------------------------------------------------
     def save(self) -> Path:
+        with self._timed("checkpoints"):
+            return self._save()
+
+    def _save(self) -> Path:
         path = self.run_dir / "checkpoint.pt"
         state = {
             "agent": self.agent.state_dict(),
@@ -654,6 +776,7 @@ class Trainer:
                 "counts": dict(self.counts),
                 "reward_wait_s": self.reward_wait_s,
                 "since_update": self.since_update,
+                "iteration_slots": self.iteration_slots,
                 "updates_while_waiting": self.updates_while_waiting,
                 "demo_label_s": self.demo_label_s,
                 "elapsed": self.elapsed(),
@@ -703,6 +826,7 @@ class Trainer:
         self.demos_done, self.best_success = c["demos_done"], c["best_success"]
         self.recent_success = list(c["recent_success"])
         self.since_update = c.get("since_update", 0)
+        self.iteration_slots = c.get("iteration_slots", 0)  # (older checkpoints: batched, none used yet)
         self.updates_while_waiting = c.get("updates_while_waiting", 0)
         self.demo_label_s = c.get("demo_label_s", 0.0)
         self.rng.bit_generator.state = state["rng"]
