@@ -3,8 +3,8 @@
 Starts everything on loopback: a Redis, the fake OpenAI-compatible VLM of the tests as its own
 process (L1 s per Stage-1 call, L2 s per Stage-2 call: a *simulated* VLM, sleeping, not a
 model), `alva serve` and W worker slots (`alva worker -n P --threads W/P`); then trains in this
-process (trainer.loop.Trainer, what `alva train` runs) for a bounded wall clock, once with
-streaming and once with one-shot uploads, while a sampler reads the service's `/metrics` and the
+process (trainer.loop.Trainer, what `alva train` runs) for a bounded wall clock per run (with
+streaming, with one-shot uploads), while a sampler reads the service's `/metrics` and the
 evaluator's counters every `--sample-s` seconds. Prints each figure beside its target:
 
 - utilisation: the VLM call duration histogram's sum (`alva_vlm_call_duration_seconds_sum`)
@@ -19,8 +19,13 @@ evaluator's counters every `--sample-s` seconds. Prints each figure beside its t
   W ÷ ((calls − 1) × L1 + L2);
 - where the trainer's time goes (Trainer.time_breakdown).
 
-    python bench/closed_loop.py                    # both modes, 90 s of collection each
-    python bench/closed_loop.py --modes stream --seconds 40
+    python bench/closed_loop.py                    # the four runs below, 45 s of training each
+    python bench/closed_loop.py --runs stream/8/8 upload/0/8 --seconds 30
+
+Each run is MODE/SEGMENTS/UPDATES: `stream` or `upload`, `max_segments_in_flight` (0: no bound),
+and `update_period` (8: the paper's; 0: collection alone, which tells the loop's machinery from
+the learner's CPU on a loaded machine). The default: stream/8/8, stream/9/8, upload/8/8,
+stream/8/0 (W = 8: the bound at W, and at W + 1).
 
 Writes bench/results/closed_loop.json and .md. The CPU is shared (2 cores here, other jobs
 beside it): the figures say so.
@@ -150,7 +155,17 @@ class Sampler:
         return s[0][key] if t < s[0]["t"] else s[-1][key]
 
 
-def run_mode(args, stream: bool, redis_url: str, vlm_url: str, fake_pid: int) -> dict:
+def parse_run(text: str) -> tuple[str, int | None, int]:
+    """`MODE/SEGMENTS/UPDATES`: stream or upload, max_segments_in_flight (0: no bound), update_period."""
+    mode, segments, updates = text.split("/")
+    if mode not in ("stream", "upload"):
+        raise argparse.ArgumentTypeError(f"{text}: the mode is stream or upload")
+    return mode, int(segments) or None, int(updates)
+
+
+def run_mode(args, run: tuple[str, int | None, int], redis_url: str, vlm_url: str, fake_pid: int) -> dict:
+    mode, max_segments, update_period = run
+    stream = mode == "stream"
     from trainer.config import build_config
     from trainer.loop import Trainer
 
@@ -170,7 +185,7 @@ def run_mode(args, stream: bool, redis_url: str, vlm_url: str, fake_pid: int) ->
     settings = [
         f"num_envs={args.num_envs}",
         f"max_in_flight={args.max_in_flight}",
-        f"max_segments_in_flight={json.dumps(args.max_segments_in_flight)}",
+        f"max_segments_in_flight={json.dumps(max_segments)}",
         "demos_per_task=0",  # the closed loop proper: no burst of demonstration labels first
         "learning_starts=500",
         "eval_every_steps=1000000000",  # one evaluation point at the start and one at the end
@@ -179,6 +194,7 @@ def run_mode(args, stream: bool, redis_url: str, vlm_url: str, fake_pid: int) ->
         "cache=false",  # the fake VLM's summaries repeat: cached answers would hide episodes from it
         f"stream={'true' if stream else 'false'}",
         f"segment_length={args.segment_length}",
+        f"update_period={update_period}",
         "final_drain_s=60",
     ]
     cfg = build_config(
@@ -217,7 +233,10 @@ def run_mode(args, stream: bool, redis_url: str, vlm_url: str, fake_pid: int) ->
     l1, l2, w = args.l1, args.l2, args.workers
     latency_p50 = out["reward_latency_p50_s"]
     return {
-        "mode": "stream" if stream else "upload",
+        "mode": mode,
+        "run": f"{mode}, {max_segments or 'no'} segments in flight, {update_period} updates/64 steps",
+        "max_segments_in_flight": max_segments,
+        "update_period": update_period,
         "load_average_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],  # before, after
         "collection_s": round(window, 2),
         "env_steps": out["env_steps"],
@@ -240,6 +259,12 @@ def run_mode(args, stream: bool, redis_url: str, vlm_url: str, fake_pid: int) ->
             statistics.quantiles(trainer.buffer_latencies, n=20)[-1] if len(trainer.buffer_latencies) > 1 else 0, 3
         ),
         "reward_latency_target_s": round(1.2 * (l1 + l2), 3) if stream else None,
+        # what the trainer could feed when it was not held back: its env steps per second of
+        # collection not spent waiting, in segments per second, against the W / L1 the slots take
+        "trainer_feed_segments_per_s": round(
+            out["env_steps"] / max(window - out["time_breakdown_s"]["waiting"], 1e-9) / (args.segment_length - 1), 2
+        ),
+        "slots_take_segments_per_s": round(w / l1, 2),
         "samples": len(inside),
         "samples_with_episodes_waiting": len(waiting),
         "samples_idle_while_waiting": len(idle_waiting),
@@ -260,13 +285,12 @@ def markdown(result: dict) -> str:
         "",
         f"Simulated VLM (the fake OpenAI-compatible server, sleeping L1 = {a['l1']} s per Stage-1 call, "
         f"L2 = {a['l2']} s per Stage-2 call), {a['workers']} worker slots ({a['worker_processes']} processes), "
-        f"`{a['workspace']}`, {a['num_envs']} envs, max_in_flight {a['max_in_flight']}, max_segments_in_flight "
-        f"{a['max_segments_in_flight']}, segment_length "
+        f"`{a['workspace']}`, {a['num_envs']} envs, max_in_flight {a['max_in_flight']} episodes, segment_length "
         f"{a['segment_length']}, {a['seconds']} s of training per mode, no demonstrations, cache off. "
         f"Machine: {result['machine']}; the trainer, the API, the workers, Redis and the fake VLM share it, "
         "with other jobs beside them.",
         "",
-        "| figure | " + " | ".join(r["mode"] for r in result["runs"]) + " | target |",
+        "| figure | " + " | ".join(r["run"] for r in result["runs"]) + " | target |",
         "|---|" + "---|" * len(result["runs"]) + "---|",
     ]
 
@@ -284,6 +308,11 @@ def markdown(result: dict) -> str:
     row("limit W ÷ (calls per episode × L1)", "limit_episodes_per_s", "—")
     row("exact ceiling W ÷ ((calls−1) L1 + L2)", "ceiling_episodes_per_s", "—")
     row("VLM calls per episode", "vlm_calls_per_episode", "—")
+    row(
+        "segments/s the trainer could feed (not waiting)",
+        "trainer_feed_segments_per_s",
+        f"≥ W/L1 = {a['workers'] / l1:g}",
+    )
     row("mean jobs running / queued", "mean_jobs_running", "—")
     row("collection window (s)", "collection_s", "—")
     row("env steps", "env_steps", "—")
@@ -293,7 +322,7 @@ def markdown(result: dict) -> str:
     row("load average (1 min) before, after, on 2 cores", "load_average_1min", "—")
     lines += ["", "Where the trainer's time goes (s of wall clock, `Trainer.time_breakdown`):", ""]
     keys = list(result["runs"][0]["time_breakdown_s"])
-    lines.append("| activity | " + " | ".join(r["mode"] for r in result["runs"]) + " |")
+    lines.append("| activity | " + " | ".join(r["run"] for r in result["runs"]) + " |")
     lines.append("|---|" + "---|" * len(result["runs"]))
     for k in keys:
         lines.append(f"| {k} | " + " | ".join(str(r["time_breakdown_s"].get(k)) for r in result["runs"]) + " |")
@@ -303,37 +332,40 @@ def markdown(result: dict) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--modes", nargs="+", choices=["stream", "upload"], default=["stream", "upload"])
-    parser.add_argument("--seconds", type=float, default=90, help="training wall clock per mode")
+    parser.add_argument(
+        "--runs",
+        nargs="+",
+        type=parse_run,
+        default=[parse_run(r) for r in ("stream/8/8", "stream/9/8", "upload/8/8", "stream/8/0")],
+        help="MODE/SEGMENTS/UPDATES each: stream|upload, max_segments_in_flight (0: no bound), update_period "
+        "(8: the paper's; 0: collection alone, which tells the loop's machinery from the learner's CPU)",
+    )
+    parser.add_argument("--seconds", type=float, default=45, help="training wall clock per run")
     parser.add_argument("--l1", type=float, default=1.0)
     parser.add_argument("--l2", type=float, default=0.2)
     parser.add_argument("--workers", type=int, default=8, help="worker slots W")
     parser.add_argument("--worker-processes", type=int, default=2)
     parser.add_argument("--num-envs", type=int, default=8)
     parser.add_argument("--max-in-flight", type=int, default=16, help="episodes")
-    parser.add_argument(
-        "--max-segments-in-flight", type=int, default=10, help="Stage-1 segments (0: no bound); W + 2 by default"
-    )
     parser.add_argument("--segment-length", type=int, default=10)
     parser.add_argument("--workspace", default="KeyUnlock")
     parser.add_argument("--sample-s", type=float, default=0.5)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "closed_loop")
     args = parser.parse_args()
-    args.max_segments_in_flight = args.max_segments_in_flight or None
 
     redis = EmbeddedRedis(Path(tempfile.mkdtemp()), persist=False).start()
     fake, vlm_url = start_fake_vlm(args.l1, args.l2)
     runs = []
     try:
-        for mode in args.modes:
+        for run in args.runs:
             fake_pid = fake.children[0][1].pid
-            runs.append(run_mode(args, mode == "stream", redis.url, vlm_url, fake_pid))
+            runs.append(run_mode(args, run, redis.url, vlm_url, fake_pid))
             print(json.dumps(runs[-1]), flush=True)
     finally:
         fake.stop()
         redis.stop()
     result = {
-        "args": vars(args) | {"out": str(args.out)},
+        "args": vars(args) | {"out": str(args.out), "runs": ["/".join(map(str, r)) for r in args.runs]},
         "machine": f"{os.cpu_count()} CPU cores ({platform.machine()}), shared with other jobs",
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "vlm": "simulated (alva/testing/fakevlm.py: sleeps L1 / L2, answers '3')",

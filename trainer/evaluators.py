@@ -133,6 +133,7 @@ class _Item:
     segments: int = 0  # Stage-1 segments of its assessment (the segment rule on its length)
     done_segments: int = 0  # of them, known to be finished (from a progress GET)
     checked_at: float = 0.0  # when a progress GET last looked
+    queued_at: list[float] = field(default_factory=list)  # when each segment was queued at the service
 
 
 @dataclass
@@ -150,6 +151,7 @@ class _Stream:
     sent_actions: int = 0  # actions appended so far (frames 0..sent_actions are at the service)
     done_segments: int = 0  # segments known to be finished (from a progress GET)
     checked_at: float = 0.0
+    queued_at: list[float] = field(default_factory=list)  # when each segment was queued at the service
 
 
 class AlvaEvaluator:
@@ -169,12 +171,16 @@ class AlvaEvaluator:
     (smaller batches would only cost requests). A stream the service refuses falls back to the
     one-shot upload.
 
-    `max_segments_in_flight` (None: no bound) bounds the Stage-1 segments handed to the service
-    and not known to be finished; `can_submit()` is False beyond it, which pauses the
-    collector. It keeps the service's queue short (a long queue only delays every reward) while
-    enough work waits to keep its workers busy: about W + 2 for W worker slots. While the bound
-    holds collection back, a *progress* thread GETs (no wait) the assessment with the oldest
-    unconfirmed segment every `progress_poll_s`, to learn which segments finished.
+    `max_segments_in_flight` (None: no bound) bounds the Stage-1 segments at the service and not
+    known to be finished: a running stream's next segment and an upload wait here while it is
+    reached, so the service's queue stays short (a long queue only delays every reward), and
+    what an *ended* episode still needs (its last segment, the close) always goes at once, so
+    it never queues behind work whose reward nobody waits for yet. As much again may wait here,
+    ready to go; beyond that `can_submit()` is False, which pauses the collector. W (the worker
+    slots) keeps them busy with no queue. While the bound is reached, a *progress* thread GETs
+    (no wait) the assessment whose oldest
+    unfinished segment was queued first (the next to finish, first come first served), at most
+    one GET per assessment per `progress_poll_s`, to learn which segments finished.
 
     `reward_mode` (trainer/rewards.py) says what of a `done` result becomes the reward.
     """
@@ -247,7 +253,10 @@ class AlvaEvaluator:
             closing = sum(s.episode is not None for s in self._streams.values())
             if len(self._to_post) + len(self._accepted) + closing >= self.max_in_flight:
                 return False
-            return self.max_segments_in_flight is None or self._segments_in_flight() < self.max_segments_in_flight
+            if self.max_segments_in_flight is None:
+                return True
+            # as much again may wait here, ready to go the moment a segment finishes at the service
+            return self._segments_in_flight() + self._segments_held() < 2 * self.max_segments_in_flight
 
     # -- counting segments (the service's segment rule) ----------------------------------------
     def _segments_of(self, num_actions: int) -> int:
@@ -259,17 +268,30 @@ class AlvaEvaluator:
         return max(0, (sent_actions - 1) // (self.segment_length - 1))
 
     def _segments_in_flight(self) -> int:
-        """Stage-1 segments handed over (or about to be) and not known to be finished; under the lock."""
+        """Stage-1 segments at the service (queued there) and not known to be finished; under the lock."""
+        total = sum(i.segments - i.done_segments for i in self._accepted.values())
+        for stream in self._streams.values():
+            if not stream.failed:
+                total += self._queued_segments(stream.sent_actions) - stream.done_segments
+        return total
+
+    def _segments_held(self) -> int:
+        """Stage-1 segments ready here and not yet at the service (uploads, full stream batches, the
+        rest of ended streams); under the lock."""
         total = sum(i.segments for i in self._to_post)
-        total += sum(i.segments - i.done_segments for i in self._accepted.values())
         for stream in self._streams.values():
             if stream.failed:
                 continue
-            if stream.episode is not None:  # ended: every segment is coming
-                total += self._segments_of(stream.episode.length) - stream.done_segments
+            if stream.episode is not None:
+                total += self._segments_of(stream.episode.length) - self._queued_segments(stream.sent_actions)
             else:
-                total += self._queued_segments(stream.sent_actions) - stream.done_segments
+                waiting = stream.sent_actions + self._actions_waiting(stream)
+                total += self._queued_segments(waiting) - self._queued_segments(stream.sent_actions)
         return total
+
+    def _room_at_service(self) -> bool:
+        """May more Stage-1 work go to the service now (`max_segments_in_flight`)? Under the lock."""
+        return self.max_segments_in_flight is None or self._segments_in_flight() < self.max_segments_in_flight
 
     def submit(self, episode: Episode) -> str:
         self._raise_fatal()
@@ -332,6 +354,7 @@ class AlvaEvaluator:
                 "stream_fallbacks": self._counts["stream_fallbacks"],
                 "step_requests": self._counts["step_requests"],
                 "segments_in_flight": self._segments_in_flight(),
+                "segments_held": self._segments_held(),
                 "progress_gets": self._counts["progress_gets"],
                 # work ready to go and not yet sent: uploads, streams' full segments, closes
                 "ready_to_send": len(self._to_post)
@@ -442,18 +465,24 @@ class AlvaEvaluator:
         while not self._stop.is_set() and not self._fatal:
             with self._lock:
                 bound = self.max_segments_in_flight or 0
-                held = self._segments_in_flight() >= bound
+                held = self._segments_in_flight() >= bound  # collection or sending waits on what finishes
                 candidates: list = [
                     s
                     for s in self._streams.values()
                     if s.id is not None and not s.failed and self._queued_segments(s.sent_actions) > s.done_segments
                 ]
                 candidates += [i for i in self._accepted.values() if i.segments > i.done_segments]
-            if not held or not candidates:
+                now = time.monotonic()
+                fresh = [c for c in candidates if now - c.checked_at >= self.progress_poll_s]
+            if not held or not fresh:
                 self._stop.wait(min(self.progress_poll_s, 0.02))
                 continue
-            target = min(candidates, key=lambda x: x.checked_at)  # round robin, the least recently seen first
-            target.checked_at = time.monotonic()
+            # the service runs segments first come, first served: the one queued longest ago is the
+            # next to finish, so its assessment is the one to ask about
+            target = min(
+                fresh, key=lambda x: x.queued_at[x.done_segments] if len(x.queued_at) > x.done_segments else 0.0
+            )
+            target.checked_at = now
             try:
                 body = self._client.get(target.id, 0, stop=self._stop)
             except AuthError as exc:
@@ -462,11 +491,15 @@ class AlvaEvaluator:
             except (Unreachable, Refused):
                 self._stop.wait(max(self.progress_poll_s, 0.5))  # the watchers count and back off on errors
                 continue
-            finished = sum(seg.get("status") in ("done", "failed") for seg in (body or {}).get("segments") or [])
+            segments = (body or {}).get("segments") or []
+            finished = sum(seg.get("status") in ("done", "failed") for seg in segments)
             with self._lock:
+                room = finished > target.done_segments
                 target.done_segments = max(target.done_segments, finished)
                 self._counts["progress_gets"] += 1
-            self._stop.wait(self.progress_poll_s)
+            if room:
+                self._wake.set()  # the sender may send the next segment
+            self._stop.wait(0.01)  # (each assessment is asked at most once per progress_poll_s)
 
     @staticmethod
     def _encode(item: _Item) -> None:
@@ -477,7 +510,7 @@ class AlvaEvaluator:
     def _post_some(self) -> bool:
         with self._lock:
             item = self._to_post[0] if self._to_post else None
-            full = len(self._accepted) >= self.max_in_flight
+            full = len(self._accepted) >= self.max_in_flight or not self._room_at_service()
         if item is None or full or time.monotonic() < item.next_try:
             return False
         try:
@@ -518,6 +551,7 @@ class AlvaEvaluator:
         with self._lock:
             self._to_post.popleft()
             item.id, item.npz = rid, None
+            item.queued_at = [time.monotonic()] * item.segments
         self._accept(rid, item)
         return True
 
@@ -525,62 +559,97 @@ class AlvaEvaluator:
     def _actions_waiting(stream: _Stream) -> int:
         return sum(action is not None for action, _ in stream.steps)
 
+    def _next_batch(self, stream: _Stream) -> list:
+        """The steps to append now: all of an ended stream's (64 at most a request); of a running
+        one, up to the segment boundaries that the service's room (`max_segments_in_flight`)
+        lets in. Under the lock."""
+        if stream.episode is not None or self.max_segments_in_flight is None:
+            return stream.steps[:64]
+        room = max(1, self.max_segments_in_flight - self._segments_in_flight())
+        # segment m is queued once action (segment_length - 1) * (m + 1) + 1 is there
+        step = self.segment_length - 1
+        upto = step * (self._queued_segments(stream.sent_actions) + room) + 1 - stream.sent_actions
+        batch, actions = [], 0
+        for entry in stream.steps[:64]:
+            if entry[0] is not None:
+                if actions == upto:
+                    break
+                actions += 1
+            batch.append(entry)
+        return batch
+
     def _batch_ready(self, stream: _Stream) -> bool:
         """Would appending the waiting steps let the service queue one more segment?"""
         sent = stream.sent_actions
         return self._queued_segments(sent + self._actions_waiting(stream)) > self._queued_segments(sent)
 
     def _stream_some(self) -> bool:
-        """One request for each stream with work to do: open, append a segment's steps, or close."""
+        """The streams' requests: every ended stream's rest and close first (its reward waits on
+        them), then one request of a running stream (open, or append a segment's steps, while the
+        service has room); the sender calls again at once, so an episode that ends meanwhile
+        goes next."""
         with self._lock:
             now = time.monotonic()
-            todo = []
-            for t, s in self._streams.items():
-                if now < s.next_try:
-                    continue
-                if s.failed:  # refused: its episode goes as one upload when it ends (submit)
-                    continue
-                if s.id is None or s.episode is not None or (s.steps and self._batch_ready(s)):
-                    todo.append((t, s))
+            ready = [(t, s) for t, s in self._streams.items() if now >= s.next_try and not s.failed]
+            ended = [(t, s) for t, s in ready if s.episode is not None and s.id is not None]
+            running = [
+                (t, s)
+                for t, s in ready
+                if s.episode is None or s.id is None  # (an ended stream not yet opened opens first)
+            ]
         busy = False
-        for token, stream in todo:
-            try:
-                if stream.id is None:
-                    stream.id = self._client.open_stream(stream.mission, self.options, idempotency_key=stream.key)["id"]
-                elif stream.steps:
-                    with self._lock:
-                        batch = stream.steps[:64]
-                    self._client.append_steps(stream.id, [f for _, f in batch], [a for a, _ in batch if a is not None])
-                    with self._lock:
-                        del stream.steps[: len(batch)]
-                        stream.sent_actions += sum(a is not None for a, _ in batch)
-                        self._counts["step_requests"] += 1
-                elif stream.episode is not None:
-                    self._client.close_stream(stream.id)
-                    with self._lock:
-                        self._streams.pop(token, None)
-                        self._counts["streamed"] += 1
-                    item = _Item(stream.episode, None, time.monotonic(), id=stream.id)
-                    item.segments = self._segments_of(stream.episode.length)
-                    item.done_segments = stream.done_segments
-                    self._accept(stream.id, item)
-                else:
-                    continue
-            except AuthError as exc:
-                self._refused_key(exc)
-                return False
-            except Refused as exc:
-                self._fall_back(token, stream, str(exc))
+        for token, stream in ended:
+            while token in self._streams and not stream.failed and time.monotonic() >= stream.next_try:
+                if not self._stream_request(token, stream):
+                    break
                 busy = True
-                continue
-            except Unreachable as exc:  # includes 429: too many open streams, retry after Retry-After
-                log.warning("stream request failed (%s); retrying", exc)
-                stream.attempts += 1
-                stream.next_try = time.monotonic() + self._backoff(stream.attempts, exc.retry_after)
-                continue
-            busy = True
-            stream.attempts = 0
+        for token, stream in running:  # the oldest first: with staggered starts, the next to end
+            with self._lock:
+                due = stream.id is None or (stream.steps and self._batch_ready(stream) and self._room_at_service())
+            if due:
+                return self._stream_request(token, stream) or busy
         return busy
+
+    def _stream_request(self, token: int, stream: _Stream) -> bool:
+        """One request for a stream: open it, append its next steps, or close it. False when it failed."""
+        try:
+            if stream.id is None:
+                stream.id = self._client.open_stream(stream.mission, self.options, idempotency_key=stream.key)["id"]
+            elif stream.steps:
+                with self._lock:
+                    batch = self._next_batch(stream)
+                self._client.append_steps(stream.id, [f for _, f in batch], [a for a, _ in batch if a is not None])
+                with self._lock:
+                    del stream.steps[: len(batch)]
+                    stream.sent_actions += sum(a is not None for a, _ in batch)
+                    queued = self._queued_segments(stream.sent_actions)
+                    stream.queued_at += [time.monotonic()] * (queued - len(stream.queued_at))
+                    self._counts["step_requests"] += 1
+            elif stream.episode is not None:
+                self._client.close_stream(stream.id)
+                with self._lock:
+                    self._streams.pop(token, None)
+                    self._counts["streamed"] += 1
+                item = _Item(stream.episode, None, time.monotonic(), id=stream.id)
+                item.segments = self._segments_of(stream.episode.length)
+                item.done_segments = stream.done_segments
+                item.queued_at = stream.queued_at + [item.submitted_at] * (item.segments - len(stream.queued_at))
+                self._accept(stream.id, item)
+            else:
+                return False
+        except AuthError as exc:
+            self._refused_key(exc)
+            return False
+        except Refused as exc:
+            self._fall_back(token, stream, str(exc))
+            return True
+        except Unreachable as exc:  # includes 429: too many open streams, retry after Retry-After
+            log.warning("stream request failed (%s); retrying", exc)
+            stream.attempts += 1
+            stream.next_try = time.monotonic() + self._backoff(stream.attempts, exc.retry_after)
+            return False
+        stream.attempts = 0
+        return True
 
     def _fall_back(self, token: int, stream: _Stream, why: str) -> None:
         """The service refused the stream: its episode goes as one upload when it is submitted."""

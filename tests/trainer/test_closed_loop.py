@@ -26,6 +26,11 @@ class StreamingService:
         self.gets = 0
         self.lock = threading.Lock()
 
+    def sent(self) -> int:
+        """Actions appended so far."""
+        with self.lock:
+            return sum(actions for _, actions in self.appends)
+
     def __call__(self, request: httpx.Request) -> httpx.Response:
         path = request.url.path
         with self.lock:
@@ -85,34 +90,49 @@ def test_steps_go_one_segment_at_a_time_when_the_next_segment_can_start():
         ev.close()
 
 
-def test_segments_in_flight_bound_collection_until_the_service_reports_them_done():
+def test_segments_wait_here_while_the_service_holds_the_bound_and_an_ended_episode_never_does():
     svc = StreamingService()
     ev = streaming_evaluator(svc, max_segments_in_flight=2)
     frame = np.zeros((8, 8, 3), np.uint8)
     token = ev.stream_start("go to the key", frame)
     try:
         assert wait_for(lambda: ev._streams[token].id is not None)
-        for _ in range(19):  # frames 0..19: segments 0 and 1 queued at the service
+        for _ in range(19):  # frames 0..19: segments 0 and 1 queued at the service (the bound)
             ev.stream_step(token, "MoveAhead", frame)
         assert wait_for(lambda: ev.stats()["segments_in_flight"] == 2)
-        assert not ev.can_submit()  # the collector pauses
-        assert wait_for(lambda: svc.gets >= 1)  # and the progress thread asks what finished
-        svc.done_segments = 1
-        assert wait_for(ev.can_submit)
-        assert ev.stats()["segments_in_flight"] == 1 and ev.stats()["progress_gets"] >= 1
+        for _ in range(9):  # segment 2 is ready here and waits: the service holds the bound
+            ev.stream_step(token, "MoveAhead", frame)
+        time.sleep(0.1)
+        assert svc.sent() == 19 and ev.stats()["segments_held"] == 1 and ev.can_submit()
+        for _ in range(9):  # as much again waits here: then the collector pauses
+            ev.stream_step(token, "MoveAhead", frame)
+        assert ev.stats()["segments_held"] == 2 and not ev.can_submit()
+        assert wait_for(lambda: svc.gets >= 1)  # the progress thread asks what finished
+        svc.done_segments = 1  # one finished: one more segment goes, the collector goes on
+        assert wait_for(lambda: svc.sent() == 28)
+        assert wait_for(ev.can_submit) and ev.stats()["segments_in_flight"] == 2
+        assert ev.stats()["progress_gets"] >= 1
+
+        ended = episode(0, T=40)  # the episode ends: its rest and the close go despite the bound
+        ended.stream = token
+        ev.submit(ended)
+        assert wait_for(lambda: token not in ev._streams)
+        assert svc.sent() == 37
     finally:
         ev.close()
 
 
-def test_an_upload_counts_all_its_segments_until_its_result():
+def test_an_upload_waits_while_the_service_holds_the_bound():
     gate = threading.Event()
+    posts = []
 
     def service(request):
         if request.method == "POST":
-            return httpx.Response(202, json={"id": "u1", "status": "queued"})
+            posts.append(1)
+            return httpx.Response(202, json={"id": f"u{len(posts)}", "status": "queued"})
         if gate.is_set():
-            return httpx.Response(200, json={"id": "u1", "status": "done", "score": 2, "segments": []})
-        return httpx.Response(200, json={"id": "u1", "status": "running", "segments": []})
+            return httpx.Response(200, json={"status": "done", "score": 2, "segments": []})
+        return httpx.Response(200, json={"status": "running", "segments": []})
 
     ev = AlvaEvaluator(
         "http://alva.test",
@@ -125,9 +145,14 @@ def test_an_upload_counts_all_its_segments_until_its_result():
     )
     try:
         ev.submit(episode(0, T=40))  # frames 0..40: 5 segments of 10 frames
-        assert ev.stats()["segments_in_flight"] == 5 and not ev.can_submit()
+        assert wait_for(lambda: ev.stats()["segments_in_flight"] == 5)
+        ev.submit(episode(1, T=40))
+        time.sleep(0.1)
+        assert len(posts) == 1 and ev.stats()["segments_held"] == 5 and not ev.can_submit()
         gate.set()
-        assert wait_for(lambda: len(ev.poll()) == 1)
+        assert wait_for(lambda: len(posts) == 2)
+        results = []
+        assert wait_for(lambda: len(results.__iadd__(ev.poll()) or results) == 2)
         assert ev.stats()["segments_in_flight"] == 0 and ev.can_submit()
     finally:
         ev.close()

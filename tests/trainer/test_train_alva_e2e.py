@@ -32,8 +32,9 @@ SMALL = [
     "poll_wait_s=1",
     "final_drain_s=60",
     "segment_length=6",
-    "cache=false",
-]  # the fake VLM's summaries repeat, so cached answers would hide episodes from it
+    "cache=false",  # the fake VLM's summaries repeat, so cached answers would hide episodes from it
+    "stagger_starts=false",  # every env from step 0: the episode counts below are whole numbers of episodes
+]
 
 
 def test_trainer_against_the_service_with_a_fake_vlm(alva_stack, fake_vlm, tmp_path):
