@@ -19,13 +19,15 @@ evaluator's counters every `--sample-s` seconds. Prints each figure beside its t
   W ÷ ((calls − 1) × L1 + L2);
 - where the trainer's time goes (Trainer.time_breakdown).
 
-    python bench/closed_loop.py                    # the four runs below, 45 s of training each
+    python bench/closed_loop.py                    # the five runs below, 45 s of training each
     python bench/closed_loop.py --runs stream/8/8 upload/0/8 --seconds 30
 
 Each run is MODE/SEGMENTS/UPDATES: `stream` or `upload`, `max_segments_in_flight` (0: no bound),
 and `update_period` (8: the paper's; 0: collection alone, which tells the loop's machinery from
-the learner's CPU on a loaded machine). The default: stream/8/8, stream/9/8, upload/8/8,
-stream/8/0 (W = 8: the bound at W, and at W + 1).
+the learner's CPU on a loaded machine), and `/batched` for the loop as it was before (no bound,
+all of an iteration's updates at its end, every env from step 0). The default:
+stream/0/8/batched, stream/8/8, stream/9/8, upload/8/8, stream/8/0 (W = 8: the bound at W and
+at W + 1).
 
 Writes bench/results/closed_loop.json and .md. The CPU is shared (2 cores here, other jobs
 beside it): the figures say so.
@@ -155,16 +157,17 @@ class Sampler:
         return s[0][key] if t < s[0]["t"] else s[-1][key]
 
 
-def parse_run(text: str) -> tuple[str, int | None, int]:
-    """`MODE/SEGMENTS/UPDATES`: stream or upload, max_segments_in_flight (0: no bound), update_period."""
-    mode, segments, updates = text.split("/")
-    if mode not in ("stream", "upload"):
-        raise argparse.ArgumentTypeError(f"{text}: the mode is stream or upload")
-    return mode, int(segments) or None, int(updates)
+def parse_run(text: str) -> tuple[str, int | None, int, bool]:
+    """`MODE/SEGMENTS/UPDATES[/batched]`: stream or upload, max_segments_in_flight (0: no bound),
+    update_period, and `batched`: the loop as it was (batched updates, every env from step 0)."""
+    mode, segments, updates, *rest = text.split("/")
+    if mode not in ("stream", "upload") or rest not in ([], ["batched"]):
+        raise argparse.ArgumentTypeError(f"{text}: MODE/SEGMENTS/UPDATES[/batched], MODE stream or upload")
+    return mode, int(segments) or None, int(updates), bool(rest)
 
 
-def run_mode(args, run: tuple[str, int | None, int], redis_url: str, vlm_url: str, fake_pid: int) -> dict:
-    mode, max_segments, update_period = run
+def run_mode(args, run: tuple[str, int | None, int, bool], redis_url: str, vlm_url: str, fake_pid: int) -> dict:
+    mode, max_segments, update_period, batched = run
     stream = mode == "stream"
     from trainer.config import build_config
     from trainer.loop import Trainer
@@ -195,6 +198,8 @@ def run_mode(args, run: tuple[str, int | None, int], redis_url: str, vlm_url: st
         f"stream={'true' if stream else 'false'}",
         f"segment_length={args.segment_length}",
         f"update_period={update_period}",
+        f"update_schedule={'batched' if batched else 'spread'}",
+        f"stagger_starts={'false' if batched else 'true'}",
         "final_drain_s=60",
     ]
     cfg = build_config(
@@ -234,7 +239,8 @@ def run_mode(args, run: tuple[str, int | None, int], redis_url: str, vlm_url: st
     latency_p50 = out["reward_latency_p50_s"]
     return {
         "mode": mode,
-        "run": f"{mode}, {max_segments or 'no'} segments in flight, {update_period} updates/64 steps",
+        "run": f"{mode}, {max_segments or 'no'} segments bound, {update_period} updates/64 steps"
+        + (", batched, unstaggered" if batched else ""),
         "max_segments_in_flight": max_segments,
         "update_period": update_period,
         "load_average_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],  # before, after
@@ -336,7 +342,7 @@ def main() -> None:
         "--runs",
         nargs="+",
         type=parse_run,
-        default=[parse_run(r) for r in ("stream/8/8", "stream/9/8", "upload/8/8", "stream/8/0")],
+        default=[parse_run(r) for r in ("stream/0/8/batched", "stream/8/8", "stream/9/8", "upload/8/8", "stream/8/0")],
         help="MODE/SEGMENTS/UPDATES each: stream|upload, max_segments_in_flight (0: no bound), update_period "
         "(8: the paper's; 0: collection alone, which tells the loop's machinery from the learner's CPU)",
     )
@@ -365,7 +371,8 @@ def main() -> None:
         fake.stop()
         redis.stop()
     result = {
-        "args": vars(args) | {"out": str(args.out), "runs": ["/".join(map(str, r)) for r in args.runs]},
+        "args": vars(args)
+        | {"out": str(args.out), "runs": [r[:3] + (("batched",) if r[3] else ()) for r in args.runs]},
         "machine": f"{os.cpu_count()} CPU cores ({platform.machine()}), shared with other jobs",
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "vlm": "simulated (alva/testing/fakevlm.py: sleeps L1 / L2, answers '3')",

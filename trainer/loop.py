@@ -290,6 +290,8 @@ class Trainer:
         self.since_update = 0  # env steps into the current training iteration
         self.iteration_slots = 0  # update slots of this iteration used (taken, or skipped before learning_starts)
         self.start_delay = [0] * cfg.num_envs  # vector steps each env still sits out (stagger_starts)
+        self.prepaid = 0  # scheduled gradient steps taken ahead, while collection waited (0 or 1)
+        self.updates_prepaid = 0
         self.updates_while_waiting = 0  # only with train_while_waiting
         self.demo_label_s = 0.0  # wall clock spent waiting for the demonstrations' labels
         self.episodes = 0
@@ -651,11 +653,27 @@ class Trainer:
             owed = target - self.iteration_slots
             if owed > 0:
                 self.iteration_slots += owed
-                self._update(owed)
+                paid, self.prepaid = min(owed, self.prepaid), max(0, self.prepaid - owed)
+                self._update(owed - paid)
             if self.since_update < cfg.iteration_env_steps:
                 return
             self.since_update -= cfg.iteration_env_steps
             self.iteration_slots = 0
+
+    def _prepay_update(self) -> bool:
+        """Take the next vector step's scheduled gradient step now (see _wait_for_room)."""
+        cfg = self.cfg
+        live = sum(d == 0 for d in self.start_delay)
+        if cfg.update_schedule != "spread" or self.prepaid or self.env_steps + live > cfg.total_env_steps:
+            return False
+        into = min(self.since_update + live, cfg.iteration_env_steps)
+        if into * cfg.update_period // cfg.iteration_env_steps <= self.iteration_slots:
+            return False  # the next vector step owes none
+        before = self.updates
+        self._update(1)
+        self.prepaid = self.updates - before
+        self.updates_prepaid += self.prepaid
+        return bool(self.prepaid)
 
     def _summary(self) -> dict:
         return {
@@ -665,6 +683,7 @@ class Trainer:
             "env_steps": self.env_steps,
             "updates": self.updates,
             "updates_while_waiting": self.updates_while_waiting,
+            "updates_prepaid": self.updates_prepaid,  # of `updates`: scheduled ones taken during a wait
             "stored": self.counts["stored"],
             "invalid": self.counts["invalid"],
             "failed": self.counts["failed"],
@@ -728,14 +747,19 @@ class Trainer:
     def _wait_for_room(self) -> None:
         """`max_in_flight` episodes pending: collection stands still until a result comes back.
 
-        No gradient step is taken here (the update schedule is in env steps, the same for every
-        evaluator), unless `train_while_waiting` is set.
+        No extra gradient step is taken here (the update schedule is in env steps, the same for
+        every evaluator), unless `train_while_waiting` is set. With the spread schedule, the one
+        gradient step the next vector step will owe is taken now instead of then (`prepaid`, at
+        most one ahead, never past `total_env_steps`): the same steps at the same env-step
+        count, but the wait absorbs the learner's time instead of the collection.
         """
         t0 = time.monotonic()
         if self.cfg.train_while_waiting and self.buffer.num_transitions >= max(self.cfg.learning_starts, 1):
             before = self.updates
             self._update(1)
             self.updates_while_waiting += self.updates - before
+        elif self._prepay_update():
+            pass
         else:
             with self._timed("waiting"):
                 time.sleep(WAIT_FOR_ROOM_SLEEP_S)
@@ -777,6 +801,7 @@ class Trainer:
                 "reward_wait_s": self.reward_wait_s,
                 "since_update": self.since_update,
                 "iteration_slots": self.iteration_slots,
+                "prepaid": self.prepaid,
                 "updates_while_waiting": self.updates_while_waiting,
                 "demo_label_s": self.demo_label_s,
                 "elapsed": self.elapsed(),
@@ -827,6 +852,7 @@ class Trainer:
         self.recent_success = list(c["recent_success"])
         self.since_update = c.get("since_update", 0)
         self.iteration_slots = c.get("iteration_slots", 0)  # (older checkpoints: batched, none used yet)
+        self.prepaid = c.get("prepaid", 0)
         self.updates_while_waiting = c.get("updates_while_waiting", 0)
         self.demo_label_s = c.get("demo_label_s", 0.0)
         self.rng.bit_generator.state = state["rng"]

@@ -189,6 +189,16 @@ def test_spread_updates_one_per_vector_step_and_exactly_update_period_per_iterat
             trainer._scheduled_updates()
             counts.append(trainer.updates)
         assert counts == list(range(1, 17))  # one gradient step after each vector step of 8 env steps
+        # while collection waits, the next vector step's step is taken ahead: once, not twice
+        trainer._wait_for_room()
+        trainer._wait_for_room()
+        assert (trainer.updates, trainer.prepaid, trainer.updates_prepaid) == (17, 1, 1)
+        trainer._collect_step(recs)
+        trainer._scheduled_updates()
+        assert (trainer.updates, trainer.prepaid) == (17, 0)  # that step owed it and found it paid
+        trainer._collect_step(recs)
+        trainer._scheduled_updates()
+        assert trainer.updates == 18 and trainer.since_update == 8 * 18 - 128
     finally:
         trainer.close()
 
