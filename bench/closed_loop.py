@@ -247,6 +247,7 @@ def run_mode(args, run: tuple[str, int | None, int, bool], redis_url: str, vlm_u
         "collection_s": round(window, 2),
         "env_steps": out["env_steps"],
         "updates": out["updates"],
+        "updates_prepaid": out["updates_prepaid"],
         "episodes": trainer.episodes,
         "stored": out["stored"],
         "invalid": out["invalid"],
@@ -323,6 +324,7 @@ def markdown(result: dict) -> str:
     row("collection window (s)", "collection_s", "—")
     row("env steps", "env_steps", "—")
     row("gradient steps", "updates", "—")
+    row("of them taken while collection waited (prepaid)", "updates_prepaid", "—")
     row("CPU cores used: service (API, workers, Redis, fake VLM)", "cpu_cores_used_by_service", "—")
     row("CPU cores used: trainer", "cpu_cores_used_by_trainer", "—")
     row("load average (1 min) before, after, on 2 cores", "load_average_1min", "—")

@@ -60,7 +60,9 @@ class TrainConfig(IQLConfig):
     total_env_steps: int = 200_000  # stop after this many training env steps (paper: 500k, 800k hardest)
     time_budget_s: float | None = None  # stop (and evaluate) once this much wall clock is spent
     num_envs: int = 8  # envs stepped in lock-step, one batched policy call per step
-    stagger_starts: bool = True  # env i starts after i/num_envs of the step limit, so episodes end one at a time
+    # env i starts after i/num_envs of the step limit, so that episodes end one at a time (a steady
+    # flow to a service of bounded concurrency); None: on for the alva evaluator, off for the others
+    stagger_starts: bool | None = None
     torch_threads: int = 1  # torch.set_num_threads
     progress: bool = True  # a tqdm bar on stderr
 

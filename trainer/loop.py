@@ -596,7 +596,8 @@ class Trainer:
         for i, (rec, (obs, info)) in enumerate(zip(recs, starts, strict=True)):
             rec.start(obs, info, (feats[i], dirs[i]))
         limit = self._episode_limit()
-        if self.cfg.stagger_starts and limit and len(self.envs) > 1:
+        stagger = self.cfg.stagger_starts if self.cfg.stagger_starts is not None else self.cfg.evaluator == "alva"
+        if stagger and limit and len(self.envs) > 1:
             # env i sits out its first i * limit / num_envs vector steps, so that episodes cut at the
             # step limit end one after another rather than all at once: the evaluator then gets a
             # steady flow of episodes (and, streamed, of segments) instead of bursts

@@ -221,7 +221,7 @@ def test_batched_updates_at_the_iteration_end(tmp_path):
 
 
 def test_staggered_starts_spread_the_episode_ends(tmp_path):
-    trainer = small_trainer(tmp_path, "demos_per_task=0")
+    trainer = small_trainer(tmp_path, "demos_per_task=0", "stagger_starts=true")  # (the alva evaluator's default)
     try:
         recs = trainer._start_episodes()
         assert trainer.start_delay == [0, 6, 12, 18, 24, 30, 36, 42]  # KeyUnlock's limit is 48 steps
@@ -235,7 +235,7 @@ def test_staggered_starts_spread_the_episode_ends(tmp_path):
         assert trainer.env_steps == sum(48 + 42 - d for d in [0, 6, 12, 18, 24, 30, 36, 42])
     finally:
         trainer.close()
-    unstaggered = small_trainer(tmp_path / "b", "demos_per_task=0", "stagger_starts=false")
+    unstaggered = small_trainer(tmp_path / "b", "demos_per_task=0")  # the oracle's default: no stagger
     try:
         unstaggered._start_episodes()
         assert unstaggered.start_delay == [0] * 8

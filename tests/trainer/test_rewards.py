@@ -188,7 +188,7 @@ def test_the_cli_refuses_bad_reward_settings_with_exit_2(args, message, tmp_path
 
 def test_demonstration_free_learning_runs_and_is_reported(tmp_path):
     run = tmp_path / "no-demos"
-    args = ["--evaluator", "oracle", "--workspace", "GoToPickup", "--steps", "160", "--demos-per-task", "0"]
+    args = ["--evaluator", "oracle", "--workspace", "GoToPickup", "--steps", "96", "--demos-per-task", "0"]
     args += ["--run-dir", str(run), "--no-progress", "--set", "num_envs=4", "--set", "learning_starts=20"]
     args += ["--set", "iteration_env_steps=16", "--set", "update_period=1", "--set", "batch_size=16"]
     args += ["--set", 'env_kwargs={"max_steps": 12}', "--set", "eval_every_steps=1000"]

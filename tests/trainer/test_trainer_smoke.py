@@ -139,7 +139,6 @@ def test_generic_rgb_env_trains_with_the_cnn_encoder(tmp_path):
             "progress=false",
             'env_kwargs={"max_steps": 10}',
             "eval_episodes_per_task=1",
-            "stagger_starts=false",  # every env from step 0, so 60 steps are 6 whole episodes
         ],
         workspace="test/RGBOnly-v0",
         total_env_steps=60,
