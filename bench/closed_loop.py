@@ -26,8 +26,8 @@ Each run is MODE/SEGMENTS/UPDATES: `stream` or `upload`, `max_segments_in_flight
 and `update_period` (8: the paper's; 0: collection alone, which tells the loop's machinery from
 the learner's CPU on a loaded machine), and `/batched` for the loop as it was before (no bound,
 all of an iteration's updates at its end, every env from step 0). The default:
-stream/0/8/batched, stream/8/8, stream/9/8, upload/8/8, stream/8/0 (W = 8: the bound at W and
-at W + 1).
+stream/0/8/batched, stream/8/8, stream/9/8, upload/16/8, stream/8/0 (W = 8: streamed, the bound
+at W and at W + 1; an upload brings a whole episode's segments at once, so 2W).
 
 Writes bench/results/closed_loop.json and .md. The CPU is shared (2 cores here, other jobs
 beside it): the figures say so.
@@ -344,7 +344,7 @@ def main() -> None:
         "--runs",
         nargs="+",
         type=parse_run,
-        default=[parse_run(r) for r in ("stream/0/8/batched", "stream/8/8", "stream/9/8", "upload/8/8", "stream/8/0")],
+        default=[parse_run(r) for r in ("stream/0/8/batched", "stream/8/8", "stream/9/8", "upload/16/8", "stream/8/0")],
         help="MODE/SEGMENTS/UPDATES each: stream|upload, max_segments_in_flight (0: no bound), update_period "
         "(8: the paper's; 0: collection alone, which tells the loop's machinery from the learner's CPU)",
     )
