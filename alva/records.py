@@ -14,6 +14,10 @@ The hashes:
   that expired idle, `expired`.
 - segment `{p}:a:{id}:seg:{k}`: `status`, `started_at`, `image_format`, and once done `summary`,
   `latency_s`, `cached`, `finished_at`; once failed `error`.
+- progress `{p}:a:{id}:progress` (`options.progress`): field k (the prefix length, 1-based) →
+  JSON `{"score", "response"}` of Stage 2 on segments 1..k, written once (HSETNX); whoever scores
+  a prefix first holds `{p}:a:{id}:progress:{k}:claim` (SET NX with a lease), so a prefix is
+  asked once, and a killed worker's claim lapses for the next to take.
 - comparison `{p}:c:{id}`: `meta` (JSON), `status` (queued → running → done | invalid | failed),
   `provider`, `model`, `prompt_version`, `result` (JSON, once final).
 - `{p}:stats:final`: assessments by final status; `{p}:vlm`: worker name → "provider:model".
@@ -23,6 +27,11 @@ all of them (allow_failure, so a failed segment ends the assessment `failed`); a
 one job on the Stage-2 queue. Every job carries the same `Retry` (a job whose worker died or
 handed it back runs again; the failure callbacks cancel the retry for any other error) and the
 data TTL, RQ's own per-job keys included (see `defer_on_new_parents`).
+
+With `options.mode: "one-stage"` (the one-stage baseline) the graph has the same shape and job
+ids, other functions: each segment's job only builds and stores its composite (no VLM call), and
+the job that depends on all of them makes the one VLM call that sees every composite
+(worker/one_stage.py). A segment then ends `done` with no summary.
 """
 
 from __future__ import annotations
@@ -40,6 +49,7 @@ from rq.serializers import JSONSerializer
 from alva.segments import Segment
 from alva.settings import Settings
 from alva.store import Keys, utcnow
+from prompts import DEFAULT_VARIANT
 
 OPEN = "open"
 
@@ -48,6 +58,10 @@ STAGE1_FUNC = "worker.jobs.summarise_segment"
 STAGE2_FUNC = "worker.jobs.score_assessment"
 STAGE1_FAILURE = "worker.jobs.on_segment_failure"
 STAGE2_FAILURE = "worker.jobs.on_stage2_failure"
+ONE_STAGE = "one-stage"  # options.mode of the one-stage baseline; "two-stage" is the paper's
+COMPOSE_FUNC = "worker.one_stage.compose_segment"
+ONE_STAGE_FUNC = "worker.one_stage.judge_trajectory"
+ONE_STAGE_FAILURE = "worker.one_stage.on_one_stage_failure"
 COMPARE_FUNC = "worker.compare.compare_pair"
 COMPARE_FAILURE = "worker.compare.on_compare_failure"
 
@@ -87,28 +101,35 @@ def _job_args(redis: Redis, settings: Settings) -> dict:
     }
 
 
-def stage1_job(redis: Redis, settings: Settings, aid: str, segment: Segment) -> Job:
+def _one_stage(meta: dict) -> bool:
+    return meta["options"].get("mode") == ONE_STAGE
+
+
+def stage1_job(redis: Redis, settings: Settings, aid: str, segment: Segment, one_stage: bool = False) -> Job:
     keys = Keys(settings.key_prefix)
     return Job.create(
-        STAGE1_FUNC,
+        COMPOSE_FUNC if one_stage else STAGE1_FUNC,
         args=[aid, segment.index],
         id=keys.stage1_job_id(aid, segment.index),
-        description=f"stage 1 of {aid}: segment {segment.index} (frames {segment.frame_start}-{segment.frame_end})",
+        description=f"{'composite' if one_stage else 'stage 1'} of {aid}: segment {segment.index} "
+        f"(frames {segment.frame_start}-{segment.frame_end})",
         on_failure=Callback(STAGE1_FAILURE),
         **_job_args(redis, settings),
     )
 
 
-def stage2_job(redis: Redis, settings: Settings, aid: str, num_segments: int) -> Job:
+def stage2_job(redis: Redis, settings: Settings, aid: str, num_segments: int, one_stage: bool = False) -> Job:
     keys = Keys(settings.key_prefix)
     stage1_ids = [keys.stage1_job_id(aid, k) for k in range(num_segments)]
     return Job.create(
-        STAGE2_FUNC,
+        ONE_STAGE_FUNC if one_stage else STAGE2_FUNC,
         args=[aid, stage1_ids],
         id=keys.stage2_job_id(aid),
-        description=f"stage 2 of {aid}: score {num_segments} summaries",
+        description=f"one-stage call of {aid}: {num_segments} composites"
+        if one_stage
+        else f"stage 2 of {aid}: score {num_segments} summaries",
         depends_on=Dependency(jobs=stage1_ids, allow_failure=True),
-        on_failure=Callback(STAGE2_FAILURE),
+        on_failure=Callback(ONE_STAGE_FAILURE if one_stage else STAGE2_FAILURE),
         origin=keys.stage2_queue,
         **_job_args(redis, settings),
     )
@@ -182,9 +203,10 @@ def write_assessment(
     pipe.rpush(keys.frames(aid), *encoded)
     pipe.expire(keys.assessment(aid), ttl)
     pipe.expire(keys.frames(aid), ttl)
-    defer_on_new_parents(pipe, stage2_job(redis, settings, aid, len(segments)), stage2)
+    one_stage = _one_stage(meta)
+    defer_on_new_parents(pipe, stage2_job(redis, settings, aid, len(segments), one_stage), stage2)
     for segment in segments:
-        stage1.enqueue_job(stage1_job(redis, settings, aid, segment), pipeline=pipe)
+        stage1.enqueue_job(stage1_job(redis, settings, aid, segment, one_stage), pipeline=pipe)
 
 
 def read_meta(redis: Redis, keys: Keys, aid: str) -> dict | None:
@@ -223,8 +245,9 @@ async def load_assessment(async_redis, keys: Keys, aid: str) -> dict | None:
     async with async_redis.pipeline(transaction=False) as pipe:
         for k in range(num_segments):
             pipe.hgetall(keys.segment(aid, k))
-        segments = await pipe.execute()
-    return assemble(record, segments)
+        pipe.hgetall(keys.progress(aid))
+        *segments, progress = await pipe.execute()
+    return assemble(record, segments, progress)
 
 
 async def load_segment_image(async_redis, keys: Keys, aid: str, index: int) -> tuple[int | None, bytes | None, str]:
@@ -240,8 +263,24 @@ async def load_segment_image(async_redis, keys: Keys, aid: str, index: int) -> t
     return num_segments, image, "image/png" if fmt == b"png" else "image/jpeg"
 
 
-def assemble(assessment_hash: dict, segment_hashes: list[dict]) -> dict[str, Any]:
-    """The public JSON of an assessment (the GET /assess/{id} body) from its raw Redis hashes."""
+# The result fields of the Stage-2 options (worker/stage2.py), null when their option is off.
+OPTION_FIELDS = (
+    "votes",
+    "agreement",
+    "distribution",
+    "distribution_error",
+    "expected_score",
+    "progress",
+    "localisation",
+    "influence",
+)
+
+
+def assemble(assessment_hash: dict, segment_hashes: list[dict], progress_hash: dict | None = None) -> dict[str, Any]:
+    """The public JSON of an assessment (the GET /assess/{id} body) from its raw Redis hashes.
+
+    Before the result is final, `progress` shows the prefix scores known so far (segments 1..k
+    for each k scored in a row from the first): a stream's grows as its segments complete."""
     a = _decode_hash(assessment_hash)
     meta = json.loads(a["meta"])
     result = json.loads(a["result"]) if a.get("result") else {}
@@ -272,6 +311,7 @@ def assemble(assessment_hash: dict, segment_hashes: list[dict]) -> dict[str, Any
         "provider": result.get("provider") or a.get("provider"),
         "model": result.get("model") or a.get("model"),
         "prompt_version": result.get("prompt_version") or a.get("prompt_version"),
+        "prompt_variant": meta["options"].get("prompt_variant", DEFAULT_VARIANT),
         "instruction": meta["instruction"],
         "num_frames": meta["num_frames"],
         "num_actions": len(meta["actions"]),
@@ -279,7 +319,18 @@ def assemble(assessment_hash: dict, segment_hashes: list[dict]) -> dict[str, Any
         "metadata": meta.get("metadata"),
         "created_at": meta["created_at"],
         "finished_at": result.get("finished_at"),
-    }
+        **{name: result.get(name) for name in OPTION_FIELDS},
+    } | _running_progress(meta, result, progress_hash)
+
+
+def _running_progress(meta: dict, result: dict, progress_hash: dict | None) -> dict:
+    if result or not meta["options"].get("progress") or not progress_hash:
+        return {}
+    scored = {int(k): json.loads(v)["score"] for k, v in _decode_hash(progress_hash).items()}
+    known: list[int | None] = []
+    while len(known) + 1 in scored:
+        known.append(scored[len(known) + 1])
+    return {"progress": known}
 
 
 def final_counts(redis: Redis, keys: Keys) -> dict[str, int]:
@@ -444,7 +495,7 @@ def write_append(
         pipe.expire(key, settings.data_ttl_s)
     pipe.zadd(keys.open_streams, {aid: now}, xx=True)  # its last activity
     for segment in ready:
-        stage1.enqueue_job(stage1_job(redis, settings, aid, segment), pipeline=pipe)
+        stage1.enqueue_job(stage1_job(redis, settings, aid, segment, _one_stage(meta)), pipeline=pipe)
 
 
 def write_close(pipe, redis: Redis, settings: Settings, meta: dict, rest: list[Segment]) -> None:
@@ -454,9 +505,10 @@ def write_close(pipe, redis: Redis, settings: Settings, meta: dict, rest: list[S
     stage1, stage2 = queues(redis, settings)
     pipe.hset(keys.assessment(aid), mapping={"meta": json.dumps(meta), "status": "running"})
     pipe.zrem(keys.open_streams, aid)
-    defer_on_new_parents(pipe, stage2_job(redis, settings, aid, len(meta["segments"])), stage2)
+    one_stage = _one_stage(meta)
+    defer_on_new_parents(pipe, stage2_job(redis, settings, aid, len(meta["segments"]), one_stage), stage2)
     for segment in rest:
-        stage1.enqueue_job(stage1_job(redis, settings, aid, segment), pipeline=pipe)
+        stage1.enqueue_job(stage1_job(redis, settings, aid, segment, one_stage), pipeline=pipe)
 
 
 # --- assessments: written by the workers --------------------------------------------------------
@@ -518,6 +570,49 @@ def segment_done(redis: Redis, keys: Keys, aid: str, index: int, summary: str, l
             "finished_at": utcnow(),
         },
     )
+
+
+def segment_composed(redis: Redis, keys: Keys, aid: str, index: int) -> None:
+    """A one-stage segment is done once its composite is stored: no VLM call, no summary."""
+    redis.hset(keys.segment(aid, index), mapping={"status": "done", "cached": 0, "finished_at": utcnow()})
+
+
+def read_composites(redis: Redis, keys: Keys, aid: str, num_segments: int) -> list[bytes | None]:
+    """Every segment's stored composite, in order (None where one is missing)."""
+    return cast("list[bytes | None]", redis.mget([keys.image(aid, k) for k in range(num_segments)]))
+
+
+def read_prefix_scores(redis: Redis, keys: Keys, aid: str) -> dict[int, dict]:
+    """The prefix scores stored so far: prefix length k → {"score", "response"}."""
+    return {int(_str(k)): json.loads(v) for k, v in redis.hgetall(keys.progress(aid)).items()}
+
+
+def claim_prefix(redis: Redis, keys: Keys, aid: str, k: int, owner: str, lease_s: int) -> bool:
+    """Take the right to score prefix k for `lease_s` s; False when it is stored, or another owner
+    holds it. `owner` is the RQ job's id, so a re-run of the same job (its worker died) takes its
+    own claim back at once instead of waiting for the lease."""
+    if redis.hexists(keys.progress(aid), str(k)):
+        return False
+    key = keys.progress_claim(aid, k)
+    if redis.set(key, owner, nx=True, ex=lease_s):
+        return True
+    return _text(redis.get(key)) == owner
+
+
+def release_prefix_claim(redis: Redis, keys: Keys, aid: str, k: int) -> None:
+    """Give up a claim (its call failed), so Stage 2 scores the prefix itself."""
+    redis.delete(keys.progress_claim(aid, k))
+
+
+def store_prefix_score(redis: Redis, keys: Keys, aid: str, k: int, entry: dict, ttl: int) -> dict:
+    """Write prefix k's score once; returns the stored entry (the first writer's, if any came before)."""
+    with redis.pipeline(transaction=True) as pipe:
+        pipe.hsetnx(keys.progress(aid), str(k), json.dumps(entry))
+        pipe.hget(keys.progress(aid), str(k))
+        pipe.expire(keys.progress(aid), ttl)
+        pipe.delete(keys.progress_claim(aid, k))
+        _, stored, _, _ = pipe.execute()
+    return json.loads(stored)
 
 
 def segment_error(redis: Redis, keys: Keys, aid: str, index: int) -> str | None:
@@ -602,6 +697,18 @@ def read_summaries(redis: Redis, keys: Keys, aid: str) -> tuple[dict, list[tuple
             raise LookupError(f"assessment {aid}: segment {k} has no summary")
         segments.append((start, end, _str(summary)))
     return meta, segments
+
+
+def read_prefix_summaries(redis: Redis, keys: Keys, meta: dict, k: int) -> list[tuple[int, int, str]]:
+    """The ordered (frame_start, frame_end, summary) of an assessment's first k segments; LookupError
+    if one has no summary."""
+    aid, segments = meta["id"], []
+    for index, (start, end) in enumerate(meta["segments"][:k]):
+        summary = redis.hget(keys.segment(aid, index), "summary")
+        if summary is None:
+            raise LookupError(f"assessment {aid}: segment {index} has no summary")
+        segments.append((start, end, _str(summary)))
+    return segments
 
 
 def mark_comparison_running(redis: Redis, keys: Keys, cid: str, provider: str, model: str, prompt_version: str) -> None:
