@@ -108,7 +108,7 @@ class TrainConfig(IQLConfig):
     api_key: str | None = None  # alva: bearer token; default $ALVA_API_KEY; never written to disk
     max_in_flight: int = 8  # most episodes pending at the evaluator at once
     # alva: most Stage-1 segments handed to the service and not known finished (None: no bound);
-    # about W + 2 for W worker slots keeps them busy with a short queue (docs/trainer.md)
+    # W (worker slots) streamed, 2W with uploads, keeps them busy with no queue (docs/trainer.md)
     max_segments_in_flight: int | None = None
     poll_wait_s: float = 2.0  # alva: ?wait= of the long poll when nothing finished
     request_timeout_s: float = 60.0  # alva: HTTP timeout (plus the wait)
