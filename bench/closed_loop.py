@@ -46,6 +46,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
+from typing import Any
 
 import httpx
 
@@ -114,7 +115,7 @@ class Sampler:
     def __init__(self, url: str, period: float):
         self.url, self.period = url, period
         self.samples: list[dict] = []
-        self.evaluator = None
+        self.evaluator: Any = None  # the run's AlvaEvaluator, once it exists
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -129,7 +130,7 @@ class Sampler:
                     text = client.get("/metrics").text
                 except httpx.HTTPError:
                     text = ""
-                stats = self.evaluator.stats() if self.evaluator is not None else {}
+                stats: dict = self.evaluator.stats() if self.evaluator is not None else {}
                 self.samples.append(
                     {
                         "t": time.monotonic(),

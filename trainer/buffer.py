@@ -146,7 +146,7 @@ class ReplayBuffer:
             raise ValueError(f"episode {ep.uid}: {len(ep.feats)} observations for {T} actions")
         if np.ndim(rewards) == 0:
             per_step = np.zeros(T, np.float32)
-            per_step[-1] = float(rewards)  # type: ignore[arg-type]
+            per_step[-1] = float(rewards)
         else:
             per_step = np.asarray(rewards, np.float32)
             if per_step.shape != (T,):

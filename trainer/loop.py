@@ -300,7 +300,7 @@ class Trainer:
         self.reward_wait_s = 0.0
         self.latencies: list[float] = []  # submit to result, as the evaluator saw it
         self.buffer_latencies: list[float] = []  # episode end to reward in the buffer
-        self.time_in: Counter[str] = Counter()  # wall clock by activity (TIME_ACTIVITIES), this session
+        self.time_in: dict[str, float] = dict.fromkeys(TIME_ACTIVITIES, 0.0)  # wall clock by activity, this session
         self.recent_success: list[bool] = []
         self.last_losses: dict[str, float] = {}
         self.elapsed_before = 0.0
@@ -703,7 +703,7 @@ class Trainer:
     def time_breakdown(self) -> dict[str, float]:
         """This session's wall clock by activity (TIME_ACTIVITIES); `other` is the rest (bookkeeping,
         the progress bar, the demonstrations and the wait for their labels)."""
-        out = {k: round(self.time_in[k], 3) for k in TIME_ACTIVITIES}
+        out: dict[str, float] = {k: round(self.time_in[k], 3) for k in TIME_ACTIVITIES}
         out["total"] = round(time.monotonic() - self._t0, 3)
         out["other"] = round(out["total"] - sum(self.time_in[k] for k in TIME_ACTIVITIES), 3)
         return out
