@@ -37,6 +37,8 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Protocol
 
+import numpy as np
+
 from alva.client import (
     FINAL_STATUSES,
     AuthError,
@@ -50,6 +52,16 @@ from .buffer import Episode
 from .rewards import reward_from_result, service_options
 
 log = logging.getLogger("alva.trainer")
+
+
+def _png(frame) -> bytes:
+    """An RGB frame as the PNG bytes a stream append sends (as alva.client encodes an array)."""
+    import cv2
+
+    ok, encoded = cv2.imencode(".png", cv2.cvtColor(np.asarray(frame, dtype=np.uint8), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise BadInput("a frame could not be encoded as PNG: frames are uint8 [H,W,3] RGB arrays")
+    return encoded.tobytes()
 
 
 @dataclass
@@ -204,7 +216,7 @@ class AlvaEvaluator:
         reward_mode: str = "terminal",
         segment_length: int = 10,
         max_segments_in_flight: int | None = None,
-        progress_poll_s: float = 0.05,
+        progress_poll_s: float = 0.03,
     ):
         self.stream = stream
         self._streams: dict[int, _Stream] = {}
@@ -425,9 +437,29 @@ class AlvaEvaluator:
             except Exception as exc:  # noqa: BLE001 - the thread must outlive any surprise
                 log.exception("evaluator sender: %s", exc)
                 busy = False
+            if not busy and self.stream and self._encode_ahead():
+                continue
             if not busy:
                 self._wake.wait(self.poll_interval_s)
                 self._wake.clear()
+
+    def _encode_ahead(self, most: int = 16) -> bool:
+        """With nothing to send: encode waiting stream frames to PNG now, so that the append that
+        refills a worker slot is only its upload. Only the sender removes steps, so the indices
+        taken here stay valid while it encodes. True when it encoded any."""
+        with self._lock:
+            todo = [
+                (stream, i, entry)
+                for stream in self._streams.values()
+                if not stream.failed
+                for i, entry in enumerate(stream.steps)
+                if not isinstance(entry[1], bytes)
+            ][:most]
+        encoded = [(stream, i, (entry[0], _png(entry[1]))) for stream, i, entry in todo]
+        with self._lock:
+            for stream, i, entry in encoded:
+                stream.steps[i] = entry
+        return bool(encoded)
 
     def _accept(self, rid: str, item: _Item) -> None:
         """The service took an assessment: a watcher follows it to its final status."""
