@@ -12,8 +12,9 @@ The hashes:
   append), `status` (queued | open → running → done | invalid | failed), `provider`, `model`,
   `prompt_version` (set when the first job starts), `result` (JSON, once final) and, for a stream
   that expired idle, `expired`.
-- segment `{p}:a:{id}:seg:{k}`: `status`, `started_at`, `image_format`, and once done `summary`,
-  `latency_s`, `cached`, `finished_at`; once failed `error`.
+- segment `{p}:a:{id}:seg:{k}`: `status`, `started_at`, `image_format`, once its composite is built
+  `image_bytes` and `frames_shown`, once done `summary`, `latency_s`, `cached`, `finished_at`; once
+  failed `error`.
 - progress `{p}:a:{id}:progress` (`options.progress`): field k (the prefix length, 1-based) →
   JSON `{"score", "response"}` of Stage 2 on segments 1..k, written once (HSETNX); whoever scores
   a prefix first holds `{p}:a:{id}:progress:{k}:claim` (SET NX with a lease), so a prefix is
@@ -288,6 +289,7 @@ def assemble(assessment_hash: dict, segment_hashes: list[dict], progress_hash: d
     for (k, (start, end)), raw in zip(enumerate(meta["segments"]), segment_hashes, strict=True):
         s = _decode_hash(raw)
         latency = s.get("latency_s")
+        image_bytes, frames_shown = s.get("image_bytes"), s.get("frames_shown")  # absent before the composite
         segments.append(
             {
                 "index": k,
@@ -298,6 +300,8 @@ def assemble(assessment_hash: dict, segment_hashes: list[dict], progress_hash: d
                 "latency_s": float(latency) if latency is not None else None,
                 "cached": s.get("cached") == "1" if s.get("status") == "done" else None,
                 "error": s.get("error"),
+                "image_bytes": int(image_bytes) if image_bytes is not None else None,
+                "frames_shown": int(frames_shown) if frames_shown is not None else None,
             }
         )
     status = a.get("status", "queued")
@@ -554,9 +558,13 @@ def segment_started(redis: Redis, keys: Keys, aid: str, index: int, image_format
     redis.expire(key, ttl)
 
 
-def store_composite(redis: Redis, keys: Keys, aid: str, index: int, image: bytes, ttl: int) -> None:
-    """Keep segment `index`'s composite exactly as sent to the VLM (GET .../segments/{k}/image)."""
-    redis.set(keys.image(aid, index), image, ex=ttl)
+def store_composite(redis: Redis, keys: Keys, aid: str, index: int, image: bytes, ttl: int, frames_shown: int) -> None:
+    """Keep segment `index`'s composite exactly as sent to the VLM (GET .../segments/{k}/image), and
+    its size and frame count on the segment (what `frame_selection` saves, measured per segment)."""
+    pipe = redis.pipeline()
+    pipe.set(keys.image(aid, index), image, ex=ttl)
+    pipe.hset(keys.segment(aid, index), mapping={"image_bytes": len(image), "frames_shown": frames_shown})
+    pipe.execute()
 
 
 def segment_done(redis: Redis, keys: Keys, aid: str, index: int, summary: str, latency_s: float, cached: bool) -> None:

@@ -46,6 +46,10 @@ class SegmentOut(BaseModel):
     latency_s: float | None = Field(None, description="Seconds of the segment's VLM call (0 when cached).")
     cached: bool | None = Field(None, description="The summary came from the answer cache (no VLM call).")
     error: str | None = None
+    image_bytes: int | None = Field(None, description="Bytes of the composite sent to the VLM (once it is built).")
+    frames_shown: int | None = Field(
+        None, description="Frames the composite shows (fewer than the segment's with `frame_selection: changed`)."
+    )
 
 
 class Stage2Out(BaseModel):

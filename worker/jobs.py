@@ -122,7 +122,7 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
 
     def composite() -> list[bytes]:  # on a cache miss only; stored at once, for debugging a slow call
         image = view.image(settings)
-        records.store_composite(redis, keys, assessment_id, index, image, ttl)
+        records.store_composite(redis, keys, assessment_id, index, image, ttl, len(view.encoded))
         return [image]
 
     prompt = stage1_parts(
@@ -149,7 +149,7 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
         options.get("cache", True),
     )
     if cached and image is not None:  # a Stage-1 cache hit always has its image (see _answer)
-        records.store_composite(redis, keys, assessment_id, index, image, ttl)
+        records.store_composite(redis, keys, assessment_id, index, image, ttl, len(view.encoded))
     records.segment_done(redis, keys, assessment_id, index, summary, latency, cached)
     stage2_options.after_segment(redis, keys, assessment_id, meta, vlm)  # a stream's `progress`, as segments complete
     log.info(

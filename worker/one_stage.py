@@ -54,7 +54,7 @@ def compose_segment(assessment_id: str, index: int) -> dict:
         records.segment_started(redis, keys, assessment_id, index, settings.composite_format, ttl)
         encoded = read_segment_frames(redis, keys, assessment_id, start, end)
         view = view_segment(encoded, start, end, options, settings)
-        records.store_composite(redis, keys, assessment_id, index, view.image(settings), ttl)
+        records.store_composite(redis, keys, assessment_id, index, view.image(settings), ttl, len(view.encoded))
         records.segment_composed(redis, keys, assessment_id, index)
         return {"merged": sorted(view.merged), "frames_shown": len(view.encoded)}
 

@@ -185,6 +185,14 @@ def test_changed_leaves_out_repeated_frames_and_notes_each_merge(stack, fake_vlm
     a, c = decoded(every_call.images[0]), decoded(changed_call.images[0])
     assert c.shape[1] < a.shape[1] and c.size < a.size
     assert (decoded(stored) == c).all()
+    # the record says what was sent: the composite's bytes (as stored, as sent) and its frame count
+    (seg_all,), (seg_changed,) = every["segments"], changed["segments"]
+    assert (seg_all["frames_shown"], seg_changed["frames_shown"]) == (12, 9)
+    def sent_bytes(data_url: str) -> int:
+        return len(base64.b64decode(data_url.split(",", 1)[1]))
+
+    assert seg_changed["image_bytes"] == len(stored) == sent_bytes(changed_call.images[0])
+    assert seg_all["image_bytes"] == sent_bytes(every_call.images[0]) > seg_changed["image_bytes"]
     # every action is still listed, and each merged frame is named where it was left out
     lines = re.findall(r"^- t=(\d+) -> t=(\d+): (\w+)(.*)$", changed_call.prompt, flags=re.M)
     assert [(int(s), int(e), n) for s, e, n, _ in lines] == [(t, t + 1, actions[t]) for t in range(11)]
