@@ -56,6 +56,11 @@ Mode = typer.Option("two-stage", "--mode", help="two-stage (the paper's) or one-
 PromptVariant = typer.Option(
     None, "--prompt-variant", help="options.prompt_variant: a paraphrase set of the prompts [the service's default]."
 )
+FrameSelection = typer.Option(
+    "all",
+    "--frame-selection",
+    help="options.frame_selection: all (the paper's) or changed (frames with no visible change left out).",
+)
 Samples = typer.Option(
     None, "--samples", min=1, max=16, help="options.samples k: Stage 2 asked k times, majority vote."
 )
@@ -345,15 +350,18 @@ def run(
     repeats: int = Repeats,
     mode: str = Mode,
     prompt_variant: Optional[str] = PromptVariant,
+    frame_selection: str = FrameSelection,
     samples: Optional[int] = Samples,
     distribution: bool = Distribution,
     explain: bool = Explain,
 ) -> None:
     """Assess every trajectory of DATASET (resumable: rerun the same command after an interruption)."""
-    from evaluation.runner import MODES, RunConfig
+    from evaluation.runner import FRAME_SELECTIONS, MODES, RunConfig
 
     if mode not in MODES:
         raise typer.BadParameter(f"--mode: one of {', '.join(MODES)}")
+    if frame_selection not in FRAME_SELECTIONS:
+        raise typer.BadParameter(f"--frame-selection: one of {', '.join(FRAME_SELECTIONS)}")
     if repeats > 1 and cache:
         raise typer.BadParameter("--repeats bypasses the cache (fresh answers); leave --cache out")
     ds = _load(dataset)
@@ -363,6 +371,7 @@ def run(
         not no_timesteps,
         mode=mode,
         prompt_variant=prompt_variant,
+        frame_selection=frame_selection,
         samples=samples,
         distribution=distribution,
         explain=explain,
@@ -397,9 +406,11 @@ def sweep_configs(
     ablations: bool,
     prompt_variants: list[str] | None = None,
     one_stage: bool = False,
+    frame_selections: list[str] | None = None,
 ):
     """The base configuration first, then the other segment lengths, then the ablations, then one
-    run per prompt variant and the one-stage baseline (both at the base configuration)."""
+    run per prompt variant, the one-stage baseline and one run per frame selection (all at the base
+    configuration; `all` is the base run itself)."""
     from evaluation.runner import ABLATIONS, RunConfig
 
     configs = [RunConfig(base_length)] + [RunConfig(f) for f in segment_lengths]
@@ -408,6 +419,7 @@ def sweep_configs(
     configs += [RunConfig(base_length, prompt_variant=v) for v in prompt_variants or []]
     if one_stage:
         configs.append(RunConfig(base_length, mode="one-stage"))
+    configs += [RunConfig(base_length, frame_selection=f) for f in frame_selections or []]
     seen, unique = set(), []
     for c in configs:
         if c not in seen:
@@ -450,12 +462,18 @@ def sweep(
     one_stage: bool = typer.Option(
         False, "--one-stage", help="Also the one-stage baseline (options.mode=one-stage) at the base configuration."
     ),
+    frame_selections: Optional[str] = typer.Option(
+        None,
+        "--frame-selections",
+        help="Frame selections (options.frame_selection), comma-separated, e.g. all,changed: one run each at the "
+        "base configuration (all is the base run); the report gives the metrics and image bytes per setting.",
+    ),
     repeats: int = typer.Option(
         1, "--repeats", min=1, help="Test–retest on the base run: R assessments per trajectory, cache bypassed."
     ),
 ) -> None:
     """Run the data set under every configuration of the sweep (each run resumable), then report."""
-    from evaluation.runner import RunConfig, now
+    from evaluation.runner import FRAME_SELECTIONS, RunConfig, now
 
     ds = _load(dataset)
     lengths = _split_ints(segment_lengths, "--segment-lengths")
@@ -464,9 +482,12 @@ def sweep(
     variants = [v.strip() for v in (prompt_variants or "").split(",") if v.strip()]
     if prompt_variants is not None and not variants:
         raise typer.BadParameter("--prompt-variants: give at least one variant name, e.g. paper,plain,terse")
+    selections = [f.strip() for f in (frame_selections or "").split(",") if f.strip()]
+    if frame_selections is not None and (not selections or not set(selections) <= set(FRAME_SELECTIONS)):
+        raise typer.BadParameter(f"--frame-selections: comma-separated, each one of {', '.join(FRAME_SELECTIONS)}")
     if repeats > 1 and cache:
         raise typer.BadParameter("--repeats bypasses the cache (fresh answers); leave --cache out")
-    configs = sweep_configs(lengths, base_length, ablations, variants, one_stage)
+    configs = sweep_configs(lengths, base_length, ablations, variants, one_stage, selections)
     out = out or Path("runs") / "eval" / ds.name
     out.mkdir(parents=True, exist_ok=True)
     (out / "sweep.json").write_text(

@@ -25,6 +25,9 @@ Definitions (docs/evaluation.md):
   trajectory is predicted successful when it is preferred in every valid comparison it took part
   in (the top of the preference signal, as score 3 is the top of the evaluative one); then the
   same confusion matrix and metrics as the evaluative scores.
+- Image payload (`image_metrics`): per trajectory, the sum over its segments of the composite's
+  bytes and of its frames shown, as the service's result reports them (`segments[k].image_bytes`,
+  `frames_shown`: measured on the composite it built, not estimated).
 """
 
 from __future__ import annotations
@@ -636,6 +639,32 @@ def calibration_metrics(records: list[dict], bins: int = 5) -> dict | None:
         "ece": expected_calibration_error(pairs, bins),
         "bins_success": reliability_bins(binary, bins),
         "ece_success": expected_calibration_error(binary, bins),
+    }
+
+
+def image_metrics(records: list[dict]) -> dict | None:
+    """The composites' bytes and frames shown per trajectory (`done` and `invalid` ones whose every
+    segment reports them), and the frames the segments hold (a frame shared by two segments counts
+    in each, as it is shown in each). None when no record reports them (runs from before the fields)."""
+    image_bytes, shown, held = [], [], []
+    for r in records:
+        body = r.get("result")
+        if not body or r["status"] not in ("done", "invalid"):
+            continue
+        segments = body.get("segments") or []
+        if not segments or any(s.get("image_bytes") is None or s.get("frames_shown") is None for s in segments):
+            continue
+        image_bytes.append(sum(s["image_bytes"] for s in segments))
+        shown.append(sum(s["frames_shown"] for s in segments))
+        held.append(sum(s["frame_end"] - s["frame_start"] + 1 for s in segments))
+    if not image_bytes:
+        return None
+    return {
+        "n": len(image_bytes),
+        "image_bytes": stats(image_bytes),
+        "frames_shown": stats(shown),
+        "frames_in_segments": stats(held),
+        "shown_share": sum(shown) / sum(held),
     }
 
 

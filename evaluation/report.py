@@ -12,8 +12,9 @@ Output folder: `report.md`, `metrics.json`, `figures/*.png`:
 
 Beyond the paper (issue 11), sections appear when the runs hold what they need: test–retest
 (runs made with `--repeats`), majority-of-k (`--samples`), prompt paraphrases (runs with a
-`prompt_variant`), one-stage against two-stage, localisation (`--explain`), degradation (runs of
-data sets collected with `--action-failure` / `--occlusion`), calibration (`--distribution`).
+`prompt_variant`), one-stage against two-stage, frame selection (runs with `frame_selection`),
+localisation (`--explain`), degradation (runs of data sets collected with `--action-failure` /
+`--occlusion`), calibration (`--distribution`).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from typing import Any
 from evaluation.metrics import (
     calibration_metrics,
     evaluative_metrics,
+    image_metrics,
     implied_preference_metrics,
     latency_metrics,
     localisation_metrics,
@@ -94,6 +96,7 @@ def _order(config: RunConfig) -> tuple:
         list(ABLATIONS).index(config.ablation),
         config.mode,
         config.prompt_variant or "",
+        config.frame_selection,
         config.samples or 0,
         config.distribution,
         config.explain,
@@ -382,6 +385,7 @@ def compute(runs: list[Run]) -> dict:
             "majority": majority_metrics(r.records),
             "localisation": localisation_metrics(r.records, r.config.segment_length),
             "calibration": calibration_metrics(r.records),
+            "images": image_metrics(r.records),
         }
         entry.update({k: v for k, v in extras.items() if v is not None})
         out[r.name] = entry
@@ -972,6 +976,68 @@ def _section_one_stage(runs: list[Run], metrics: dict) -> list[str]:
     ]
 
 
+def _section_frame_selection(runs: list[Run], metrics: dict) -> list[str]:
+    by_config = {r.config: r for r in runs}
+    rows = []
+    for r in runs:
+        if r.config.frame_selection == "all":
+            continue
+        every = by_config.get(replace(r.config, frame_selection="all"))
+        ref = (metrics[every.name].get("images") or {}).get("image_bytes", {}).get("mean") if every else None
+        for x in [every, r] if every else [r]:
+            m, img = metrics[x.name]["evaluative"]["overall"], metrics[x.name].get("images")
+            mean_bytes = img["image_bytes"]["mean"] if img else None
+            rows.append(
+                [f"`{x.config.frame_selection}`", f"`{x.name}`", m["n_scored"]]
+                + [f3(m[k]) for k in ("accuracy", "precision", "recall", "f1", "fpr", "invalid_share")]
+                + [
+                    f"{mean_bytes / 1024:.1f}" if mean_bytes is not None else "—",
+                    f"{mean_bytes / ref:.2f}" if mean_bytes is not None and ref else "—",
+                    f"{img['frames_shown']['mean']:.1f} / {img['frames_in_segments']['mean']:.1f}" if img else "—",
+                    img["n"] if img else 0,
+                ]
+            )
+    if not rows:
+        return []
+    shown = [r for r in runs if r.config.frame_selection != "all"]
+    models = sorted({f"{x['result'].get('provider')} / {x['result'].get('model')}" for r in shown for x in r.records
+                     if (x.get("result") or {}).get("model")})  # fmt: skip
+    return [
+        "## Frame selection",
+        "",
+        "The same data set and configuration with every frame in the composites (`frame_selection: all`, the "
+        "paper's) and with the frames that show no visible change left out (`changed`). *Image KiB*: the mean "
+        "over trajectories of the bytes of its segments' composites, as the service reports them "
+        "(`segments[k].image_bytes`: measured on the image it built and sends on a VLM call); *× all*: that "
+        "mean over the `all` run's; *frames shown*: the mean per trajectory of the frames the composites show, "
+        "over the frames its segments hold; *measured*: the trajectories whose every segment reports these.",
+        "",
+        f"The image figures are the service's, whatever the VLM; the metrics are the VLM's answers "
+        f"(VLM: {', '.join(f'`{m}`' for m in models) or '—'}). A VLM that does not look at the pixels (such as "
+        "a simulated one that answers from the labels) moves them by sampling noise only: no model result.",
+        "",
+        table(
+            [
+                "frame selection",
+                "run",
+                "scored",
+                "accuracy",
+                "precision",
+                "recall",
+                "F1",
+                "FPR",
+                "invalid share",
+                "image KiB / trajectory",
+                "× all",
+                "frames shown / held",
+                "measured",
+            ],
+            rows,
+        ),  # fmt: skip
+        "",
+    ]
+
+
 def _section_localisation(runs: list[Run], metrics: dict) -> list[str]:
     rows = []
     for r in runs:
@@ -1174,6 +1240,7 @@ def render(
     lines += _section_majority(runs, metrics)
     lines += _section_paraphrase(runs, metrics)
     lines += _section_one_stage(runs, metrics)
+    lines += _section_frame_selection(runs, metrics)
     lines += _section_localisation(runs, metrics)
     lines += _section_degradation(runs + (others or []), metrics, base)
     lines += _section_calibration(runs, metrics, figures)

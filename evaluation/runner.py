@@ -79,6 +79,7 @@ def now() -> str:
 
 
 MODES = ("two-stage", "one-stage")
+FRAME_SELECTIONS = ("all", "changed")
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,7 @@ class RunConfig:
 
     Beyond the paper's three options, the ones that change the answers (issue 11), each off by
     default: `mode` (the one-stage baseline), `prompt_variant` (a paraphrase set of the prompts),
+    `frame_selection` (`changed`: frames with no visible change left out of the composites),
     `samples` k (Stage 2 asked k times, majority vote), `distribution` (the digits' probabilities
     and `expected_score`) and `explain` (which segment first went wrong). Only the ones set go
     into `options()` and the run's name, so a paper-configuration run keeps its name and options.
@@ -97,6 +99,7 @@ class RunConfig:
     use_timesteps: bool = True
     mode: str = "two-stage"
     prompt_variant: str | None = None
+    frame_selection: str = "all"
     samples: int | None = None
     distribution: bool = False
     explain: bool = False
@@ -104,6 +107,10 @@ class RunConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, not {self.mode!r}")
+        if self.frame_selection not in FRAME_SELECTIONS:
+            raise ValueError(
+                f"frame_selection must be one of {', '.join(FRAME_SELECTIONS)}, not {self.frame_selection!r}"
+            )
         if self.samples is not None and not 1 <= self.samples <= 16:
             raise ValueError(f"samples must be in 1..16, not {self.samples}")
 
@@ -126,6 +133,8 @@ class RunConfig:
             out.append((self.mode, self.mode))
         if self.prompt_variant is not None:
             out.append((f"pv-{self.prompt_variant}", f"prompts {self.prompt_variant}"))
+        if self.frame_selection != "all":
+            out.append((f"fs-{self.frame_selection}", f"frames {self.frame_selection}"))
         if self.samples is not None:
             out.append((f"k{self.samples}", f"{self.samples} samples"))
         if self.distribution:
@@ -152,6 +161,8 @@ class RunConfig:
             out["mode"] = self.mode
         if self.prompt_variant is not None:
             out["prompt_variant"] = self.prompt_variant
+        if self.frame_selection != "all":
+            out["frame_selection"] = self.frame_selection
         if self.samples is not None:
             out["samples"] = self.samples
         if self.distribution:
@@ -168,6 +179,7 @@ class RunConfig:
             bool(options["use_timesteps"]),
             mode=options.get("mode", "two-stage"),
             prompt_variant=options.get("prompt_variant"),
+            frame_selection=options.get("frame_selection", "all"),
             samples=options.get("samples"),
             distribution=bool(options.get("distribution", False)),
             explain=bool(options.get("explain", False)),

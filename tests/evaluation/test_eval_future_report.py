@@ -1,5 +1,5 @@
 """The report's sections beyond the paper, from hand-made run folders (no service): test–retest,
-majority of k, paraphrases, one-stage, localisation, degradation, calibration."""
+majority of k, paraphrases, one-stage, frame selection, localisation, degradation, calibration."""
 
 from __future__ import annotations
 
@@ -47,13 +47,27 @@ def write_run(folder, ds, config, scores, repeats=1, extra=None):
             )  # fmt: skip
 
 
+def images(per_segment: list[tuple[int, int]], ids=tuple(DONE)) -> dict:
+    """Each id's segments (F = 10 over 20 frames) reporting (image_bytes, frames_shown)."""
+    spans = [(0, 9), (9, 19)]
+    segments = [
+        {"index": k, "status": "done", "frame_start": a, "frame_end": b, "image_bytes": n, "frames_shown": shown}
+        for k, ((a, b), (n, shown)) in enumerate(zip(spans, per_segment, strict=True))
+    ]
+    return {tid: {"segments": segments} for tid in ids}
+
+
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     root = tmp_path_factory.mktemp("future")
     clean, failing = dataset(root / "clean"), dataset(root / "failing", {"action_failure": 0.3, "occlusion": 0.0})
     sweep, other = root / "sweep", root / "sweep-failing"
     right = {"t0": 3, "t1": 2, "t2": 0, "t3": 3}
-    write_run(sweep / "base", clean, RunConfig(10), [right, {"t0": 3, "t1": 3, "t2": None, "t3": 3}], repeats=2)
+    base_images = images([(4096, 10), (4096, 11)])
+    write_run(sweep / "base", clean, RunConfig(10), [right, {"t0": 3, "t1": 3, "t2": None, "t3": 3}], 2, base_images)
+    # changed: half the bytes and 11 of 21 frames; t3's record reports no image fields (left out of them)
+    changed = images([(2048, 6), (2048, 5)], ids=("t0", "t1", "t2"))
+    write_run(sweep / "fs", clean, RunConfig(10, frame_selection="changed"), [{**right, "t1": 3}], extra=changed)
     write_run(sweep / "noact", clean, RunConfig(10, False, True), [{"t0": 3, "t1": 3, "t2": 0, "t3": 2}])
     write_run(sweep / "pva", clean, RunConfig(10, prompt_variant="a"), [right])
     write_run(sweep / "pvb", clean, RunConfig(10, prompt_variant="b"), [{"t0": 3, "t1": 3, "t2": 0, "t3": 2}])
@@ -99,6 +113,28 @@ def test_paraphrase_and_one_stage_sections(report):
     assert "| two-stage | `F10-both` | 4 | 1.000 |" in text
 
 
+def test_frame_selection_section(report):
+    text, metrics, _ = report
+    changed = metrics["runs"]["F10-both-fs-changed"]
+    assert changed["options"]["frame_selection"] == "changed"
+    img = changed["images"]
+    assert img["n"] == 3 and img["image_bytes"]["mean"] == 4096 and img["frames_shown"]["mean"] == 11
+    assert img["frames_in_segments"]["mean"] == 21 and img["shown_share"] == pytest.approx(11 / 21)
+    assert metrics["runs"]["F10-both"]["images"]["image_bytes"]["mean"] == 8192
+    assert metrics["runs"]["F10-both-pv-a"].get("images") is None  # no record reports them: no figure
+    section = text.split("## Frame selection")[1].split("\n## ")[0]
+    assert (
+        "| `all` | `F10-both` | 4 | 1.000 | 1.000 | 1.000 | 1.000 | 0.000 | 0.000 | 8.0 | 1.00 | 21.0 / 21.0 | 4 |"
+        in section
+    )
+    # t1 scored 3 is a false positive: accuracy 0.75, precision 2/3, FPR 1/2
+    assert (
+        "| `changed` | `F10-both-fs-changed` | 4 | 0.750 | 0.667 | 1.000 | 0.800 | 0.500 | 0.000 | 4.0 | 0.50 | "
+        "11.0 / 21.0 | 3 |" in section
+    )
+    assert "no model result" in section
+
+
 def test_majority_localisation_calibration_sections(report):
     text, metrics, out = report
     rich = metrics["runs"]["F10-both-k3-dist-explain"]
@@ -135,6 +171,12 @@ def test_run_config_names_and_options_of_the_extra_options():
         5, False, True, mode="one-stage", prompt_variant="terse", samples=4, distribution=True, explain=True
     )
     assert rich.name == "F5-timesteps-one-stage-pv-terse-k4-dist-explain"
+    changed = RunConfig(10, frame_selection="changed")
+    assert changed.name == "F10-both-fs-changed" and changed.options()["frame_selection"] == "changed"
+    assert RunConfig(10, frame_selection="all") == RunConfig(10)  # the default keeps the old name and options
+    assert RunConfig.from_options(changed.options()) == changed and not changed.is_plain
+    with pytest.raises(ValueError, match="frame_selection"):
+        RunConfig(frame_selection="some")
     assert RunConfig.from_options(rich.options()) == rich and not rich.is_plain and rich.plain() == RunConfig(5, False)
     with pytest.raises(ValueError, match="mode"):
         RunConfig(mode="three-stage")
@@ -147,6 +189,8 @@ def test_sweep_adds_variant_and_one_stage_runs():
 
     names = [c.name for c in sweep_configs([5, 10], 10, False, ["paper", "terse"], one_stage=True)]
     assert names == ["F10-both", "F5-both", "F10-both-pv-paper", "F10-both-pv-terse", "F10-both-one-stage"]
+    names = [c.name for c in sweep_configs([10], 10, False, frame_selections=["all", "changed"])]
+    assert names == ["F10-both", "F10-both-fs-changed"]  # `all` is the base run itself
 
 
 def test_sweep_and_run_flags_refuse_bad_values(tmp_path):
@@ -160,6 +204,11 @@ def test_sweep_and_run_flags_refuse_bad_values(tmp_path):
     url = ["--url", "http://127.0.0.1:9"]  # nothing listens: each refusal must come before any request
     result = runner.invoke(app, ["sweep", str(ds), *url, "--prompt-variants", " , "])
     assert result.exit_code == 2 and "--prompt-variants" in result.output
+    for flags in (["--frame-selections", " , "], ["--frame-selections", "all,some"]):
+        result = runner.invoke(app, ["sweep", str(ds), *url, *flags])
+        assert result.exit_code == 2 and "--frame-selections" in result.output
+    result = runner.invoke(app, ["run", str(ds), *url, "--frame-selection", "some"])
+    assert result.exit_code == 2 and "--frame-selection" in result.output
     result = runner.invoke(app, ["run", str(ds), *url, "--mode", "three-stage"])
     assert result.exit_code == 2 and "--mode" in result.output
     result = runner.invoke(app, ["run", str(ds), *url, "--samples", "17"])

@@ -79,6 +79,9 @@ def test_one_stage_makes_exactly_one_call_with_every_composite(stack, fake_vlm):
     (call,) = fake_vlm.stage_calls(ONE_STAGE)
     sent = [base64.b64decode(url.split(",", 1)[1]) for url in call.images]
     assert [r.status_code for r in images] == [200] * 6 and [r.content for r in images] == sent  # in order
+    assert [(s["image_bytes"], s["frames_shown"]) for s in result["segments"]] == [
+        (len(img), s["frame_end"] - s["frame_start"] + 1) for img, s in zip(sent, result["segments"], strict=True)
+    ]  # the record measures each composite sent
     assert INSTRUCTION in call.prompt and "6 consecutive segments" in call.prompt
     lines = re.findall(r"^- t=(\d+) -> t=(\d+): (\w+)$", call.prompt, flags=re.M)
     assert lines == [(str(t), str(t + 1), actions[t]) for t in range(50)]  # the whole action log, in order
@@ -188,6 +191,7 @@ def test_changed_leaves_out_repeated_frames_and_notes_each_merge(stack, fake_vlm
     # the record says what was sent: the composite's bytes (as stored, as sent) and its frame count
     (seg_all,), (seg_changed,) = every["segments"], changed["segments"]
     assert (seg_all["frames_shown"], seg_changed["frames_shown"]) == (12, 9)
+
     def sent_bytes(data_url: str) -> int:
         return len(base64.b64decode(data_url.split(",", 1)[1]))
 
