@@ -1,5 +1,5 @@
 """The harness over the service's issue-11 options, through the real stack (API, workers, Redis, the
-fake OpenAI-compatible VLM): `alva eval sweep --prompt-variants --one-stage`, `alva eval run
+fake OpenAI-compatible VLM): `alva eval sweep --prompt-variants --one-stage --frame-selections`, `alva eval run
 --samples --distribution --explain`, and the report's sections computed from what came back."""
 
 from __future__ import annotations
@@ -138,3 +138,44 @@ def test_a_run_with_samples_distribution_and_explain_reaches_the_report(eval_sta
     for section in ("## Localisation", "## Calibration of expected_score", "## Majority of k samples against one"):
         assert section in text
     assert (report / "figures" / "reliability_F10-both-k3-dist-explain.png").is_file()
+
+
+def test_frame_selections_sweep_measures_the_bytes_sent(eval_stack, fake_vlm, tmp_path):
+    from alva.testing import make_frames
+    from evaluation.dataset import write_trajectory
+
+    root = make_dataset(tmp_path / "ds", SPECS[:2], num_actions=19)
+    for e in (json.loads(line) for line in (root / "index.jsonl").read_text().splitlines()):
+        frames = make_frames(20, seed=len(e["id"]))
+        frames[4:8] = frames[3]  # a blocked move: frames 4-7 show no change, `changed` leaves them out
+        actions = (["MoveAhead"] * 19)[:18] + [f"Tag_{e['id']}"]
+        write_trajectory(root / e["file"], frames, actions, e["instruction"])
+    script(fake_vlm)
+    url = ["--url", eval_stack.url, "--no-progress", "--poll-wait", "1", "-j", "4"]
+    sweep = tmp_path / "sweep"
+    result = runner.invoke(
+        app,
+        ["sweep", str(root), *url, "--out", str(sweep), "--segment-lengths", "10", "--no-ablations",
+         "--no-pairwise", "--frame-selections", "all,changed", "--no-report", "--no-cache"],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in sweep.iterdir() if p.is_dir()) == ["F10-both", "F10-both-fs-changed"]
+    every, changed = (RunStore(sweep / n).results() for n in ("F10-both", "F10-both-fs-changed"))
+    assert all(r["result"]["options"]["frame_selection"] == "changed" for r in changed.values())
+    # segments 0-9, 9-18, 18-19: segment 0 shows 10 frames under `all`, 6 under `changed`
+    assert [s["frames_shown"] for s in every["t0"]["result"]["segments"]] == [10, 10, 2]
+    assert [s["frames_shown"] for s in changed["t0"]["result"]["segments"]] == [6, 10, 2]
+
+    report = tmp_path / "report"
+    result = runner.invoke(app, ["report", str(sweep), "--out", str(report)])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((report / "metrics.json").read_text())["runs"]
+    img_all, img_changed = metrics["F10-both"]["images"], metrics["F10-both-fs-changed"]["images"]
+    assert img_all["n"] == img_changed["n"] == 2
+    sent = {n: [sum(s["image_bytes"] for s in r["result"]["segments"]) for r in runs.values()]
+            for n, runs in (("all", every), ("changed", changed))}  # fmt: skip
+    assert img_all["image_bytes"]["mean"] == sum(sent["all"]) / 2 > img_changed["image_bytes"]["mean"]
+    assert img_changed["image_bytes"]["mean"] == sum(sent["changed"]) / 2
+    assert img_changed["frames_shown"]["mean"] == 18 and img_all["frames_shown"]["mean"] == 22
+    text = (report / "report.md").read_text()
+    assert "## Frame selection" in text and "| `changed` | `F10-both-fs-changed` | 2 |" in text
