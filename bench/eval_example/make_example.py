@@ -15,9 +15,12 @@ What it runs, from a clean checkout (no model, no network):
    also assessed three times for test–retest; three prompt paraphrases; the one-stage baseline);
 4. `alva eval run dataset --samples 5 --distribution --explain` into the sweep folder;
 5. `alva eval run` of F10-both and F10-timesteps (no actions) on each degraded data set;
-6. `alva eval report sweep degraded-action-failure degraded-occlusion --out bench/eval_example`.
+6. `alva eval run dataset --frame-selection changed` into the sweep folder (what
+   `--frame-selections all,changed` adds to a sweep; run last, so it leaves the other runs' draws
+   as they were);
+7. `alva eval report sweep degraded-action-failure degraded-occlusion --out bench/eval_example`.
 
-Steps 3-5 run with `--no-cache`: every answer is a fresh call, none is read from another run's.
+Steps 3-6 run with `--no-cache`: every answer is a fresh call, none is read from another run's.
 
 The simulated VLM is NOT a model. It recognises which trajectory a call is about (the instruction
 in the prompt, then the image compared with the composites of the candidate trajectories and
@@ -38,7 +41,11 @@ prompt shows it, prompt variant, how many times this question was asked before, 
   invalid answer ("Neither") with 0.05;
 - the degraded data sets are answered by the same rules: the simulation reads labels, not
   pixels, so their rows differ from the clean ones by sampling noise only;
-- latency: Stage 1 0.04 s + 0.008 s per frame of the segment, Stage 2 0.02 s + 0.004 s per
+- frame_selection "changed": the composite is matched against the candidates with the frames the
+  prompt says are left out left out too; the score is then drawn by the same rules (a fresh draw),
+  so the metrics of `all` and `changed` differ by sampling noise only: the simulation reads labels,
+  not pixels. The image bytes per trajectory are measured (what the service built and sent);
+- latency: Stage 1 0.04 s + 0.008 s per frame shown, Stage 2 0.02 s + 0.004 s per
   segment (+ 0.002 s per extra vote), one-stage 0.06 s + 0.004 s per frame, a comparison
   0.02 s + 0.004 s per segment of both.
 
@@ -88,7 +95,9 @@ NOTE = (
     "localisation labels** (the right segment with probability 0.5, one off 0.25), so the localisation section "
     "is better than chance by construction; its log-probabilities are a per-trajectory confidence on the right "
     "digit; it reads labels, not pixels, so the degraded data sets differ from the clean one by sampling noise "
-    "only, and the prompt variants differ by their draws only. It shows the harness and the report end to "
+    "only, the prompt variants differ by their draws only, and so do the frame selections (`all`, `changed`): "
+    "their metric change is no model result, only their image bytes are (measured on the composites sent). "
+    "It shows the harness and the report end to "
     "end; its numbers say nothing about any VLM (latency apart, which is a fixed sleep per frame and segment)."
 )
 
@@ -147,21 +156,24 @@ class SimulatedVLM:
             np.float32
         )
 
-    def _candidate(self, key: str, start: int, end: int, timesteps: bool) -> np.ndarray:
-        cache_key = (key, start, end, timesteps)
+    def _candidate(self, key: str, start: int, end: int, timesteps: bool, left_out: frozenset[int]) -> np.ndarray:
+        cache_key = (key, start, end, timesteps, left_out)
         if cache_key not in self._thumbs:
-            frames = self.frames[key][start : end + 1]
-            steps = list(range(start, end + 1)) if timesteps else None
-            self._thumbs[cache_key] = self._thumb(build_composite(frames, steps, self.max_side))
+            kept = [t for t in range(start, end + 1) if t not in left_out]  # frame_selection="changed"
+            frames = [self.frames[key][t] for t in kept]
+            self._thumbs[cache_key] = self._thumb(build_composite(frames, kept if timesteps else None, self.max_side))
         return self._thumbs[cache_key]
 
     def _instruction(self, prompt: str) -> str:
         found = [i for i in self.by_instruction if json.dumps(i, ensure_ascii=False) in prompt]
         return max(found, key=len)  # the longest: one instruction may contain another
 
-    def identify(self, prompt: str, image_url: str, fits) -> tuple[str, int, int]:
+    def identify(
+        self, prompt: str, image_url: str, fits, left_out: frozenset[int] = frozenset()
+    ) -> tuple[str, int, int]:
         """(trajectory key, start, end) of the candidate segment closest to the image; `fits(key, F)`
-        gives the segment (start, end) a call would show for a segment length F, or None."""
+        gives the segment (start, end) a call would show for a segment length F, or None; `left_out`:
+        the frames the prompt says its composite leaves out (frame_selection="changed")."""
         raw = base64.b64decode(image_url.split(",", 1)[1])
         seen = self._thumb(cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR))
         timesteps = "each labelled with its timestep" in prompt
@@ -171,7 +183,7 @@ class SimulatedVLM:
                 span = fits(key, f)
                 if span is None:
                     continue
-                err = float(np.mean((self._candidate(key, *span, timesteps) - seen) ** 2))
+                err = float(np.mean((self._candidate(key, *span, timesteps, left_out) - seen) ** 2))
                 if err < best_err:
                     best, best_err = (key, *span), err
         if best is None:
@@ -189,7 +201,10 @@ class SimulatedVLM:
     def stage1(self, body: dict) -> str:
         prompt = prompt_text(body)
         k = int(re.search(r"(?:segment|part) (\d+) of the episode", prompt).group(1)) - 1
-        n = int(re.search(r"(\d+) (?:consecutive )?frames", prompt).group(1))
+        # frame_selection="changed": the frame count omits the frames left out, each noted in the action list
+        left_out = frozenset(int(t) for t in re.findall(r"frame t=(\d+) is left out", prompt))
+        shown = int(re.search(r"(\d+) (?:consecutive )?frames", prompt).group(1))
+        n = shown + len(left_out) + prompt.count("its frame is left out")
 
         def fits(key: str, f: int):
             segs = split_segments(len(self.frames[key]), f)
@@ -197,8 +212,8 @@ class SimulatedVLM:
                 return None
             return segs[k].frame_start, segs[k].frame_end
 
-        key, start, end = self.identify(prompt, image_urls(body)[0], fits)
-        time.sleep(0.04 + 0.008 * (end - start + 1))
+        key, start, end = self.identify(prompt, image_urls(body)[0], fits, left_out)
+        time.sleep(0.04 + 0.008 * shown)
         sig = f"a{int('actions executed between' in prompt)}-t{int('each labelled with its timestep' in prompt)}"
         tag = f"[traj:{key}|{sig}|s{start}-{end}]"
         return f"{tag} (simulated) Frames {start} to {end}: the view changes as the agent acts."
@@ -364,6 +379,11 @@ def main() -> None:
                 *alva, "eval", "run", rel(folder), *url, "--out", rel(run_dir / "F10-timesteps"), "--no-actions",
                 *quiet, env=env,
             )  # fmt: skip
+        # last, so the draws of every run above are those of the example before this run was added
+        sh(
+            *alva, "eval", "run", rel(dataset), *url, "--out", rel(runs / "F10-both-fs-changed"),
+            "--frame-selection", "changed", *quiet, env=env,
+        )  # fmt: skip
     finally:
         if stack is not None:
             stack.stop()
