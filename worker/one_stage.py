@@ -49,7 +49,7 @@ def compose_segment(assessment_id: str, index: int) -> dict:
         meta, encoded = start_segment(settings, redis, keys, ttl, assessment_id, index, get_vlm())
         start, end = meta["segments"][index]
         view = view_segment(require_frames(encoded, assessment_id), start, end, meta["options"], settings)
-        records.store_composite(redis, keys, assessment_id, index, view.image(settings), ttl)
+        records.store_composite(redis, keys, assessment_id, index, view.image(settings), ttl, len(view.encoded))
         records.segment_composed(redis, keys, assessment_id, index)
         return {"merged": sorted(view.merged), "frames_shown": len(view.encoded)}
 

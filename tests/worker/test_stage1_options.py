@@ -79,6 +79,9 @@ def test_one_stage_makes_exactly_one_call_with_every_composite(stack, fake_vlm):
     (call,) = fake_vlm.stage_calls(ONE_STAGE)
     sent = [base64.b64decode(url.split(",", 1)[1]) for url in call.images]
     assert [r.status_code for r in images] == [200] * 6 and [r.content for r in images] == sent  # in order
+    assert [(s["image_bytes"], s["frames_shown"]) for s in result["segments"]] == [
+        (len(img), s["frame_end"] - s["frame_start"] + 1) for img, s in zip(sent, result["segments"], strict=True)
+    ]  # the record measures each composite sent
     assert INSTRUCTION in call.prompt and "6 consecutive segments" in call.prompt
     lines = re.findall(r"^- t=(\d+) -> t=(\d+): (\w+)$", call.prompt, flags=re.M)
     assert lines == [(str(t), str(t + 1), actions[t]) for t in range(50)]  # the whole action log, in order
@@ -185,6 +188,15 @@ def test_changed_leaves_out_repeated_frames_and_notes_each_merge(stack, fake_vlm
     a, c = decoded(every_call.images[0]), decoded(changed_call.images[0])
     assert c.shape[1] < a.shape[1] and c.size < a.size
     assert (decoded(stored) == c).all()
+    # the record says what was sent: the composite's bytes (as stored, as sent) and its frame count
+    (seg_all,), (seg_changed,) = every["segments"], changed["segments"]
+    assert (seg_all["frames_shown"], seg_changed["frames_shown"]) == (12, 9)
+
+    def sent_bytes(data_url: str) -> int:
+        return len(base64.b64decode(data_url.split(",", 1)[1]))
+
+    assert seg_changed["image_bytes"] == len(stored) == sent_bytes(changed_call.images[0])
+    assert seg_all["image_bytes"] == sent_bytes(every_call.images[0]) > seg_changed["image_bytes"]
     # every action is still listed, and each merged frame is named where it was left out
     lines = re.findall(r"^- t=(\d+) -> t=(\d+): (\w+)(.*)$", changed_call.prompt, flags=re.M)
     assert [(int(s), int(e), n) for s, e, n, _ in lines] == [(t, t + 1, actions[t]) for t in range(11)]
