@@ -326,7 +326,8 @@ def fig_latency_accuracy(runs: list[Run], metrics: dict, path: Path) -> None:
         if x is None or y is None:
             continue
         ax.scatter([x], [y], s=45, marker=markers[i % len(markers)], label=r.name)
-    ax.legend(fontsize=8, loc="lower right", ncol=2)
+    if ax.get_legend_handles_labels()[0]:  # no run with both figures: no points, so no legend
+        ax.legend(fontsize=8, loc="lower right", ncol=2)
     ax.set_xlabel("queue-to-result latency per trajectory, p50 (s)")
     ax.set_ylabel("accuracy (binarised)")
     ax.set_ylim(-0.05, 1.05)

@@ -37,4 +37,5 @@ FAST_TRAINING = [
     "poll_wait_s=1",
     "final_drain_s=60",
     "segment_length=6",
+    "stagger_starts=false",  # every env starts at step 0, so the short run ends the episodes counted above
 ]
