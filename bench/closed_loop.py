@@ -40,7 +40,6 @@ import json
 import os
 import platform
 import statistics
-import sys
 import tempfile
 import threading
 import time
@@ -51,8 +50,8 @@ from typing import Any
 import httpx
 
 from alva.processes import Supervisor, descendants
-from alva.redis_server import EmbeddedRedis, free_port
-from alva.testing import clean_env, start_stack
+from alva.redis_server import EmbeddedRedis
+from alva.testing import clean_env, start_fake_vlm_process, start_stack
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -68,22 +67,7 @@ def metric_sum(text: str, name: str, label: str = "") -> float:
 
 def start_fake_vlm(l1: float, l2: float) -> tuple[Supervisor, str]:
     supervisor = Supervisor(grace_s=5)
-    port = free_port()
-    command = [sys.executable, "-m", "alva.testing.fakevlm", "--port", str(port)]
-    command += ["--stage1-latency", str(l1), "--stage2-latency", str(l2)]
-    supervisor.start("fake vlm", command, log=open(os.devnull, "w"))
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
-        try:
-            httpx.post(
-                f"http://127.0.0.1:{port}/v1/chat/completions",
-                json={"model": "x", "messages": [{"role": "user", "content": "ping"}]},
-                timeout=5,
-            )
-            break
-        except httpx.HTTPError:
-            time.sleep(0.1)
-    return supervisor, f"http://127.0.0.1:{port}/v1"
+    return supervisor, start_fake_vlm_process(supervisor, l1, l2)
 
 
 def cpu_seconds(pids: list[int]) -> float:

@@ -38,7 +38,7 @@ from alva.client import FINAL_STATUSES, write_npz
 from alva.processes import Supervisor, descendants
 from alva.redis_server import EmbeddedRedis, free_port
 from alva.store import Keys
-from alva.testing import Stack, clean_env, start_stack
+from alva.testing import Stack, clean_env, start_fake_vlm_process, start_stack
 
 ROOT = Path(__file__).resolve().parent.parent
 # Put first on the children's PYTHONPATH: its sitecustomize counts their Redis round trips.
@@ -146,34 +146,7 @@ class Bench:
         if self.fake:
             self.fake.stop()
         self.fake = Supervisor(grace_s=5)
-        port = free_port()
-        self.fake.start(
-            "fake vlm",
-            [
-                sys.executable,
-                "-m",
-                "alva.testing.fakevlm",
-                "--port",
-                str(port),
-                "--stage1-latency",
-                str(l1),
-                "--stage2-latency",
-                str(l2),
-            ],
-            log=open(os.devnull, "w"),
-        )
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:
-            try:
-                httpx.post(
-                    f"http://127.0.0.1:{port}/v1/chat/completions",
-                    json={"model": "x", "messages": [{"role": "user", "content": "ping"}]},
-                    timeout=5,
-                )
-                break
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        return f"http://127.0.0.1:{port}/v1"
+        return start_fake_vlm_process(self.fake, l1, l2)
 
     def stack(
         self, workers: int, vlm_url: str, env: dict | None = None, api_processes: int = 1, side: Side | None = None

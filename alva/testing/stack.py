@@ -116,6 +116,28 @@ class Stack:
         self.stop()
 
 
+def start_fake_vlm_process(supervisor: Supervisor, stage1_latency_s: float, stage2_latency_s: float) -> str:
+    """The fake VLM as its own process (`python -m alva.testing.fakevlm`, as the benchmarks run it,
+    so its HTTP work is off the bench's own CPU), on a free loopback port; returns its base URL
+    once it answers (or after 20 s, when the stack's own readiness check will report it)."""
+    port = free_port()
+    command = [sys.executable, "-m", "alva.testing.fakevlm", "--port", str(port)]
+    command += ["--stage1-latency", str(stage1_latency_s), "--stage2-latency", str(stage2_latency_s)]
+    supervisor.start("fake vlm", command, log=open(os.devnull, "w"))
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        try:
+            httpx.post(
+                f"http://127.0.0.1:{port}/v1/chat/completions",
+                json={"model": "x", "messages": [{"role": "user", "content": "ping"}]},
+                timeout=5,
+            )
+            break
+        except httpx.HTTPError:
+            time.sleep(0.1)
+    return f"http://127.0.0.1:{port}/v1"
+
+
 def start_api(supervisor: Supervisor, env: dict, port: int, log=None, processes: int = 1):
     """`alva serve` on 127.0.0.1:port (`--processes N` when more than one)."""
     args = ALVA + ["serve", "--port", str(port), "--log-level", "warning"]
