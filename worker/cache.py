@@ -15,11 +15,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from typing import Sequence, cast
 
 from redis import Redis
 
-from alva.shared_metrics import CACHE_LOOKUPS, SharedMetrics
+from alva.settings import get_settings
+from alva.shared_metrics import CACHE_LOOKUPS, VLM_CALL_DURATION, SharedMetrics
+from worker.vlm.base import Prompt, prompt_text
 
 
 class AnswerCache:
@@ -54,3 +57,38 @@ class AnswerCache:
                 pipe.hset(key, mapping={"answer": answer, **({"image": image} if image is not None else {})})
                 pipe.expire(key, self.ttl_s)
                 pipe.execute()
+
+
+def cached_answer(
+    redis: Redis,
+    prefix: str,
+    vlm,
+    stage: str,
+    prompt: Prompt,
+    content: list[bytes],
+    make_images,
+    max_tokens: int,
+    use_cache: bool,
+    cacheable=lambda answer: True,
+) -> tuple[str, float, bool, bytes | None]:
+    """The VLM's answer, from the cache when an identical call was answered before.
+
+    `content` is what determines the images; `make_images()` builds them only on a miss.
+    Returns (answer, latency, cached, the first image sent).
+    """
+    settings = get_settings()
+    metrics = SharedMetrics(redis, prefix)
+    cache = AnswerCache(redis, prefix, settings.cache_ttl_s, metrics)
+    key = cache.key(stage, vlm, prompt_text(prompt), content, max_tokens, settings.vlm_temperature)
+    cached, image = cache.get(stage, key, use_cache)
+    if cached is not None and (image is not None or stage != "stage1"):  # a Stage-1 hit brings its composite
+        return cached, 0.0, True, image
+    images = make_images()
+    began = time.perf_counter()
+    try:
+        answer = vlm.complete(prompt, images, max_tokens)
+    finally:
+        metrics.observe(VLM_CALL_DURATION, time.perf_counter() - began, provider=vlm.provider, stage=stage)
+    if cacheable(answer):  # a Stage-1 entry keeps its composite for the image route; no other needs one
+        cache.put(key, answer, images[0] if images and stage == "stage1" else None)
+    return answer, round(time.perf_counter() - began, 4), False, images[0] if images else None

@@ -20,17 +20,16 @@ from rq.serializers import JSONSerializer
 from alva import records
 from alva.logs import current_assessment
 from alva.settings import get_settings
-from alva.shared_metrics import STAGE_DURATION, VLM_CALL_DURATION, SharedMetrics
+from alva.shared_metrics import STAGE_DURATION, SharedMetrics
 from alva.store import Keys
 from prompts import DEFAULT_SCENE, DEFAULT_VARIANT, PROMPT_VARIANTS
 from worker import stage2_options
-from worker.cache import AnswerCache
+from worker.cache import cached_answer
 from worker.classes import JobHandedBack
 from worker.prompts import prompt_version, stage1_parts, stage2_prompt
 from worker.scoring import parse_score
 from worker.segment_view import view_segment
 from worker.vlm import get_vlm
-from worker.vlm.base import Prompt, prompt_text
 
 log = logging.getLogger("alva.worker")
 
@@ -45,41 +44,6 @@ def _stage(redis: Redis, prefix: str, aid: str, stage: str):
     finally:
         SharedMetrics(redis, prefix).observe(STAGE_DURATION, time.perf_counter() - began, stage=stage)
         current_assessment.reset(token)
-
-
-def _answer(
-    redis: Redis,
-    prefix: str,
-    vlm,
-    stage: str,
-    prompt: Prompt,
-    content: list[bytes],
-    make_images,
-    max_tokens: int,
-    use_cache: bool,
-    cacheable=lambda answer: True,
-) -> tuple[str, float, bool, bytes | None]:
-    """The VLM's answer, from the cache when an identical call was answered before.
-
-    `content` is what determines the images; `make_images()` builds them only on a miss.
-    Returns (answer, latency, cached, the first image sent).
-    """
-    settings = get_settings()
-    metrics = SharedMetrics(redis, prefix)
-    cache = AnswerCache(redis, prefix, settings.cache_ttl_s, metrics)
-    key = cache.key(stage, vlm, prompt_text(prompt), content, max_tokens, settings.vlm_temperature)
-    cached, image = cache.get(stage, key, use_cache)
-    if cached is not None and (image is not None or stage != "stage1"):  # a Stage-1 hit brings its composite
-        return cached, 0.0, True, image
-    images = make_images()
-    began = time.perf_counter()
-    try:
-        answer = vlm.complete(prompt, images, max_tokens)
-    finally:
-        metrics.observe(VLM_CALL_DURATION, time.perf_counter() - began, provider=vlm.provider, stage=stage)
-    if cacheable(answer):  # a Stage-1 entry keeps its composite for the image route; no other needs one
-        cache.put(key, answer, images[0] if images and stage == "stage1" else None)
-    return answer, round(time.perf_counter() - began, 4), False, images[0] if images else None
 
 
 def current_connection() -> Redis:
@@ -135,7 +99,7 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
         variant=variant,
         merged=view.merged,
     )
-    summary, latency, cached, image = _answer(
+    summary, latency, cached, image = cached_answer(
         redis,
         keys.prefix,
         vlm,
@@ -146,7 +110,7 @@ def _summarise(settings, redis: Redis, keys: Keys, ttl: int, assessment_id: str,
         settings.vlm_max_tokens_stage1,
         options.get("cache", True),
     )
-    if cached and image is not None:  # a Stage-1 cache hit always has its image (see _answer)
+    if cached and image is not None:  # a Stage-1 cache hit always has its image (see cached_answer)
         records.store_composite(redis, keys, assessment_id, index, image, ttl, len(view.encoded))
     records.segment_done(redis, keys, assessment_id, index, summary, latency, cached)
     stage2_options.after_segment(redis, keys, assessment_id, meta, vlm)  # a stream's `progress`, as segments complete
@@ -206,7 +170,7 @@ def _score(settings, redis: Redis, keys: Keys, assessment_id: str, stage1_job_id
     prompt = stage2_prompt(
         meta["instruction"], summaries, options["use_timesteps"], options.get("scene", DEFAULT_SCENE), variant
     )
-    response, latency, cached, _ = _answer(
+    response, latency, cached, _ = cached_answer(
         redis,
         keys.prefix,
         vlm,

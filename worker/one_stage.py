@@ -22,8 +22,8 @@ from alva import records
 from alva.settings import get_settings
 from alva.store import Keys
 from prompts import DEFAULT_SCENE, DEFAULT_VARIANT
+from worker.cache import cached_answer
 from worker.jobs import (
-    _answer,
     _context,
     _meta,
     _stage,
@@ -100,7 +100,7 @@ def _judge(settings, redis: Redis, keys: Keys, assessment_id: str, compose_job_i
         scene_name=options.get("scene", DEFAULT_SCENE),
         variant=variant,
     )
-    response, latency, cached, _ = _answer(
+    response, latency, cached, _ = cached_answer(
         redis,
         keys.prefix,
         vlm,

@@ -47,7 +47,7 @@ from alva.settings import Settings, get_settings
 from alva.shared_metrics import STAGE2_OPTION_CALLS, VLM_CALL_DURATION, SharedMetrics
 from alva.store import Keys
 from prompts import DEFAULT_SCENE, DEFAULT_VARIANT
-from worker.cache import AnswerCache
+from worker.cache import AnswerCache, cached_answer
 from worker.prompts import explain_prompt, stage2_prompt
 from worker.scoring import VALID_SCORES, parse_score
 from worker.vlm import VLM
@@ -122,7 +122,7 @@ class Calls:
     """The cached, counted Stage-2 calls of one assessment."""
 
     def __init__(self, settings: Settings, redis: Redis, prefix: str, vlm: VLM, use_cache: bool):
-        self.settings, self.redis, self.vlm, self.use_cache = settings, redis, vlm, use_cache
+        self.settings, self.redis, self.prefix, self.vlm, self.use_cache = settings, redis, prefix, vlm, use_cache
         self.metrics = SharedMetrics(redis, prefix)
         self.cache = AnswerCache(redis, prefix, settings.cache_ttl_s, self.metrics)
 
@@ -142,15 +142,24 @@ class Calls:
 
     def text(self, option: str, prompt: str, valid) -> tuple[str, float, bool]:
         """One text-only answer (a plain Stage-2 call, keyed by its prompt); only a valid one is cached."""
-        key = self._key(prompt, [])
-        cached, _ = self.cache.get("stage2", key, self.use_cache)
-        if cached is not None:
-            return cached, 0.0, True
-        began = time.perf_counter()
-        answer = self._timed(option, lambda: self.vlm.complete(prompt, [], self.settings.vlm_max_tokens_stage2))
-        if valid(answer):
-            self.cache.put(key, answer)
-        return answer, round(time.perf_counter() - began, 4), False
+        hit = False
+        try:
+            answer, latency, hit, _ = cached_answer(
+                self.redis,
+                self.prefix,
+                self.vlm,
+                "stage2",
+                prompt,
+                [],
+                lambda: [],
+                self.settings.vlm_max_tokens_stage2,
+                self.use_cache,
+                cacheable=valid,
+            )
+        finally:
+            if not hit:  # a VLM call was made (or failed): count it; a cache hit costs none
+                self.metrics.inc(STAGE2_OPTION_CALLS, option=option)
+        return answer, latency, hit
 
     def samples(self, option: str, prompt: str, n: int, logprobs: bool) -> tuple[list[Answer], float, bool]:
         """n answers of Ψ_C (with log-probabilities when asked), cached as one entry when every one is valid.
